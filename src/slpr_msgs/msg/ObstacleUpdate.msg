@@ -1,0 +1,10 @@
+# A design change: add, modify or remove one obstacle. Published on /slpr/obstacle_updates.
+uint8 ADD=1
+uint8 MODIFY=2
+uint8 REMOVE=3
+
+std_msgs/Header header
+# 0 means unset and is rejected, so a forgotten field never silently adds.
+uint8 operation
+# For REMOVE only obstacle.id is read.
+Obstacle obstacle

@@ -1,0 +1,24 @@
+# A routed pipe, on /slpr/routes. Metres, frame `engine`.
+std_msgs/Header header
+string task_id
+# Method that produced it (slpr, sac, bsrrt, qpso, ompl-*, bent).
+string method
+# True only when the route closes at the target with zero violation points and passes the exact mesh check.
+bool success
+string message
+# Centreline sampled at equal arc length.
+nav_msgs/Path path
+float64 diameter
+# Exact centreline: NURBS of this degree, knots (n + degree + 1), control points and weights.
+uint8 degree
+float64[] knots
+geometry_msgs/Point[] control_points
+float64[] weights
+float64 length
+uint32 violation_points
+float64 mean_potential
+float64 min_bend_radius
+# Minimum clearance between the pipe wall and every obstacle/boundary by the exact mesh check.
+float64 min_clearance
+# The environment version this route was checked against.
+uint64 environment_version

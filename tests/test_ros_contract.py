@@ -1,0 +1,117 @@
+"""The slpr_msgs contract and the ROS plumbing, exercised between real processes over DDS."""
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+from geometry_msgs.msg import Point
+from rclpy.action import ActionClient
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from shape_msgs.msg import Mesh, MeshTriangle
+
+from ros_support import peer, process, ros_node, spin_until
+
+
+def test_every_interface_imports_with_its_constants_and_fields():
+    from slpr_msgs.action import RoutePipe
+    from slpr_msgs.msg import (EnvironmentEvent, Obstacle, ObstacleUpdate, PipeRoute, PipeTask,
+                               PotentialTable, Port)
+
+    assert (Obstacle.MESH, Obstacle.PRIMITIVE) == (1, 2)
+    assert (ObstacleUpdate.ADD, ObstacleUpdate.MODIFY, ObstacleUpdate.REMOVE) == (1, 2, 3)
+    assert ObstacleUpdate().operation == 0, "an unset operation must be 0 so it can be rejected"
+    assert Obstacle().geometry == 0
+    assert set(Port.get_fields_and_field_types()) == {"position", "direction"}
+    assert set(PipeTask.get_fields_and_field_types()) == {"id", "diameter", "start", "target"}
+    assert {"version", "changed_ids", "accepted", "message"} <= set(
+        EnvironmentEvent.get_fields_and_field_types())
+    assert {"version", "z_min", "rho_min", "cell_size", "shape", "data"} <= set(
+        PotentialTable.get_fields_and_field_types())
+    route_fields = PipeRoute.get_fields_and_field_types()
+    assert route_fields["path"] == "nav_msgs/Path"
+    for name in ("task_id", "success", "message", "degree", "knots", "control_points", "weights",
+                 "length", "violation_points", "mean_potential", "min_bend_radius",
+                 "environment_version"):
+        assert name in route_fields, name
+    assert set(RoutePipe.Goal.get_fields_and_field_types()) == {"task", "method", "episodes"}
+    assert set(RoutePipe.Feedback.get_fields_and_field_types()) == {
+        "episode", "total_episodes", "best_return", "best_length"}
+    assert set(RoutePipe.Result.get_fields_and_field_types()) == {"route"}
+
+
+def test_obstacle_update_crosses_process_boundary():
+    from slpr_msgs.msg import Obstacle, ObstacleUpdate
+
+    update = ObstacleUpdate(operation=ObstacleUpdate.ADD)
+    update.header.frame_id = "engine"
+    update.obstacle.id = "bracket"
+    update.obstacle.geometry = Obstacle.MESH
+    update.obstacle.mesh = Mesh(
+        vertices=[Point(x=0.5, y=0.0, z=0.1), Point(x=0.6, y=0.0, z=0.1), Point(x=0.5, y=0.1, z=0.2)],
+        triangles=[MeshTriangle(vertex_indices=[0, 1, 2])])
+    with process(peer("obstacle_listener.py")) as listener, ros_node("publisher") as (node, ex):
+        assert listener.stdout.readline().strip() == "ready"
+        pub = node.create_publisher(ObstacleUpdate, "/slpr/obstacle_updates", 10)
+        assert spin_until(ex, lambda: listener.poll() is not None, 30.0,
+                          on_tick=lambda: pub.publish(update))
+        out = listener.stdout.read().strip().splitlines()
+    assert listener.returncode == 0, out
+    got = json.loads(out[-1])
+    assert got["operation"] == ObstacleUpdate.ADD and got["id"] == "bracket"
+    assert got["geometry"] == Obstacle.MESH and got["frame_id"] == "engine"
+    assert got["vertices"][2] == pytest.approx([0.5, 0.1, 0.2])
+    assert got["triangles"] == [[0, 1, 2]]
+
+
+def test_route_pipe_action_with_feedback_between_processes():
+    from slpr_msgs.action import RoutePipe
+
+    with process(peer("route_pipe_server.py")) as server, ros_node("client") as (node, ex):
+        assert server.stdout.readline().strip() == "ready"
+        client = ActionClient(node, RoutePipe, "/slpr/route_pipe")
+        assert client.wait_for_server(timeout_sec=20.0)
+        goal = RoutePipe.Goal(method="slpr", episodes=4)
+        goal.task.id = "pipe-1"
+        goal.task.diameter = 0.019
+        goal.task.start.position = Point(x=0.45, y=0.0, z=0.1)
+        goal.task.target.position = Point(x=0.0, y=0.45, z=0.9)
+        feedback: list[int] = []
+        send = client.send_goal_async(goal, feedback_callback=lambda f: feedback.append(f.feedback.episode))
+        assert spin_until(ex, send.done, 20.0)
+        handle = send.result()
+        assert handle.accepted
+        result = handle.get_result_async()
+        assert spin_until(ex, result.done, 20.0)
+    route = result.result().result.route
+    assert route.task_id == "pipe-1" and route.success and route.method == "slpr"
+    assert route.path.poses[-1].pose.position.y == pytest.approx(0.45)
+    assert feedback and feedback[-1] == 4 and feedback == sorted(feedback)
+
+
+def test_latched_potential_table_reaches_a_late_subscriber():
+    from slpr_msgs.msg import PotentialTable
+
+    with process(peer("table_latcher.py")) as latcher:
+        assert latcher.stdout.readline().strip() == "published"
+        with ros_node("late_subscriber") as (node, ex):
+            qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+            got: list[PotentialTable] = []
+            node.create_subscription(PotentialTable, "/slpr/potential_table", got.append, qos)
+            assert spin_until(ex, lambda: bool(got), 20.0)
+    assert got[0].version == 7 and list(got[0].shape) == [2, 3, 4]
+    assert list(got[0].data)[-1] == pytest.approx(23.0)
+
+
+@pytest.mark.parametrize("package, executable", [("slpr_env_server", "env_server"),
+                                                 ("slpr_planner", "planner")])
+def test_ament_index_finds_node_executables_like_ros2_run(package, executable):
+    from ament_index_python.packages import get_package_prefix, get_package_share_directory
+
+    prefix = get_package_prefix(package)
+    path = os.path.join(prefix, "lib", package, executable)
+    assert os.path.isfile(path) and os.access(path, os.X_OK), path
+    assert os.path.isfile(os.path.join(get_package_share_directory(package), "package.xml"))
+    with open(os.path.realpath(path)) as script:
+        assert f"{package}.node" in script.read()
