@@ -30,7 +30,7 @@ if ! stamp_ok requirements "$req_hash"; then
   # Some wheels' CMake exports still name the wheel builder's Python include folders.
   py_inc=$("$PY" -c 'import sysconfig; print(sysconfig.get_paths()["include"])')
   np_inc=$("$PY" -c 'import numpy; print(numpy.get_include())')
-  grep -rl '/opt/python/cp311-cp311' "$VENV"/share/*/cmake/ 2>/dev/null | while read -r f; do
+  for f in $(grep -rl '/opt/python/cp311-cp311' "$VENV"/share/*/cmake/ 2>/dev/null || true); do
     sed -i "s#/opt/python/cp311-cp311/include/python3.11#$py_inc#g; s#/opt/python/cp311-cp311/lib/python3.11/site-packages/numpy/_core/include#$np_inc#g" "$f"
   done
   stamp_set requirements "$req_hash"

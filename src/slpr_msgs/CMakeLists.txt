@@ -16,6 +16,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/ObstacleUpdate.msg"
   "msg/EnvironmentEvent.msg"
   "msg/PotentialTable.msg"
+  "msg/ObstacleSet.msg"
   "msg/PipeRoute.msg"
   "action/RoutePipe.action"
   DEPENDENCIES std_msgs geometry_msgs shape_msgs nav_msgs action_msgs
