@@ -1,0 +1,169 @@
+"""The engine environment: layout space, ECs and the potential tables, kept up to date on design changes."""
+
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+
+from slpr_env_server.components import ExternalComponent
+from slpr_env_server.errors import SceneError
+from slpr_env_server.obstacles import DEFAULT_MAX_DEPTH, DEFAULT_SAMPLE_SPACING, Obstacle
+from slpr_env_server.pipes import RoutedPipe
+from slpr_env_server.potential_table import DEFAULT_RAY_RANGE, PotentialTable
+from slpr_env_server.rules import RuleSet
+from slpr_env_server.scene import ObstacleSpec, Scene
+
+TOUCH_TOLERANCE = 1.0  # mm an obstacle may stay outside the layout space and still "touch" it
+
+
+class EngineEnvironment:
+    """Everything a planner knows about the engine; one potential table per pipe diameter.
+
+    Every accepted change (obstacle added, modified, removed, pipe added or removed) bumps
+    ``version`` and updates every cached table incrementally; a rejected change raises
+    SceneError and leaves everything as it was.
+    """
+
+    def __init__(
+        self,
+        scene: Scene,
+        cell_size: float | None = None,
+        sample_spacing: float = DEFAULT_SAMPLE_SPACING,
+        max_depth: int = DEFAULT_MAX_DEPTH,
+        ray_range: float = DEFAULT_RAY_RANGE,
+    ):
+        self.scene = scene
+        self.layout = scene.layout.space()
+        self.cell_size = cell_size
+        self.sample_spacing = sample_spacing
+        self.max_depth = max_depth
+        self.ray_range = ray_range
+        self.version = 0
+        self._components: dict[str, ExternalComponent] = {}  # insertion order = summation order
+        self._tables: dict[float, PotentialTable] = {}
+        for spec in scene.obstacles:
+            self._components[spec.id] = self._obstacle(spec, scene.obstacle_mesh(spec.id))
+
+    @classmethod
+    def from_scene(cls, scene: Scene, cell_size: float | None = None, **options) -> EngineEnvironment:
+        """Environment of a loaded scene; ``cell_size`` None: each table's cell size is its pipe diameter."""
+        return cls(scene, cell_size=cell_size, **options)
+
+    # ----- read access ------------------------------------------------------------------------
+    def obstacle_ids(self) -> list[str]:
+        return [c.id for c in self._components.values() if c.kind == "obstacle"]
+
+    def pipe_ids(self) -> list[str]:
+        return [c.id for c in self._components.values() if c.kind == "pipe"]
+
+    def obstacle(self, obstacle_id: str) -> Obstacle:
+        component = self._components.get(obstacle_id)
+        if component is None or component.kind != "obstacle":
+            raise SceneError("obstacle update", f"id {obstacle_id!r}", f"no such obstacle; known: {', '.join(self.obstacle_ids())}")
+        return component
+
+    def obstacle_mesh(self, obstacle_id: str) -> trimesh.Trimesh:
+        return self.obstacle(obstacle_id).mesh
+
+    def obstacle_meshes(self) -> dict[str, trimesh.Trimesh]:
+        return {c.id: c.mesh for c in self._components.values() if c.kind == "obstacle"}
+
+    def components(self) -> list[ExternalComponent]:
+        return list(self._components.values())
+
+    def table(self, diameter: float) -> PotentialTable:
+        """The potential table for pipes of ``diameter`` mm (built on first use, then kept up to date)."""
+        key = float(diameter)
+        if key not in self._tables:
+            if not key > 0.0:
+                raise SceneError("table request", "diameter", f"must be positive, got {diameter}")
+            rules = RuleSet(self.scene.rules, self.layout, key)
+            self._tables[key] = PotentialTable(
+                self.layout,
+                rules,
+                self.cell_size or key,
+                list(self._components.values()),
+                version=self.version,
+                ray_range=self.ray_range,
+            )
+        return self._tables[key]
+
+    # ----- changes ----------------------------------------------------------------------------
+    def add_obstacle(self, spec: ObstacleSpec) -> None:
+        if spec.id in self._components:
+            raise SceneError("obstacle update", f"add {spec.id!r}", "an obstacle or pipe with this id already exists")
+        self._set(self._validated(spec))
+
+    def modify_obstacle(self, spec: ObstacleSpec) -> None:
+        self.obstacle(spec.id)
+        self._set(self._validated(spec))
+
+    def remove_obstacle(self, obstacle_id: str) -> None:
+        self.obstacle(obstacle_id)
+        self._remove(obstacle_id)
+
+    def apply_scenario(self, scenario_id: str) -> list[str]:
+        """Apply a scene scenario (adds, then modifications, then removals); returns the changed ids.
+
+        All of its obstacles are validated before anything changes, so a bad scenario changes nothing.
+        """
+        scenario = self.scene.scenario(scenario_id)
+        added = [self._validated(spec) for spec in scenario.add]
+        modified = [self._validated(spec) for spec in scenario.modify]
+        for spec in scenario.add:
+            if spec.id in self._components:
+                raise SceneError(str(self.scene.path), f"scenario {scenario_id!r}", f"obstacle {spec.id!r} already exists")
+        known = set(self._components) | {spec.id for spec in scenario.add}
+        for obstacle_id in [s.id for s in scenario.modify] + list(scenario.remove):
+            if obstacle_id not in known:
+                raise SceneError(str(self.scene.path), f"scenario {scenario_id!r}", f"no obstacle {obstacle_id!r}")
+        for component in added + modified:
+            self._set(component)
+        for obstacle_id in scenario.remove:
+            self._remove(obstacle_id)
+        return [c.id for c in added + modified] + list(scenario.remove)
+
+    def add_pipe(self, pipe_id: str, centerline: np.ndarray, diameter: float) -> None:
+        """Register a routed pipe (centreline (N,3) mm, outer diameter mm) as an EC for rule target ``pipes``."""
+        if pipe_id in self._components:
+            raise SceneError("pipe update", f"add {pipe_id!r}", "an obstacle or pipe with this id already exists")
+        try:
+            pipe = RoutedPipe(pipe_id, centerline, diameter)
+        except ValueError as error:
+            raise SceneError("pipe update", f"add {pipe_id!r}", str(error)) from None
+        self._set(pipe)
+
+    def remove_pipe(self, pipe_id: str) -> None:
+        if pipe_id not in self._components or self._components[pipe_id].kind != "pipe":
+            raise SceneError("pipe update", f"remove {pipe_id!r}", f"no such pipe; known: {', '.join(self.pipe_ids()) or 'none'}")
+        self._remove(pipe_id)
+
+    # ----- internals --------------------------------------------------------------------------
+    def _obstacle(self, spec: ObstacleSpec, mesh: trimesh.Trimesh) -> Obstacle:
+        return Obstacle(spec.id, mesh, spec.attractive, self.sample_spacing, self.max_depth)
+
+    def _validated(self, spec: ObstacleSpec) -> Obstacle:
+        """Build the obstacle of an update, or raise SceneError saying why it is refused."""
+        source = "obstacle update"
+        try:
+            mesh = spec.to_mesh(self.scene.base_dir)
+        except ValueError as error:
+            raise SceneError(source, f"{spec.id!r}.{spec.kind}", str(error)) from None
+        obstacle = self._obstacle(spec, mesh)
+        if not np.any(self.layout.boundary_clearance(obstacle.points) >= -TOUCH_TOLERANCE):
+            raise SceneError(source, f"{spec.id!r}.{spec.kind}", "the obstacle lies entirely outside the layout space")
+        return obstacle
+
+    def _set(self, component: ExternalComponent) -> None:
+        self._components[component.id] = component
+        self.version += 1
+        for table in self._tables.values():
+            table.set_component(component)
+            table.version = self.version
+
+    def _remove(self, component_id: str) -> None:
+        del self._components[component_id]
+        self.version += 1
+        for table in self._tables.values():
+            table.remove_component(component_id)
+            table.version = self.version

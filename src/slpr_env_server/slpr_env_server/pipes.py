@@ -1,0 +1,50 @@
+"""Previously routed pipes as ECs, so later pipes keep clearance from them (multi-pipe routing)."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from slpr_env_server.components import CylindricalBounds, ExternalComponent
+from slpr_env_server.layout_space import to_cylindrical
+from slpr_env_server.octree import theta_span
+
+CENTERLINE_SPACING = 1.0  # mm between centreline samples: the distance errs high by at most half of it
+
+
+class RoutedPipe(ExternalComponent):
+    """A routed pipe: centreline (N,3) mm and outer ``diameter`` mm; distance is to the pipe's outer wall."""
+
+    kind = "pipe"
+
+    def __init__(self, pipe_id: str, centerline: np.ndarray, diameter: float):
+        centerline = np.asarray(centerline, dtype=float)
+        if centerline.ndim != 2 or centerline.shape[1] != 3 or len(centerline) < 2:
+            raise ValueError(f"centerline must be an (N,3) array with N >= 2, got shape {centerline.shape}")
+        if not np.all(np.isfinite(centerline)):
+            raise ValueError("centerline has non-finite coordinates")
+        if not diameter > 0.0:
+            raise ValueError(f"diameter must be positive, got {diameter}")
+        self.id = pipe_id
+        self.diameter = float(diameter)
+        self.centerline = centerline
+        self.samples = _resample(centerline, CENTERLINE_SPACING)
+        self._tree = cKDTree(self.samples)
+        zrt = to_cylindrical(self.samples)
+        start, width = theta_span(zrt[:, 2])
+        self.margin = 0.5 * self.diameter
+        self.bounds = CylindricalBounds(zrt[:, 0].min(), zrt[:, 0].max(), zrt[:, 1].min(), zrt[:, 1].max(), start, width)
+
+    def distance(self, points: np.ndarray, cutoff: float = np.inf) -> np.ndarray:
+        axis_distance, _ = self._tree.query(np.asarray(points, dtype=float))
+        return axis_distance - 0.5 * self.diameter
+
+
+def _resample(polyline: np.ndarray, spacing: float) -> np.ndarray:
+    """Points along a polyline no more than ``spacing`` mm apart, including every vertex."""
+    pieces = [polyline[:1]]
+    for a, b in zip(polyline[:-1], polyline[1:]):
+        n = max(1, int(np.ceil(np.linalg.norm(b - a) / spacing)))
+        t = np.arange(1, n + 1)[:, None] / n
+        pieces.append(a + t * (b - a))
+    return np.vstack(pieces)

@@ -1,0 +1,298 @@
+"""Potential-energy table (Section 4.3, Eq. 11): rule potentials precomputed on fan-shaped cells.
+
+Cells have size s in z and rho and angular width dtheta = 2 pi / n_theta with
+n_theta = floor(2 pi rho_min / s), i.e. about s of arc at the casing (Eq. 11 uses s / rho_min;
+rounding to a whole number of cells makes the theta seam at 0 = 2 pi exact). Indices:
+i_z = floor((z - z_min)/s), i_rho = floor((rho - rho_min)/s), i_theta = floor((theta mod 2 pi)/dtheta),
+clamped to the table, so a point inside the layout space but in a partial cell still gets one.
+
+What is stored per cell, at its centre:
+- the summed fields of every EC (obstacles, routed pipes) within its reach, and a separate
+  boolean "in a repulsive zone" grid, so a violation never depends on sums cancelling;
+- ``data``: the total potential (ECs plus boundary rules; ``outside_value`` where the centre lies
+  outside the layout space), float32 [n_z, n_rho, n_theta], for visualisation and ``max_potential``.
+
+``query`` and ``violations`` add the boundary rules (casing, nacelle, layout) analytically at
+the query point rather than at the cell centre, so the boundary's repulsive zone is exact even
+in cells the casing cuts through. EC fields are evaluated at the cell centre: the clearance a
+point sees differs from its cell centre's by at most half the cell diagonal (plus the obstacle
+model's own error, see obstacles.py). Each EC's field lives only in its influence box, so adding,
+modifying or removing one EC recomputes only those cells, with the same arithmetic in the same
+order as a full build: the result equals a rebuild bit for bit.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from slpr_env_server.components import ExternalComponent
+from slpr_env_server.layout_space import LayoutSpace
+from slpr_env_server.rules import RuleSet
+
+TWO_PI = 2.0 * math.pi
+DEFAULT_RAY_RANGE = 500.0  # mm
+
+
+@dataclass(frozen=True)
+class ComponentField:
+    """One EC's non-zero contribution: flat cell indices (sorted, unique), potentials, repulsive flags."""
+
+    cells: np.ndarray
+    potential: np.ndarray
+    repulsive: np.ndarray
+
+
+def ray_directions(points: np.ndarray) -> np.ndarray:
+    """(N,3) xyz -> (N,10,3) unit directions: +rho, -rho, +z, -z, +theta, -theta tangent, then the
+    four rho-z diagonals (+rho+z, +rho-z, -rho+z, -rho-z)/sqrt(2). On the axis, +rho is +x."""
+    n = len(points)
+    rho = np.hypot(points[:, 0], points[:, 1])
+    safe = np.where(rho > 0.0, rho, 1.0)
+    c = np.where(rho > 0.0, points[:, 0] / safe, 1.0)
+    s = np.where(rho > 0.0, points[:, 1] / safe, 0.0)
+    zero = np.zeros(n)
+    e_rho = np.stack([c, s, zero], axis=1)
+    e_theta = np.stack([-s, c, zero], axis=1)
+    e_z = np.broadcast_to([0.0, 0.0, 1.0], (n, 3))
+    h = 1.0 / math.sqrt(2.0)
+    return np.stack(
+        [
+            e_rho, -e_rho, e_z, -e_z, e_theta, -e_theta,
+            h * (e_rho + e_z), h * (e_rho - e_z), h * (-e_rho + e_z), h * (-e_rho - e_z),
+        ],
+        axis=1,
+    )
+
+
+class PotentialTable:
+    """Potential table of one pipe diameter over the layout space; see the module docstring."""
+
+    def __init__(
+        self,
+        layout: LayoutSpace,
+        rules: RuleSet,
+        cell_size: float,
+        components: list[ExternalComponent] = (),
+        version: int = 0,
+        ray_range: float = DEFAULT_RAY_RANGE,
+    ):
+        self.layout = layout
+        self.rules = rules
+        self.diameter = rules.diameter
+        self.cell_size = float(cell_size)
+        self.ray_range = float(ray_range)
+        self.version = version
+        self.z_min = layout.z_min
+        self.rho_min = layout.rho_min
+        s = self.cell_size
+        n_z = max(1, math.ceil((layout.z_max - layout.z_min) / s))
+        n_rho = max(1, math.ceil((layout.rho_max - layout.rho_min) / s))
+        n_theta = max(1, math.floor(TWO_PI * layout.rho_min / s))
+        self.shape = (n_z, n_rho, n_theta)
+        self.theta_step = TWO_PI / n_theta
+        self.outside_value = rules.outside_value
+
+        zrt = self._centres_zrt(np.arange(n_z * n_rho * n_theta))
+        self._centre_inside = (
+            (zrt[:, 0] >= layout.z_min)
+            & (zrt[:, 0] < layout.z_max)
+            & (zrt[:, 1] >= layout.casing_radius(zrt[:, 0]))
+            & (zrt[:, 1] < layout.nacelle_radius(zrt[:, 0]))
+        )
+        self._boundary_potential, self._boundary_repulsive = rules.boundary_field(zrt[:, 0], zrt[:, 1])
+        self._order: list[str] = []
+        self._fields: dict[str, ComponentField] = {}
+        for component in components:
+            self._order.append(component.id)
+            self._fields[component.id] = self._component_field(component)
+        size = n_z * n_rho * n_theta
+        self._ec_potential = np.zeros(size)
+        self._ec_repulsive = np.zeros(size, dtype=bool)
+        self._data = np.zeros(size, dtype=np.float32)
+        self._impassable = np.zeros(size, dtype=bool)
+        self._recompute(None)
+
+    # ----- geometry -------------------------------------------------------------------------
+    def _centres_zrt(self, flat: np.ndarray) -> np.ndarray:
+        n_z, n_rho, n_theta = self.shape
+        iz, rest = np.divmod(flat, n_rho * n_theta)
+        ir, it = np.divmod(rest, n_theta)
+        s = self.cell_size
+        return np.column_stack(
+            [self.z_min + (iz + 0.5) * s, self.rho_min + (ir + 0.5) * s, (it + 0.5) * self.theta_step]
+        )
+
+    def cell_centers(self) -> np.ndarray:
+        """(M,3) xyz mm of every cell centre, in the flat order of ``data.ravel()``."""
+        zrt = self._centres_zrt(np.arange(self._data.size))
+        return np.column_stack([zrt[:, 1] * np.cos(zrt[:, 2]), zrt[:, 1] * np.sin(zrt[:, 2]), zrt[:, 0]])
+
+    def cell_index(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N,3) xyz -> (flat cell index (N,), raw (N,3) [i_z, i_rho, i_theta] before clamping) by Eq. 11."""
+        points = np.asarray(points, dtype=float)
+        z = points[:, 2]
+        rho = np.hypot(points[:, 0], points[:, 1])
+        theta = np.mod(np.arctan2(points[:, 1], points[:, 0]), TWO_PI)
+        return self._flat_index(z, rho, theta)
+
+    def _flat_index(self, z, rho, theta):
+        n_z, n_rho, n_theta = self.shape
+        s = self.cell_size
+        iz = np.floor((z - self.z_min) / s).astype(np.int64)
+        ir = np.floor((rho - self.rho_min) / s).astype(np.int64)
+        it = np.floor(theta / self.theta_step).astype(np.int64)
+        raw = np.stack([iz, ir, it], axis=-1)
+        flat = (np.clip(iz, 0, n_z - 1) * n_rho + np.clip(ir, 0, n_rho - 1)) * n_theta + np.minimum(it, n_theta - 1)
+        return flat, raw
+
+    # ----- public queries ---------------------------------------------------------------------
+    @property
+    def data(self) -> np.ndarray:
+        """float32 [n_z, n_rho, n_theta] total potential at the cell centres."""
+        return self._data.reshape(self.shape)
+
+    @property
+    def repulsive(self) -> np.ndarray:
+        """bool [n_z, n_rho, n_theta]: cell centre in any repulsive zone (or outside the layout space)."""
+        return self._impassable.reshape(self.shape)
+
+    @property
+    def max_potential(self) -> float:
+        return self._max_potential
+
+    def _lookup(self, points: np.ndarray):
+        points = np.asarray(points, dtype=float)
+        z = points[:, 2]
+        rho = np.hypot(points[:, 0], points[:, 1])
+        theta = np.mod(np.arctan2(points[:, 1], points[:, 0]), TWO_PI)
+        flat, _ = self._flat_index(z, rho, theta)
+        inside = (
+            (z >= self.layout.z_min)
+            & (z < self.layout.z_max)
+            & (rho >= self.layout.casing_radius(z))
+            & (rho < self.layout.nacelle_radius(z))
+        )
+        boundary_potential, boundary_repulsive = self.rules.boundary_field(z, rho)
+        return flat, inside, boundary_potential, boundary_repulsive
+
+    def query(self, points: np.ndarray) -> np.ndarray:
+        """(N,3) xyz mm -> (N,) float64 potential (Eq. 10-11); outside the layout space: ``outside_value``."""
+        flat, inside, boundary_potential, _ = self._lookup(points)
+        return np.where(inside, self._ec_potential[flat] + boundary_potential, self.outside_value)
+
+    def violations(self, points: np.ndarray) -> np.ndarray:
+        """(N,3) xyz mm -> (N,) bool: in any repulsive zone, or outside the layout space."""
+        flat, inside, _, boundary_repulsive = self._lookup(points)
+        return ~inside | boundary_repulsive | self._ec_repulsive[flat]
+
+    def rays(self, points: np.ndarray, step: float | None = None) -> np.ndarray:
+        """(N,3) xyz mm -> (N,10) mm distance to the nearest impassable cell along ``ray_directions``.
+
+        Marches in ``step`` mm (default: the cell size) up to ``ray_range``; a cell is impassable
+        when its centre is in a repulsive zone or outside the layout space, and everything beyond
+        the table is impassable. Resolution: one step. 0 where the point itself is in such a cell.
+        """
+        points = np.asarray(points, dtype=float)
+        step = self.cell_size if step is None else float(step)
+        n_steps = max(1, math.ceil(self.ray_range / step))
+        t = np.arange(0, n_steps + 1) * step  # t = 0 checks the start cell
+        directions = ray_directions(points)
+        samples = points[:, None, None, :] + directions[:, :, None, :] * t[None, None, :, None]
+        samples = samples.reshape(-1, 3)
+        flat, raw = self.cell_index(samples)
+        n_z, n_rho, _ = self.shape
+        outside_table = (raw[:, 0] < 0) | (raw[:, 0] >= n_z) | (raw[:, 1] < 0) | (raw[:, 1] >= n_rho)
+        blocked = (self._impassable[flat] | outside_table).reshape(len(points), 10, n_steps + 1)
+        first = np.argmax(blocked, axis=2)
+        hit = blocked[np.arange(len(points))[:, None], np.arange(10)[None, :], first]
+        return np.where(hit, np.minimum(t[first], self.ray_range), self.ray_range)
+
+    # ----- EC fields and incremental updates ----------------------------------------------
+    def _influence_cells(self, component: ExternalComponent, reach: float) -> np.ndarray:
+        """Sorted flat indices of the cells whose centres can lie within ``reach`` mm of the EC."""
+        n_z, n_rho, n_theta = self.shape
+        s = self.cell_size
+        b = component.bounds
+        iz = np.arange(
+            max(0, math.floor((b.z_lo - reach - self.z_min) / s) - 1),
+            min(n_z - 1, math.floor((b.z_hi + reach - self.z_min) / s) + 1) + 1,
+        )
+        ir = np.arange(
+            max(0, math.floor((b.rho_lo - reach - self.rho_min) / s) - 1),
+            min(n_rho - 1, math.floor((b.rho_hi + reach - self.rho_min) / s) + 1) + 1,
+        )
+        # A point at radius r within distance R of the EC is within asin(R/r) of its theta span.
+        rho_low = max(self.rho_min + 0.5 * s, b.rho_lo - reach)
+        full_circle = reach >= rho_low
+        if not full_circle:
+            spread = math.asin(reach / rho_low)
+            t0, t1 = b.theta_start - spread, b.theta_start + b.theta_width + spread
+            full_circle = t1 - t0 >= TWO_PI - 2.0 * self.theta_step
+        if full_circle:
+            it = np.arange(n_theta)
+        else:
+            it = np.unique(np.arange(math.floor(t0 / self.theta_step) - 1, math.floor(t1 / self.theta_step) + 2) % n_theta)
+        if len(iz) == 0 or len(ir) == 0:
+            return np.zeros(0, dtype=np.int64)
+        return ((iz[:, None, None] * n_rho + ir[None, :, None]) * n_theta + it[None, None, :]).ravel()
+
+    def _component_field(self, component: ExternalComponent) -> ComponentField:
+        reach = self.rules.component_reach(component)
+        empty = ComponentField(np.zeros(0, np.int64), np.zeros(0), np.zeros(0, bool))
+        if reach <= 0.0:
+            return empty
+        cells = self._influence_cells(component, reach + component.margin)
+        if len(cells) == 0:
+            return empty
+        zrt = self._centres_zrt(cells)
+        xyz = np.column_stack([zrt[:, 1] * np.cos(zrt[:, 2]), zrt[:, 1] * np.sin(zrt[:, 2]), zrt[:, 0]])
+        distance = component.distance(xyz, cutoff=reach)
+        potential, repulsive = self.rules.component_field(component, distance)
+        keep = (potential != 0.0) | repulsive
+        return ComponentField(cells[keep], potential[keep], repulsive[keep])
+
+    def set_component(self, component: ExternalComponent) -> None:
+        """Add an EC (appended) or replace the EC of the same id (in place); recomputes its cells only."""
+        old = self._fields.get(component.id)
+        new = self._component_field(component)
+        if old is None:
+            self._order.append(component.id)
+        self._fields[component.id] = new
+        self._recompute(np.union1d(old.cells, new.cells) if old is not None else new.cells)
+
+    def remove_component(self, component_id: str) -> None:
+        """Remove an EC; recomputes the cells it reached."""
+        old = self._fields.pop(component_id)
+        self._order.remove(component_id)
+        self._recompute(old.cells)
+
+    def component_ids(self) -> list[str]:
+        return list(self._order)
+
+    def _recompute(self, region: np.ndarray | None) -> None:
+        """Re-sum the EC fields (in EC order) on ``region`` (sorted flat indices; None: everywhere)."""
+        if region is None:
+            self._ec_potential[:] = 0.0
+            self._ec_repulsive[:] = False
+            for component_id in self._order:
+                f = self._fields[component_id]
+                self._ec_potential[f.cells] += f.potential
+                self._ec_repulsive[f.cells] |= f.repulsive
+            region = slice(None)
+        elif len(region):
+            self._ec_potential[region] = 0.0
+            self._ec_repulsive[region] = False
+            for component_id in self._order:
+                f = self._fields[component_id]
+                sel = np.isin(f.cells, region, assume_unique=True)
+                self._ec_potential[f.cells[sel]] += f.potential[sel]
+                self._ec_repulsive[f.cells[sel]] |= f.repulsive[sel]
+        inside = self._centre_inside[region]
+        self._data[region] = np.where(
+            inside, self._ec_potential[region] + self._boundary_potential[region], self.outside_value
+        ).astype(np.float32)
+        self._impassable[region] = ~inside | self._boundary_repulsive[region] | self._ec_repulsive[region]
+        self._max_potential = float(self._data.max())

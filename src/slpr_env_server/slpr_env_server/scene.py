@@ -1,0 +1,365 @@
+"""Scene files: the engine's layout space, obstacles, rules, routing tasks and design-change scenarios.
+
+A scene is a YAML file in millimetres (schema in docs/scene.md). ``load_scene`` validates it
+completely (schema, geometry, mesh files, ports) and turns every user mistake into a
+``SceneError`` naming the file, the key path and the reason.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+from typing import Annotated, Literal
+
+import numpy as np
+import trimesh
+import yaml
+from pydantic import AfterValidator, BaseModel, ConfigDict, PrivateAttr, ValidationError, model_validator
+
+from slpr_env_server import shapes
+from slpr_env_server.errors import SceneError
+from slpr_env_server.layout_space import LayoutSpace
+
+
+def _positive(value: float) -> float:
+    if not value > 0.0:
+        raise ValueError(f"must be a positive number, got {value}")
+    return value
+
+
+def _positive3(value: tuple[float, float, float]) -> tuple[float, float, float]:
+    if not all(v > 0.0 for v in value):
+        raise ValueError(f"must be three positive numbers, got {list(value)}")
+    return value
+
+
+def _unit3(value: tuple[float, float, float]) -> tuple[float, float, float]:
+    norm = math.sqrt(sum(v * v for v in value))
+    if norm < 1e-9:
+        raise ValueError(f"must be a non-zero direction, got {list(value)}")
+    return tuple(v / norm for v in value)
+
+
+def _nonempty_coefficients(value: list[float]) -> list[float]:
+    if not value:
+        raise ValueError("must list at least one polynomial coefficient")
+    return value
+
+
+Vector3 = tuple[float, float, float]
+Positive = Annotated[float, AfterValidator(_positive)]
+Size3 = Annotated[Vector3, AfterValidator(_positive3)]
+Direction3 = Annotated[Vector3, AfterValidator(_unit3)]
+Polynomial = Annotated[list[float], AfterValidator(_nonempty_coefficients)]
+
+TARGET_PATTERN = re.compile(r"^(obstacles|attractive|casing|nacelle|layout|pipes|obstacle:.+)$")
+GEOMETRY_KINDS = ("mesh", "box", "cylinder", "sphere")
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+
+
+class LayoutSpec(_Strict):
+    """Layout space bounds (Eq. 6): z range and the casing / nacelle generatrix polynomials c0 + c1 z + ..."""
+
+    z: tuple[float, float]
+    casing: Polynomial
+    nacelle: Polynomial
+
+    def space(self) -> LayoutSpace:
+        return LayoutSpace(self.z, self.casing, self.nacelle)
+
+
+class BoxSpec(_Strict):
+    center: Vector3
+    size: Size3
+    rotation_deg: Vector3 = (0.0, 0.0, 0.0)
+
+
+class CylinderSpec(_Strict):
+    center: Vector3
+    axis: Direction3
+    radius: Positive
+    height: Positive
+
+
+class SphereSpec(_Strict):
+    center: Vector3
+    radius: Positive
+
+
+class ObstacleSpec(_Strict):
+    """An external component: exactly one geometry (mesh file, box, cylinder or sphere)."""
+
+    id: str
+    attractive: bool = False
+    mesh: str | None = None
+    box: BoxSpec | None = None
+    cylinder: CylinderSpec | None = None
+    sphere: SphereSpec | None = None
+    _inline_mesh: trimesh.Trimesh | None = PrivateAttr(default=None)
+
+    @model_validator(mode="after")
+    def _one_geometry(self) -> ObstacleSpec:
+        given = [kind for kind in GEOMETRY_KINDS if getattr(self, kind) is not None]
+        if len(given) != 1:
+            raise ValueError(f"needs exactly one of {', '.join(GEOMETRY_KINDS)}, got {given or 'none'}")
+        if not self.id.strip():
+            raise ValueError("id must not be empty")
+        return self
+
+    @classmethod
+    def from_trimesh(cls, obstacle_id: str, mesh: trimesh.Trimesh, attractive: bool = False) -> ObstacleSpec:
+        """An obstacle from an in-memory mesh (engine frame, mm), e.g. one received in a ROS message."""
+        spec = cls(id=obstacle_id, attractive=attractive, mesh=f"<in-memory mesh of {obstacle_id}>")
+        spec._inline_mesh = mesh
+        return spec
+
+    @property
+    def kind(self) -> str:
+        return next(kind for kind in GEOMETRY_KINDS if getattr(self, kind) is not None)
+
+    def to_mesh(self, base_dir: Path | str = ".") -> trimesh.Trimesh:
+        """The obstacle as a watertight mesh in the engine frame (mm); ValueError with the reason if unusable."""
+        if self._inline_mesh is not None:
+            mesh = self._inline_mesh.copy()
+        elif self.mesh is not None:
+            mesh = shapes.load_mesh_file(Path(base_dir) / self.mesh)
+        elif self.box is not None:
+            mesh = shapes.box_mesh(self.box.center, self.box.size, self.box.rotation_deg)
+        elif self.cylinder is not None:
+            c = self.cylinder
+            mesh = shapes.cylinder_mesh(c.center, c.axis, c.radius, c.height)
+        else:
+            mesh = shapes.sphere_mesh(self.sphere.center, self.sphere.radius)
+        shapes.check_mesh(mesh)
+        return mesh
+
+
+class RuleSpec(_Strict):
+    """One potential field of the unified rule framework (Eq. 7-10)."""
+
+    name: str
+    target: str
+    kind: Literal["repulsive", "attractive"]
+    gain: float
+    gap: float | None = None
+    d_min: float | None = None
+    d_max: float | None = None
+
+    @model_validator(mode="after")
+    def _consistent(self) -> RuleSpec:
+        if not TARGET_PATTERN.match(self.target):
+            raise ValueError(
+                f"target must be obstacles, obstacle:<id>, attractive, casing, nacelle, layout or pipes, got {self.target!r}"
+            )
+        if self.kind == "repulsive":
+            if self.gap is None or self.d_min is not None or self.d_max is not None:
+                raise ValueError("a repulsive rule takes gap (mm) and no d_min/d_max")
+            if self.gain >= 0.0:
+                raise ValueError(f"a repulsive gain must be negative, got {self.gain}")
+        else:
+            if self.d_min is None or self.d_max is None or self.gap is not None:
+                raise ValueError("an attractive rule takes d_min and d_max (mm) and no gap")
+            if not self.d_min < self.d_max:
+                raise ValueError(f"d_min must be below d_max, got {self.d_min} and {self.d_max}")
+            if self.gain <= 0.0:
+                raise ValueError(f"an attractive gain must be positive, got {self.gain}")
+        return self
+
+    @property
+    def reach(self) -> float:
+        """Largest clearance (mm) at which the field is non-zero."""
+        return self.gap if self.kind == "repulsive" else self.d_max
+
+
+class PortSpec(_Strict):
+    """A pipe end: ``point`` (mm) and unit ``direction`` (start: leaving direction; target: outward)."""
+
+    point: Vector3
+    direction: Direction3
+
+    def stub(self, diameter: float) -> np.ndarray:
+        """(3,3) port point and the control points at one and two diameters along the direction (mm)."""
+        p, d = np.asarray(self.point), np.asarray(self.direction)
+        return np.stack([p, p + diameter * d, p + 2.0 * diameter * d])
+
+
+class TaskSpec(_Strict):
+    id: str
+    diameter: Positive
+    start: PortSpec
+    target: PortSpec
+
+
+class ScenarioSpec(_Strict):
+    """A design change applied on top of the scene (Section 5.4)."""
+
+    id: str
+    task: str | None = None
+    add: list[ObstacleSpec] = []
+    modify: list[ObstacleSpec] = []
+    remove: list[str] = []
+
+
+class Scene(_Strict):
+    name: str
+    units: Literal["mm"] = "mm"
+    layout: LayoutSpec
+    obstacles: list[ObstacleSpec] = []
+    rules: list[RuleSpec]
+    tasks: list[TaskSpec] = []
+    scenarios: list[ScenarioSpec] = []
+    _path: Path = PrivateAttr(default=Path("<memory>"))
+    _meshes: dict[str, trimesh.Trimesh] = PrivateAttr(default_factory=dict)
+
+    @property
+    def path(self) -> Path:
+        return self._path
+
+    @property
+    def base_dir(self) -> Path:
+        return self._path.parent
+
+    def task(self, task_id: str) -> TaskSpec:
+        for task in self.tasks:
+            if task.id == task_id:
+                return task
+        raise SceneError(str(self._path), "tasks", f"no task {task_id!r}; known: {', '.join(t.id for t in self.tasks)}")
+
+    def scenario(self, scenario_id: str) -> ScenarioSpec:
+        for scenario in self.scenarios:
+            if scenario.id == scenario_id:
+                return scenario
+        known = ", ".join(s.id for s in self.scenarios) or "none"
+        raise SceneError(str(self._path), "scenarios", f"no scenario {scenario_id!r}; known: {known}")
+
+    def obstacle_mesh(self, obstacle_id: str) -> trimesh.Trimesh:
+        """The mesh of one of the scene's own obstacles (loaded once at validation)."""
+        return self._meshes[obstacle_id]
+
+
+def format_loc(loc: tuple) -> str:
+    """('obstacles', 3, 'box', 'size') -> 'obstacles[3].box.size'."""
+    text = ""
+    for part in loc:
+        if isinstance(part, int):
+            text += f"[{part}]"
+        else:
+            text += f".{part}" if text else str(part)
+    return text
+
+
+def _translate(error: ValidationError, source: str) -> SceneError:
+    first = error.errors()[0]
+    reason = first["msg"].removeprefix("Value error, ")
+    if "got" not in reason and first["type"] not in ("missing", "extra_forbidden"):
+        reason += f", got {first.get('input')!r}"
+    if first["type"] == "extra_forbidden":
+        reason = "unknown key (check the spelling against docs/scene.md)"
+    return SceneError(source, format_loc(first["loc"]), reason)
+
+
+def load_scene(path: str | Path) -> Scene:
+    """Read and fully validate a scene file; SceneError names file, key path and reason."""
+    path = Path(path)
+    source = str(path)
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except FileNotFoundError:
+        raise SceneError(source, "", "scene file not found") from None
+    except yaml.YAMLError as error:
+        raise SceneError(source, "", f"not valid YAML: {error}") from None
+    if not isinstance(raw, dict):
+        raise SceneError(source, "", "must be a YAML mapping with name, layout, obstacles, rules, tasks")
+    return scene_from_dict(raw, path)
+
+
+def scene_from_dict(raw: dict, path: Path) -> Scene:
+    """Validate an already parsed scene mapping; ``path`` names the source and anchors mesh paths."""
+    try:
+        scene = Scene.model_validate(raw)
+    except ValidationError as error:
+        raise _translate(error, str(path)) from None
+    scene._path = path
+    _check_semantics(scene)
+    return scene
+
+
+def _check_semantics(scene: Scene) -> None:
+    source = str(scene.path)
+    try:
+        layout = scene.layout.space()
+    except ValueError as error:
+        raise SceneError(source, "layout", str(error)) from None
+
+    _check_unique([o.id for o in scene.obstacles], source, "obstacles")
+    _check_unique([t.id for t in scene.tasks], source, "tasks")
+    _check_unique([s.id for s in scene.scenarios], source, "scenarios")
+
+    for i, obstacle in enumerate(scene.obstacles):
+        scene._meshes[obstacle.id] = _mesh_or_error(obstacle, scene.base_dir, source, f"obstacles[{i}]")
+
+    ids = set(scene._meshes)
+    for i, rule in enumerate(scene.rules):
+        if rule.target.startswith("obstacle:") and rule.target.split(":", 1)[1] not in ids:
+            raise SceneError(source, f"rules[{i}].target", f"no obstacle {rule.target.split(':', 1)[1]!r}")
+
+    for i, task in enumerate(scene.tasks):
+        for end in ("start", "target"):
+            port: PortSpec = getattr(task, end)
+            _check_port(port, task.diameter, layout, scene._meshes, source, f"tasks[{i}].{end}")
+
+    task_ids = {t.id for t in scene.tasks}
+    for i, scenario in enumerate(scene.scenarios):
+        key = f"scenarios[{i}]"
+        if scenario.task is not None and scenario.task not in task_ids:
+            raise SceneError(source, f"{key}.task", f"no task {scenario.task!r}")
+        current = set(ids)
+        for j, spec in enumerate(scenario.add):
+            if spec.id in current:
+                raise SceneError(source, f"{key}.add[{j}].id", f"obstacle {spec.id!r} already exists")
+            _mesh_or_error(spec, scene.base_dir, source, f"{key}.add[{j}]")
+            current.add(spec.id)
+        for j, spec in enumerate(scenario.modify):
+            if spec.id not in current:
+                raise SceneError(source, f"{key}.modify[{j}].id", f"no obstacle {spec.id!r} to modify")
+            _mesh_or_error(spec, scene.base_dir, source, f"{key}.modify[{j}]")
+        for j, obstacle_id in enumerate(scenario.remove):
+            if obstacle_id not in current:
+                raise SceneError(source, f"{key}.remove[{j}]", f"no obstacle {obstacle_id!r} to remove")
+
+
+def _check_unique(ids: list[str], source: str, key: str) -> None:
+    seen: set[str] = set()
+    for i, item in enumerate(ids):
+        if item in seen:
+            raise SceneError(source, f"{key}[{i}].id", f"duplicate id {item!r}")
+        seen.add(item)
+
+
+def _mesh_or_error(spec: ObstacleSpec, base_dir: Path, source: str, key: str) -> trimesh.Trimesh:
+    try:
+        return spec.to_mesh(base_dir)
+    except ValueError as error:
+        raise SceneError(source, f"{key}.{spec.kind}", str(error)) from None
+
+
+def _check_port(
+    port: PortSpec, diameter: float, layout: LayoutSpace, meshes: dict[str, trimesh.Trimesh], source: str, key: str
+) -> None:
+    stub = port.stub(diameter)
+    names = ("point", "stub at one diameter", "stub at two diameters")
+    inside_layout = layout.contains(stub)
+    for name, ok, point in zip(names, inside_layout, stub):
+        if not ok:
+            raise SceneError(source, f"{key}.point", f"port {name} {point.round(1).tolist()} is outside the layout space")
+    for obstacle_id, mesh in meshes.items():
+        inside = mesh.contains(stub)
+        for name, hit, point in zip(names, inside, stub):
+            if hit:
+                raise SceneError(
+                    source, f"{key}.point", f"port {name} {point.round(1).tolist()} is inside obstacle {obstacle_id!r}"
+                )
