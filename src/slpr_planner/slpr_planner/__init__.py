@@ -1,0 +1,1 @@
+"""SLPR planner library: NURBS pipe geometry, evaluation, routing methods and the slpr CLI."""

@@ -1,0 +1,263 @@
+"""Rational B-spline (NURBS) centrelines of free-form pipes (Eq. 2-4 of the paper).
+
+A NURBS curve is evaluated as a plain B-spline in homogeneous coordinates (w*P, w) with
+scipy's ``BSpline``; the rational point and its derivatives follow from the quotient rule
+C^(k) = (A^(k) - sum_{i=1..k} binom(k, i) W^(i) C^(k-i)) / W, where A = sum N w P and W = sum N w.
+
+`OpenRoute` is the incremental construction the RL search uses: an open curve that grows by one
+segment per appended control point without moving the segments already built, and `close()`
+turns it into the clamped, port-tangent route.
+"""
+from __future__ import annotations
+
+from math import comb
+
+import numpy as np
+from scipy.interpolate import BSpline
+
+# Gauss-Legendre nodes per knot-span piece and pieces per span: exact to ~1e-10 relative for
+# the smooth cubic spans of a route (checked against a dense polyline in tests).
+_GAUSS_NODES, _GAUSS_WEIGHTS = np.polynomial.legendre.leggauss(16)
+_PIECES_PER_SPAN = 4
+# Parameter samples per knot span used to tabulate arc length and curvature.
+_SAMPLES_PER_SPAN = 64
+
+
+def basis_matrix(knots: np.ndarray, degree: int, u: np.ndarray) -> np.ndarray:
+    """Dense B-spline basis N_{i,p}(u_k), shape (K, n), for batched evaluation of many curves.
+
+    With B = basis_matrix(...) and control points/weights of any batch shape, a rational curve
+    is (B @ (w[:, None] * P)) / (B @ w)[:, None]; the same matrix works in torch.
+    """
+    u = np.clip(np.asarray(u, dtype=float), knots[degree], knots[len(knots) - degree - 1])
+    return BSpline.design_matrix(u, np.asarray(knots, dtype=float), degree).toarray()
+
+
+def clamped_uniform_knots(n_points: int, degree: int = 3) -> np.ndarray:
+    """Clamped knot vector with uniform interior knots on [0, 1], shape (n + degree + 1,).
+
+    Uniform (not chord-length) spacing keeps the knot vector a function of the number of
+    control points only, so appending a point never reparameterizes the existing segments;
+    the control points are the decision variables, not points to interpolate.
+    """
+    spans = n_points - degree
+    interior = np.arange(1, spans) / spans
+    return np.concatenate([np.zeros(degree + 1), interior, np.ones(degree + 1)])
+
+
+class NurbsCurve:
+    """A NURBS curve of any degree; millimetres, parameter u on [knots[p], knots[n]]."""
+
+    def __init__(self, degree: int, knots, control_points, weights) -> None:
+        self.degree = int(degree)
+        self.knots = np.asarray(knots, dtype=float)
+        self.control_points = np.asarray(control_points, dtype=float).reshape(-1, 3)
+        self.weights = np.asarray(weights, dtype=float).reshape(-1)
+        n = len(self.control_points)
+        if self.degree < 1:
+            raise ValueError(f"degree must be >= 1, got {self.degree}")
+        if len(self.weights) != n:
+            raise ValueError(f"{n} control points but {len(self.weights)} weights")
+        if len(self.knots) != n + self.degree + 1:
+            raise ValueError(
+                f"knot vector must have n + degree + 1 = {n + self.degree + 1} entries, "
+                f"got {len(self.knots)}")
+        if np.any(np.diff(self.knots) < 0):
+            raise ValueError("knot vector must be non-decreasing")
+        if n <= self.degree:
+            raise ValueError(f"a degree-{self.degree} curve needs at least {self.degree + 1} "
+                             f"control points, got {n}")
+        if np.any(self.weights <= 0):
+            raise ValueError("weights must be positive")
+        if not (np.all(np.isfinite(self.control_points)) and np.all(np.isfinite(self.knots))
+                and np.all(np.isfinite(self.weights))):
+            raise ValueError("control points, knots and weights must be finite")
+        if self.knots[n] <= self.knots[self.degree]:
+            raise ValueError("knot vector has an empty parameter domain")
+        homogeneous = np.column_stack([self.control_points * self.weights[:, None], self.weights])
+        self._spline = BSpline(self.knots, homogeneous, self.degree, extrapolate=False)
+
+    @property
+    def domain(self) -> tuple[float, float]:
+        """Parameter interval [u_start, u_end]."""
+        return float(self.knots[self.degree]), float(self.knots[len(self.control_points)])
+
+    def span_breaks(self) -> np.ndarray:
+        """Distinct knots inside the domain (span boundaries), ascending."""
+        u0, u1 = self.domain
+        k = np.unique(self.knots)
+        return k[(k >= u0) & (k <= u1)]
+
+    def _clip(self, u) -> np.ndarray:
+        u0, u1 = self.domain
+        return np.clip(np.atleast_1d(np.asarray(u, dtype=float)), u0, u1)
+
+    def _derivatives(self, u, order: int) -> list[np.ndarray]:
+        """[C, C', ..., C^(order)] at u, each (K, 3)."""
+        u = self._clip(u)
+        homog = [self._spline(u, nu=k) for k in range(order + 1)]
+        a = [h[:, :3] for h in homog]
+        w = [h[:, 3:] for h in homog]
+        c: list[np.ndarray] = []
+        for k in range(order + 1):
+            ck = a[k] - sum(comb(k, i) * w[i] * c[k - i] for i in range(1, k + 1))
+            c.append(ck / w[0])
+        return c
+
+    def evaluate(self, u) -> np.ndarray:
+        """Points C(u), shape (K, 3) mm."""
+        return self._derivatives(u, 0)[0]
+
+    def derivative(self, u, order: int = 1) -> np.ndarray:
+        """Derivative d^order C / du^order, shape (K, 3)."""
+        return self._derivatives(u, order)[order]
+
+    def curvature(self, u) -> np.ndarray:
+        """Curvature |C' x C''| / |C'|^3 in 1/mm, shape (K,)."""
+        _, d1, d2 = self._derivatives(u, 2)
+        speed = np.linalg.norm(d1, axis=1)
+        return np.linalg.norm(np.cross(d1, d2), axis=1) / np.maximum(speed, 1e-300) ** 3
+
+    def _dense_parameters(self, per_span: int = _SAMPLES_PER_SPAN) -> np.ndarray:
+        breaks = self.span_breaks()
+        steps = np.linspace(0.0, 1.0, per_span, endpoint=False)
+        u = (breaks[:-1, None] + np.diff(breaks)[:, None] * steps[None, :]).ravel()
+        return np.append(u, breaks[-1])
+
+    def _piece_lengths(self, u: np.ndarray) -> np.ndarray:
+        """Arc length of each interval [u_i, u_{i+1}] by Gauss-Legendre quadrature, (len(u)-1,)."""
+        half = np.diff(u)[:, None] / 2
+        mid = (u[:-1] + u[1:])[:, None] / 2
+        nodes = (mid + half * _GAUSS_NODES[None, :]).ravel()
+        speed = np.linalg.norm(self.derivative(nodes), axis=1).reshape(len(half), -1)
+        return (speed * _GAUSS_WEIGHTS[None, :] * half).sum(axis=1)
+
+    def length(self, u_start: float | None = None, u_end: float | None = None) -> float:
+        """Arc length in mm between two parameters (default: the whole curve)."""
+        d0, d1 = self.domain
+        a = d0 if u_start is None else max(float(u_start), d0)
+        b = d1 if u_end is None else min(float(u_end), d1)
+        if b <= a:
+            return 0.0
+        breaks = self.span_breaks()
+        inner = breaks[(breaks > a) & (breaks < b)]
+        ends = np.concatenate([[a], inner, [b]])
+        pieces = np.linspace(0.0, 1.0, _PIECES_PER_SPAN + 1)
+        u = np.unique((ends[:-1, None] + np.diff(ends)[:, None] * pieces[None, :]).ravel())
+        return float(self._piece_lengths(u).sum())
+
+    def arc_length_parameters(self, s: np.ndarray) -> np.ndarray:
+        """Parameters u at arc lengths s (mm from the start), shape (K,).
+
+        Tabulates s(u) by quadrature on a dense grid, interpolates, then polishes with two
+        Newton steps (ds/du = |C'(u)|), so equal-s samples are equal to ~1e-9 mm.
+        """
+        u_grid = self._dense_parameters()
+        s_grid = np.concatenate([[0.0], np.cumsum(self._piece_lengths(u_grid))])
+        s = np.clip(np.atleast_1d(np.asarray(s, dtype=float)), 0.0, s_grid[-1])
+        u = np.interp(s, s_grid, u_grid)
+        for _ in range(2):
+            idx = np.clip(np.searchsorted(u_grid, u, side="right") - 1, 0, len(u_grid) - 2)
+            arc = s_grid[idx] + self._segment_lengths(u_grid[idx], u)
+            speed = np.linalg.norm(self.derivative(u), axis=1)
+            u = self._clip(u - (arc - s) / np.maximum(speed, 1e-12))
+        return u
+
+    def _segment_lengths(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Arc length from a_k to b_k for each k (both within one dense-grid interval)."""
+        half = (b - a)[:, None] / 2
+        mid = (a + b)[:, None] / 2
+        nodes = (mid + half * _GAUSS_NODES[None, :]).ravel()
+        speed = np.linalg.norm(self.derivative(nodes), axis=1).reshape(len(half), -1)
+        return (speed * _GAUSS_WEIGHTS[None, :] * half).sum(axis=1)
+
+    def sample_by_arc_length(self, step_mm: float = 5.0) -> np.ndarray:
+        """Points at equal arc-length spacing <= step_mm, both ends included, shape (K, 3).
+
+        The spacing is L / ceil(L / step_mm), so every interval has the same length.
+        """
+        total = self.length()
+        count = max(int(np.ceil(total / step_mm - 1e-9)), 1)
+        return self.evaluate(self.arc_length_parameters(np.linspace(0.0, total, count + 1)))
+
+    def min_bend_radius(self) -> float:
+        """Smallest radius of curvature in mm (inf for a straight curve)."""
+        kappa = self.curvature(self._dense_parameters()).max()
+        return float(np.inf) if kappa < 1e-12 else float(1.0 / kappa)
+
+    def to_dict(self) -> dict:
+        """The route JSON "curve" object."""
+        return {"degree": self.degree, "knots": self.knots.tolist(),
+                "control_points": self.control_points.tolist(), "weights": self.weights.tolist()}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "NurbsCurve":
+        """Inverse of `to_dict`; ValueError naming the problem for malformed input."""
+        missing = {"degree", "knots", "control_points", "weights"} - set(data)
+        if missing:
+            raise ValueError(f"curve is missing {sorted(missing)}")
+        points = np.asarray(data["control_points"], dtype=float)
+        if points.ndim != 2 or points.shape[1] != 3:
+            raise ValueError(f"curve.control_points must be a list of [x, y, z], "
+                             f"got shape {points.shape}")
+        return cls(int(data["degree"]), data["knots"], points, data["weights"])
+
+
+class OpenRoute:
+    """A route under incremental construction: [P_s, P_0, P_1, appended...] and its open curve.
+
+    Knots are t_i = max(0, i - p) in "segment units": clamped at the start (the curve starts at
+    P_s, tangent to P_0 - P_s) and uniform, unclamped at the open end. Appending a control point
+    adds one knot at the end and nothing else, so the new span [n - p - 1, n - p] is the only
+    part of the curve that changes: earlier segments stay exactly where they were (the reward
+    of earlier steps stays valid). `close(end3)` appends P_{t-2}, P_{t-1}, P_t and sets the last
+    p knots to n - p (clamping the end at P_t): this keeps every open segment and adds the three
+    closing spans. The closed curve's knots are rescaled to [0, 1] (the same curve).
+    """
+
+    def __init__(self, start3: np.ndarray, degree: int = 3, start_weights=None) -> None:
+        self.degree = degree
+        self.points = [np.asarray(p, dtype=float) for p in np.asarray(start3, dtype=float)]
+        self.weights = list(np.ones(len(self.points)) if start_weights is None else start_weights)
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def knots(self) -> np.ndarray:
+        """Start-clamped, end-open uniform knots, shape (n + p + 1,)."""
+        n, p = len(self.points), self.degree
+        return np.maximum(np.arange(n + p + 1) - p, 0).astype(float)
+
+    def append(self, point, weight: float = 1.0) -> None:
+        """Append one control point: the open curve grows by one segment."""
+        self.points.append(np.asarray(point, dtype=float))
+        self.weights.append(float(weight))
+
+    def curve(self) -> NurbsCurve:
+        """The open curve (needs at least p + 1 control points)."""
+        return NurbsCurve(self.degree, self.knots(), np.array(self.points), np.array(self.weights))
+
+    def last_segment(self) -> tuple[float, float]:
+        """Parameter interval of the segment the last append added (segment units)."""
+        end = len(self.points) - self.degree
+        return float(end - 1), float(end)
+
+    def last_segment_length(self) -> float:
+        """Arc length in mm of the segment the last append added (R2 of the reward)."""
+        return self.curve().length(*self.last_segment())
+
+    def close(self, end3: np.ndarray, end_weights=None) -> NurbsCurve:
+        """The closed, end-clamped route over [P_s, P_0, P_1, appended..., P_{t-2}, P_{t-1}, P_t]."""
+        points = np.vstack([np.array(self.points), np.asarray(end3, dtype=float)])
+        weights = np.concatenate([self.weights, np.ones(3) if end_weights is None else end_weights])
+        return NurbsCurve(self.degree, clamped_uniform_knots(len(points), self.degree),
+                          points, weights)
+
+    @staticmethod
+    def closing_interval(n_open: int, degree: int = 3) -> tuple[float, float]:
+        """Parameter interval on [0, 1] of the closed curve that the closing adds.
+
+        n_open is the number of control points before `close`; the closed curve has n_open + 3.
+        """
+        spans = n_open + 3 - degree
+        return max(n_open - degree, 0) / spans, 1.0

@@ -1,0 +1,109 @@
+"""One interface for every routing method (nav2's planner plugins, loaded by name).
+
+A planner turns a task on an environment into a `Route`. It reports failures by raising a typed
+`RoutingError`; `run_planner` turns those into a route with success false and the reason, so a
+failed search is written as a failure, never as a straight line drawn through obstacles.
+Methods register themselves with `register_planner(name, factory)`; a new method is a module
+that calls it plus one import line in `slpr_planner/planners/__init__.py`.
+"""
+from __future__ import annotations
+
+import inspect
+import time
+from collections.abc import Callable
+from typing import Protocol
+
+from slpr_planner.route import Route
+
+CancelChecker = Callable[[], bool]
+Progress = Callable[[str, float], None]  # (what is happening, fraction done in [0, 1])
+
+
+class RoutingError(Exception):
+    """Base of the failures a planner reports; str() is the message for the user."""
+
+
+class StartOccupied(RoutingError):
+    """The start port (or its stub P_s-P_1) lies in a repulsive zone."""
+
+
+class GoalOccupied(RoutingError):
+    """The target port (or its stub P_{t-2}-P_t) lies in a repulsive zone."""
+
+
+class NoValidRouteFound(RoutingError):
+    """The search ended without a route that satisfies the rules."""
+
+
+class PlannerTimedOut(RoutingError):
+    """The time budget ran out before a valid route was found."""
+
+
+class PlanningCancelled(RoutingError):
+    """cancel_checker() asked the planner to stop."""
+
+
+class PlannerConfigError(ValueError):
+    """A method name or setting the registry cannot honour (a user error)."""
+
+
+class UnknownMethod(RoutingError, PlannerConfigError):
+    """No planner is registered under the requested name."""
+
+
+class Planner(Protocol):
+    """A routing method."""
+
+    name: str
+
+    def create_plan(self, task, environment, *, cancel_checker: CancelChecker = lambda: False,
+                    progress: Progress | None = None) -> Route:
+        """Route for task (a TaskSpec) on environment (an EngineEnvironment); raises RoutingError."""
+        ...
+
+
+_FACTORIES: dict[str, Callable[..., Planner]] = {}
+
+
+def register_planner(name: str, factory: Callable[..., Planner]) -> None:
+    """Make `get_planner(name, **config)` call factory(**config).
+
+    The factory's signature is checked against config first (a planner class works as is).
+    Import heavy dependencies (torch, ompl) inside the factory so listing methods stays cheap.
+    """
+    _FACTORIES[name] = factory
+
+
+def available_methods() -> list[str]:
+    return sorted(_FACTORIES)
+
+
+def get_planner(name: str, **config) -> Planner:
+    """The planner registered as name, configured with config; UnknownMethod if none."""
+    if name not in _FACTORIES:
+        raise UnknownMethod(f"unknown method '{name}'; available: {', '.join(available_methods())}")
+    factory = _FACTORIES[name]
+    try:
+        inspect.signature(factory).bind(**config)
+    except TypeError as exc:
+        raise PlannerConfigError(f"method '{name}' does not take these settings: {exc}") from None
+    return factory(**config)
+
+
+def run_planner(planner: Planner, task, environment, *, scenario: str | None = None,
+                cancel_checker: CancelChecker = lambda: False,
+                progress: Progress | None = None) -> Route:
+    """Run a planner and always return a Route: RoutingErrors become success false + message."""
+    started = time.perf_counter()
+    try:
+        route = planner.create_plan(task, environment, cancel_checker=cancel_checker,
+                                    progress=progress)
+    except RoutingError as exc:
+        route = Route(task=task.id, method=planner.name, scene=environment.scene.name,
+                      diameter=task.diameter, success=False,
+                      message=f"{type(exc).__name__}: {exc}")
+    elapsed = time.perf_counter() - started
+    route.scenario = scenario
+    if route.metrics is not None and route.metrics.time_s == 0.0:
+        route.metrics.time_s = elapsed
+    return route

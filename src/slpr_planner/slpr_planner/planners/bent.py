@@ -1,0 +1,259 @@
+"""`bent`: a constant-curvature pipe (Table 2 of the paper) from a shortest path on free cells.
+
+1. Shortest path from P_1 to P_{t-2} over the potential table's cells (26-neighbour graph,
+   theta periodic, Dijkstra by scipy.sparse.csgraph): cells in a repulsive zone are excluded,
+   cells next to one cost `NEAR_PENALTY` times their length, which keeps the path a cell away
+   from obstacles so the bends (which cut corners) keep clear.
+2. String pulling: from each kept vertex jump to the furthest path vertex in line of sight
+   (segment samples free of violations and of near-obstacle cells).
+3. Bend points [P_s, P_1, kept..., P_{t-2}, P_t], made bendable (`make_bendable`): a port
+   stub is lengthened along its port ray when its bend needs more straight than two
+   diameters, two bends too close together are merged where their outer legs meet.
+4. The bent pipe (bent_pipe.bent_curve) is judged by the common evaluation.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
+from scipy.spatial import cKDTree
+
+from slpr_planner.bent_pipe import BendGeometryError, bend_table, bent_curve, feed_lengths, \
+    simplify_vertices
+from slpr_planner.evaluation import judged_route
+from slpr_planner.planners.base import NoValidRouteFound, PlanningCancelled, register_planner
+from slpr_planner.ports import port_control_points
+from slpr_planner.route import Route
+
+NEAR_PENALTY = 4.0
+PORT_FREEDOM_CELLS = 2.5  # cells around P_1 / P_{t-2} where near-obstacle cells are allowed
+LEG_STRETCH = (1.0, 1.25, 1.5, 2.0, 2.5, 3.0, 4.0, 6.0)  # stub lengths tried, x current
+
+
+class CellGraph:
+    """Free cells of a potential table as a graph; cell order is that of table.cell_centers()."""
+
+    def __init__(self, table, free_near: list[np.ndarray]) -> None:
+        self.centers = table.cell_centers()
+        shape = tuple(table.shape)
+        blocked = table.violations(self.centers).reshape(shape)
+        near = _dilate(blocked) & ~blocked
+        tree = cKDTree(self.centers)
+        for point in free_near:
+            near.ravel()[tree.query_ball_point(point, PORT_FREEDOM_CELLS * table.cell_size)] = False
+        self.blocked, self.near, self.tree, self.table = blocked, near, tree, table
+        free = ~blocked.ravel()
+        self.free_tree_index = np.flatnonzero(free)
+        self.free_tree = cKDTree(self.centers[free])
+        self.graph = self._edges(shape, free, near.ravel())
+
+    def _edges(self, shape, free: np.ndarray, near: np.ndarray):
+        index = np.arange(np.prod(shape)).reshape(shape)
+        rows, cols = [], []
+        offsets = [(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)]
+        for dz, dr, dt in offsets[14:]:  # one of each +/- pair: the graph is undirected
+            src_z = slice(max(0, -dz), shape[0] - max(0, dz))
+            dst_z = slice(max(0, dz), shape[0] - max(0, -dz))
+            src_r = slice(max(0, -dr), shape[1] - max(0, dr))
+            dst_r = slice(max(0, dr), shape[1] - max(0, -dr))
+            rows.append(index[src_z, src_r].ravel())
+            cols.append(np.roll(index, -dt, axis=2)[dst_z, dst_r].ravel())
+        rows, cols = np.concatenate(rows), np.concatenate(cols)
+        keep = free[rows] & free[cols]
+        rows, cols = rows[keep], cols[keep]
+        cost = np.linalg.norm(self.centers[rows] - self.centers[cols], axis=1)
+        cost *= np.where(near[rows] | near[cols], NEAR_PENALTY, 1.0)
+        n = len(free)
+        return coo_matrix((cost, (rows, cols)), shape=(n, n)).tocsr()
+
+    def nearest_free(self, point: np.ndarray) -> int:
+        return int(self.free_tree_index[self.free_tree.query(point)[1]])
+
+    def shortest_path(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Cell centres (K, 3) from the free cell nearest a to the one nearest b."""
+        source, goal = self.nearest_free(a), self.nearest_free(b)
+        distances, predecessors = dijkstra(self.graph, directed=False, indices=source,
+                                           return_predecessors=True)
+        if not np.isfinite(distances[goal]):
+            raise NoValidRouteFound("no free path of cells connects the start and target ports")
+        path = [goal]
+        while path[-1] != source:
+            path.append(predecessors[path[-1]])
+        return self.centers[path[::-1]]
+
+    def visible(self, a: np.ndarray, ends: np.ndarray) -> np.ndarray:
+        """For each end (K, 3): is the segment a -> end clear? (K,) bool."""
+        step = self.table.cell_size / 4
+        counts = np.maximum(np.ceil(np.linalg.norm(ends - a, axis=1) / step).astype(int), 1)
+        owner = np.repeat(np.arange(len(ends)), counts + 1)
+        t = np.concatenate([np.linspace(0.0, 1.0, c + 1) for c in counts])
+        samples = a + t[:, None] * (ends[owner] - a)
+        bad = self.table.violations(samples) | self.near.ravel()[self.tree.query(samples)[1]]
+        return ~np.bincount(owner, weights=bad, minlength=len(ends)).astype(bool)
+
+
+def _dilate(mask: np.ndarray) -> np.ndarray:
+    """26-neighbour dilation by one cell; periodic along theta (axis 2), clipped elsewhere."""
+    out = mask.copy()
+    padded = np.pad(mask, ((1, 1), (1, 1), (0, 0)))
+    for dz in (-1, 0, 1):
+        for dr in (-1, 0, 1):
+            shifted = padded[1 + dz:padded.shape[0] - 1 + dz, 1 + dr:padded.shape[1] - 1 + dr]
+            for dt in (-1, 0, 1):
+                out |= np.roll(shifted, dt, axis=2)
+    return out
+
+
+def string_pull(graph: CellGraph, path: np.ndarray) -> np.ndarray:
+    """Few vertices of path (K, 3) joined by clear segments (first and last kept)."""
+    kept, i = [0], 0
+    while i < len(path) - 1:
+        clear = graph.visible(path[i], path[i + 1:])
+        clear[0] = True  # adjacent cells are always joined
+        i = i + 1 + int(np.flatnonzero(clear).max())
+        kept.append(i)
+    return path[kept]
+
+
+def _closest_points(p1, d1, p2, d2) -> tuple[np.ndarray, np.ndarray]:
+    """Closest points of the lines p1 + s d1 and p2 + t d2 (midpoint for parallel lines)."""
+    w = p1 - p2
+    a, b, c, d, e = d1 @ d1, d1 @ d2, d2 @ d2, d1 @ w, d2 @ w
+    denominator = a * c - b * b
+    if denominator < 1e-12 * a * c:
+        middle = (p1 + p2) / 2
+        return middle, middle
+    return p1 + (b * e - c * d) / denominator * d1, p2 + (a * e - b * d) / denominator * d2
+
+
+def _merge_candidates(vertices: np.ndarray, k: int) -> list[np.ndarray]:
+    """Bend points that could replace bend points k and k+1 (best first).
+
+    Where the neighbouring legs meet, else the middle of the short leg; a bend point next to a
+    port (index 1 or m-1) stays on its port ray.
+    """
+    m = len(vertices) - 1
+    if k == 1 and k + 1 == m - 1:
+        return []
+    before, after = vertices[k] - vertices[k - 1], vertices[k + 2] - vertices[k + 1]
+    on_before, on_after = _closest_points(vertices[k - 1], before, vertices[k + 1], after)
+    if k == 1:
+        return [on_before]
+    if k + 1 == m - 1:
+        return [on_after]
+    return [(on_before + on_after) / 2, on_before, on_after, (vertices[k] + vertices[k + 1]) / 2]
+
+
+def _stretch_stub(vertices: np.ndarray, at_start: bool, radius: float) -> np.ndarray | None:
+    """Lengthen the start (or target) stub along its port ray until its bend fits (or None)."""
+    work = vertices if at_start else vertices[::-1]
+    port, stub_end = work[0], work[1]
+    direction = (stub_end - port) / np.linalg.norm(stub_end - port)
+    length = np.linalg.norm(stub_end - port)
+    for factor in LEG_STRETCH[1:]:
+        trial = work.copy()
+        trial[1] = port + factor * length * direction
+        if feed_lengths(trial[:3], radius)[0] >= 0:
+            return trial if at_start else trial[::-1]
+    return None
+
+
+def _square_turn(vertices: np.ndarray, at_start: bool) -> np.ndarray:
+    """Insert a bend point after the stub so the path turns square off the port ray.
+
+    With stub end Y, port direction d and next bend point W: Q = W - ((W - Y).d) d, so Y -> Q
+    is perpendicular to the port direction and Q -> W parallel to it (two bends of 90 degrees
+    instead of one that folds back).
+    """
+    work = vertices if at_start else vertices[::-1]
+    y, w = work[1], work[2]
+    d = (y - work[0]) / np.linalg.norm(y - work[0])
+    q = w - ((w - y) @ d) * d
+    out = np.vstack([work[:2], q, work[2:]])
+    return out if at_start else out[::-1]
+
+
+def make_bendable(vertices: np.ndarray, radius: float, graph: CellGraph) -> np.ndarray:
+    """Bend points whose legs are all long enough for bends of radius (mm).
+
+    A too-short port stub is lengthened along its port ray, or, when its bend folds back too
+    far for that, the path turns square off the ray (`_square_turn`); a too-short inner leg is
+    merged into one bend point where the neighbouring legs meet. Every new leg must be in line
+    of sight; BendGeometryError when nothing works.
+    """
+    squared: set[bool] = set()
+    for _ in range(4 * len(vertices) + 4):
+        vertices = simplify_vertices(vertices)
+        feeds = feed_lengths(vertices, radius)
+        k = int(np.argmin(feeds))
+        if feeds[k] >= 0:
+            return vertices
+        if k in (0, len(feeds) - 1):
+            at_start = k == 0
+            stretched = _stretch_stub(vertices, at_start, radius)
+            if stretched is None and at_start not in squared:
+                squared.add(at_start)
+                stretched = _square_turn(vertices, at_start)
+                j = 1 if at_start else len(stretched) - 3
+                if not graph.visible(stretched[j], stretched[j + 1][None])[0] or \
+                        not graph.visible(stretched[j + 1], stretched[j + 2][None])[0]:
+                    stretched = None
+            if stretched is None:
+                raise BendGeometryError(f"the {'start' if at_start else 'target'} stub cannot "
+                                        f"be made long enough for its first bend")
+            vertices = stretched
+            continue
+        for point in _merge_candidates(vertices, k):
+            if graph.visible(vertices[k - 1], point[None])[0] and \
+                    graph.visible(point, vertices[k + 2][None])[0]:
+                vertices = np.vstack([vertices[:k], point, vertices[k + 2:]])
+                break
+        else:
+            raise BendGeometryError(f"leg {k} is {-feeds[k]:.1f} mm too short for its bends "
+                                    f"and its neighbours cannot be joined in free space")
+    raise BendGeometryError("could not make every leg long enough for its bends")
+
+
+class BentPlanner:
+    """Constant-curvature pipe; bend_radius in mm (default 2 x diameter)."""
+
+    name = "bent"
+
+    def __init__(self, bend_radius: float | None = None, seed: int | None = None) -> None:
+        """seed is accepted for a uniform CLI and unused: the method is deterministic."""
+        self.bend_radius = bend_radius
+
+    def create_plan(self, task, environment, *, cancel_checker=lambda: False,
+                    progress=None) -> Route:
+        radius = self.bend_radius or 2.0 * task.diameter
+        start3, end3 = port_control_points(task)
+        table = environment.table(task.diameter)
+        if progress:
+            progress("building the cell graph", 0.0)
+        graph = CellGraph(table, [start3[2], end3[0]])
+        if cancel_checker():
+            raise PlanningCancelled("cancelled before the shortest-path search")
+        if progress:
+            progress("shortest path on free cells", 0.4)
+        path = graph.shortest_path(start3[2], end3[0])
+        inner = string_pull(graph, np.vstack([start3[2], path, end3[0]]))[1:-1]
+        if len(inner) == 0:
+            inner = ((start3[2] + end3[0]) / 2)[None]
+        if progress:
+            progress("fitting bends", 0.7)
+        try:
+            vertices = make_bendable(np.vstack([start3[0], start3[2], inner, end3[0], end3[2]]),
+                                     radius, graph)
+        except BendGeometryError as exc:
+            raise NoValidRouteFound(f"no bent pipe of bend radius {radius:.1f} mm fits the "
+                                    f"path: {exc}") from None
+        if progress:
+            progress("bending", 0.8)
+        curve = bent_curve(vertices, radius)
+        bends, _ = bend_table(vertices, radius)
+        route = judged_route(environment, task, curve, self.name, free_control_points=len(bends))
+        route.extras["bend_table"] = bends
+        return route
+
+
+register_planner("bent", BentPlanner)

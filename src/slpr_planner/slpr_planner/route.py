@@ -1,0 +1,133 @@
+"""The route JSON: the one result format every method writes and outside tools read.
+
+Millimetres throughout. `curve` fully defines the centreline (full control polygon including the
+six port points, knot vector of length n + degree + 1). A failed search has success false, a
+message saying why, and `curve`/`metrics` null when it produced no closed route.
+`metrics.min_bend_radius` is null for a route without any bend (a straight line).
+Extra metrics beyond the contract: `raw_length` (length before polishing, null if none),
+`table_verdict` (zero violation points) and `exact_verdict` (exact clearance >= 0).
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+from slpr_planner.nurbs import NurbsCurve
+
+
+class RouteFileError(ValueError):
+    """A route JSON that cannot be read; str() names the file, the field and the fix."""
+
+
+@dataclass
+class RouteMetrics:
+    """Figures every method is judged by (evaluation.evaluate_route)."""
+
+    length: float                 # mm
+    mean_potential: float         # mean table potential of the 5 mm samples
+    violation_points: int         # samples in any repulsive zone
+    control_points: int           # free control points the method chose
+    min_bend_radius: float        # mm; inf when straight (null in JSON)
+    min_clearance: float          # mm, exact pipe-wall clearance to meshes and boundaries
+    time_s: float = 0.0
+    raw_length: float | None = None
+    table_verdict: bool = False
+    exact_verdict: bool = False
+
+    def to_dict(self) -> dict:
+        out = asdict(self)
+        out["min_bend_radius"] = None if math.isinf(self.min_bend_radius) else self.min_bend_radius
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict, where: str) -> "RouteMetrics":
+        names = {f.name for f in fields(cls)}
+        required = {"length", "mean_potential", "violation_points", "control_points",
+                    "min_bend_radius", "min_clearance", "time_s"}
+        missing = required - set(data)
+        if missing:
+            raise RouteFileError(f"{where}: metrics is missing {sorted(missing)}")
+        values = {k: v for k, v in data.items() if k in names}
+        if values["min_bend_radius"] is None:
+            values["min_bend_radius"] = math.inf
+        try:
+            return cls(**values)
+        except TypeError as exc:
+            raise RouteFileError(f"{where}: bad metrics: {exc}") from None
+
+
+@dataclass
+class Route:
+    """One routing result (the route JSON contract)."""
+
+    task: str
+    method: str
+    scene: str
+    diameter: float
+    success: bool
+    message: str = ""
+    scenario: str | None = None
+    curve: NurbsCurve | None = None
+    metrics: RouteMetrics | None = None
+    extras: dict = field(default_factory=dict)  # in-memory only (e.g. the bend table)
+
+    def to_dict(self) -> dict:
+        return {
+            "task": self.task, "method": self.method, "scene": self.scene,
+            "scenario": self.scenario, "success": bool(self.success), "message": self.message,
+            "diameter": float(self.diameter),
+            "curve": None if self.curve is None else self.curve.to_dict(),
+            "metrics": None if self.metrics is None else self.metrics.to_dict(),
+        }
+
+    def to_json(self, path: str | Path | None = None) -> str:
+        """The JSON text; also written to path when given."""
+        text = json.dumps(self.to_dict(), indent=2, allow_nan=False)
+        if path is not None:
+            Path(path).write_text(text + "\n")
+        return text
+
+    @classmethod
+    def from_dict(cls, data: dict, where: str = "route") -> "Route":
+        if not isinstance(data, dict):
+            raise RouteFileError(f"{where}: expected a JSON object")
+        missing = {"task", "method", "scene", "success", "diameter", "curve"} - set(data)
+        if missing:
+            raise RouteFileError(f"{where}: missing keys {sorted(missing)}")
+        try:
+            diameter = float(data["diameter"])
+        except (TypeError, ValueError):
+            raise RouteFileError(f"{where}: diameter must be a number in mm") from None
+        if not diameter > 0:
+            raise RouteFileError(f"{where}: diameter must be > 0 mm, got {diameter}")
+        curve = None
+        if data["curve"] is not None:
+            try:
+                curve = NurbsCurve.from_dict(data["curve"])
+            except (ValueError, TypeError) as exc:
+                raise RouteFileError(f"{where}: curve: {exc}") from None
+        elif data["success"]:
+            raise RouteFileError(f"{where}: a successful route needs a curve")
+        metrics = None
+        if data.get("metrics") is not None:
+            metrics = RouteMetrics.from_dict(data["metrics"], where)
+        return cls(task=str(data["task"]), method=str(data["method"]), scene=str(data["scene"]),
+                   scenario=data.get("scenario"), success=bool(data["success"]),
+                   message=str(data.get("message", "")), diameter=diameter, curve=curve,
+                   metrics=metrics)
+
+    @classmethod
+    def from_json(cls, path: str | Path) -> "Route":
+        """Read and validate a route JSON file (RouteFileError for user mistakes)."""
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise RouteFileError(f"{path}: no such route file") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise RouteFileError(f"{path}: cannot read: {exc}") from None
+        except json.JSONDecodeError as exc:
+            raise RouteFileError(f"{path}: not valid JSON (line {exc.lineno}: {exc.msg})") from None
+        return cls.from_dict(data, str(path))

@@ -1,0 +1,94 @@
+"""The slpr command line: route, evaluate (a hand-written JSON), user errors without tracebacks."""
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from slpr_planner.cli import main
+
+SCENE = """
+name: cli-scene
+units: mm
+layout: {z: [0.0, 600.0], casing: [400.0], nacelle: [700.0]}
+obstacles:
+  - {id: block, box: {center: [0.0, 560.0, 300.0], size: [80.0, 80.0, 80.0]}}
+rules:
+  - {name: clearance, target: obstacles, kind: repulsive, gain: -1.0, gap: 5.0}
+  - {name: boundary, target: layout, kind: repulsive, gain: -1.0, gap: 2.0}
+tasks:
+  - id: clear
+    diameter: 19.0
+    start: {point: [-480.0, 0.0, 100.0], direction: [0.0, 0.0, 1.0]}
+    target: {point: [-480.0, 0.0, 400.0], direction: [0.0, 0.0, -1.0]}
+  - id: blocked
+    diameter: 19.0
+    start: {point: [0.0, 560.0, 100.0], direction: [0.0, 0.0, 1.0]}
+    target: {point: [0.0, 560.0, 500.0], direction: [0.0, 0.0, -1.0]}
+"""
+
+
+@pytest.fixture
+def scene(tmp_path):
+    path = tmp_path / "scene.yaml"
+    path.write_text(SCENE)
+    return path
+
+
+def test_route_writes_the_json_and_a_recording(scene, tmp_path, capsys):
+    out, rrd = tmp_path / "r.json", tmp_path / "r.rrd"
+    code = main(["route", "--scene", str(scene), "--task", "blocked", "--method", "bent",
+                 "--out", str(out), "--rrd", str(rrd)])
+    data = json.loads(out.read_text())
+    assert code == 0 and data["success"] and data["method"] == "bent"
+    assert data["metrics"]["violation_points"] == 0
+    assert rrd.stat().st_size > 0
+    assert "bend: feed" in capsys.readouterr().err
+
+
+def test_straight_route_through_an_obstacle_fails_with_a_reason(scene, tmp_path):
+    out = tmp_path / "r.json"
+    code = main(["route", "--scene", str(scene), "--task", "blocked", "--method", "straight",
+                 "--out", str(out)])
+    data = json.loads(out.read_text())
+    assert code == 1 and not data["success"] and "obstacle block" in data["message"]
+
+
+def test_evaluate_a_hand_written_route(scene, tmp_path, capsys):
+    route = {"task": "clear", "method": "by-hand", "scene": "cli-scene", "scenario": None,
+             "success": True, "message": "", "diameter": 19.0,
+             "curve": {"degree": 1, "knots": [0, 0, 1, 1],
+                       "control_points": [[-480, 0, 100], [-480, 0, 400]], "weights": [1, 1]}}
+    path = tmp_path / "hand.json"
+    path.write_text(json.dumps(route))
+    assert main(["evaluate", "--scene", str(scene), str(path)]) == 0
+    metrics = json.loads(capsys.readouterr().out)
+    assert metrics["length"] == pytest.approx(300.0)
+    assert metrics["violation_points"] == 0 and metrics["control_points"] == 0
+    assert metrics["min_bend_radius"] is None
+    assert metrics["min_clearance"] == pytest.approx(80.0 - 9.5, abs=1e-6)
+    assert metrics["mean_potential"] == 0.0 and metrics["success"]
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["route", "--scene", "{scene}", "--task", "nope"], "nope"),
+    (["route", "--scene", "{scene}", "--task", "clear", "--method", "teleport"], "unknown method"),
+    (["route", "--scene", "{scene}", "--task", "clear", "--param", "radius=3"], "settings"),
+    (["route", "--scene", "{tmp}/missing.yaml", "--task", "clear"], "missing.yaml"),
+    (["evaluate", "--scene", "{scene}", "{tmp}/none.json"], "no such route file"),
+])
+def test_user_errors_are_one_line_and_exit_2(scene, tmp_path, capsys, argv, needle):
+    argv = [a.format(scene=scene, tmp=tmp_path) for a in argv]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0] and "Traceback" not in err[0]
+
+
+def test_the_module_runs_as_a_command(scene):
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if "src/slpr" in p))
+    result = subprocess.run([sys.executable, "-m", "slpr_planner.cli", "route", "--scene",
+                             str(scene), "--task", "clear", "--method", "straight"],
+                            capture_output=True, text=True, env=env, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert json.loads(result.stdout)["success"]
