@@ -24,6 +24,41 @@ def to_cartesian(zrt: np.ndarray) -> np.ndarray:
     return np.stack([zrt[:, 1] * np.cos(zrt[:, 2]), zrt[:, 1] * np.sin(zrt[:, 2]), zrt[:, 0]], axis=1)
 
 
+class BoundaryDistances:
+    """Signed distances (mm) of (z, rho) arrays to the casing, nacelle, z ends and all of them, each computed once."""
+
+    def __init__(self, layout: LayoutSpace, z: np.ndarray, rho: np.ndarray):
+        self._layout, self.z, self.rho = layout, z, rho
+        self._cache: dict[str, np.ndarray] = {}
+
+    def _get(self, name: str, compute) -> np.ndarray:
+        if name not in self._cache:
+            self._cache[name] = compute()
+        return self._cache[name]
+
+    @property
+    def casing(self) -> np.ndarray:
+        return self._get("casing", lambda: self._layout.casing_clearance(self.z, self.rho))
+
+    @property
+    def nacelle(self) -> np.ndarray:
+        return self._get("nacelle", lambda: self._layout.nacelle_clearance(self.z, self.rho))
+
+    @property
+    def ends(self) -> np.ndarray:
+        return self._get("ends", lambda: self._layout.end_clearance(self.z))
+
+    @property
+    def layout(self) -> np.ndarray:
+        return self._get("layout", lambda: np.minimum(np.minimum(self.casing, self.nacelle), self.ends))
+
+    @property
+    def inside(self) -> np.ndarray:
+        """Eq. 6 membership: casing <= rho < nacelle, z_min <= z < z_max."""
+        z = self.z
+        return (self.casing >= 0.0) & (self.nacelle > 0.0) & (z >= self._layout.z_min) & (z < self._layout.z_max)
+
+
 class LayoutSpace:
     """Casing f_c(z) <= rho < nacelle f_n(z), z_min <= z < z_max (mm).
 
@@ -75,11 +110,15 @@ class LayoutSpace:
         First-order normal distance (rho - f_c) / sqrt(1 + f_c'^2): exact for a conical
         generatrix, within a fraction of a millimetre for the gentle curvature of real casings.
         """
+        if not self._casing_slope.any():
+            return rho - self._casing[-1]
         slope = np.polyval(self._casing_slope, z)
         return (rho - self.casing_radius(z)) / np.sqrt(1.0 + slope * slope)
 
     def nacelle_clearance(self, z: np.ndarray, rho: np.ndarray) -> np.ndarray:
         """Signed distance (mm) from (z, rho) to the nacelle surface, positive on the layout side."""
+        if not self._nacelle_slope.any():
+            return self._nacelle[-1] - rho
         slope = np.polyval(self._nacelle_slope, z)
         return (self.nacelle_radius(z) - rho) / np.sqrt(1.0 + slope * slope)
 
@@ -96,6 +135,4 @@ class LayoutSpace:
 
     def boundary_clearance_zr(self, z: np.ndarray, rho: np.ndarray) -> np.ndarray:
         """Same as boundary_clearance for cylindrical (z, rho) arrays."""
-        return np.minimum(
-            np.minimum(self.casing_clearance(z, rho), self.nacelle_clearance(z, rho)), self.end_clearance(z)
-        )
+        return BoundaryDistances(self, z, rho).layout

@@ -29,11 +29,21 @@ from dataclasses import dataclass
 import numpy as np
 
 from slpr_env_server.components import ExternalComponent
-from slpr_env_server.layout_space import LayoutSpace
+from slpr_env_server.layout_space import BoundaryDistances, LayoutSpace
 from slpr_env_server.rules import RuleSet
 
 TWO_PI = 2.0 * math.pi
 DEFAULT_RAY_RANGE = 500.0  # mm
+
+
+def _cylindrical(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(N,3) xyz -> contiguous z, rho, theta in [0, 2 pi) (the table's theta range)."""
+    points = np.asarray(points, dtype=float)
+    x, y, z = (np.ascontiguousarray(points[:, i]) for i in range(3))
+    rho = np.sqrt(x * x + y * y)
+    theta = np.arctan2(y, x)
+    theta[theta < 0.0] += TWO_PI
+    return z, rho, theta
 
 
 @dataclass(frozen=True)
@@ -96,13 +106,9 @@ class PotentialTable:
         self.outside_value = rules.outside_value
 
         zrt = self._centres_zrt(np.arange(n_z * n_rho * n_theta))
-        self._centre_inside = (
-            (zrt[:, 0] >= layout.z_min)
-            & (zrt[:, 0] < layout.z_max)
-            & (zrt[:, 1] >= layout.casing_radius(zrt[:, 0]))
-            & (zrt[:, 1] < layout.nacelle_radius(zrt[:, 0]))
-        )
-        self._boundary_potential, self._boundary_repulsive = rules.boundary_field(zrt[:, 0], zrt[:, 1])
+        distances = BoundaryDistances(layout, zrt[:, 0], zrt[:, 1])
+        self._centre_inside = distances.inside
+        self._boundary_potential, self._boundary_repulsive = rules.boundary_field(distances)
         self._order: list[str] = []
         self._fields: dict[str, ComponentField] = {}
         for component in components:
@@ -132,11 +138,7 @@ class PotentialTable:
 
     def cell_index(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(N,3) xyz -> (flat cell index (N,), raw (N,3) [i_z, i_rho, i_theta] before clamping) by Eq. 11."""
-        points = np.asarray(points, dtype=float)
-        z = points[:, 2]
-        rho = np.hypot(points[:, 0], points[:, 1])
-        theta = np.mod(np.arctan2(points[:, 1], points[:, 0]), TWO_PI)
-        return self._flat_index(z, rho, theta)
+        return self._flat_index(*_cylindrical(points))
 
     def _flat_index(self, z, rho, theta):
         n_z, n_rho, n_theta = self.shape
@@ -164,19 +166,11 @@ class PotentialTable:
         return self._max_potential
 
     def _lookup(self, points: np.ndarray):
-        points = np.asarray(points, dtype=float)
-        z = points[:, 2]
-        rho = np.hypot(points[:, 0], points[:, 1])
-        theta = np.mod(np.arctan2(points[:, 1], points[:, 0]), TWO_PI)
+        z, rho, theta = _cylindrical(points)
         flat, _ = self._flat_index(z, rho, theta)
-        inside = (
-            (z >= self.layout.z_min)
-            & (z < self.layout.z_max)
-            & (rho >= self.layout.casing_radius(z))
-            & (rho < self.layout.nacelle_radius(z))
-        )
-        boundary_potential, boundary_repulsive = self.rules.boundary_field(z, rho)
-        return flat, inside, boundary_potential, boundary_repulsive
+        distances = BoundaryDistances(self.layout, z, rho)
+        boundary_potential, boundary_repulsive = self.rules.boundary_field(distances)
+        return flat, distances.inside, boundary_potential, boundary_repulsive
 
     def query(self, points: np.ndarray) -> np.ndarray:
         """(N,3) xyz mm -> (N,) float64 potential (Eq. 10-11); outside the layout space: ``outside_value``."""
@@ -199,16 +193,22 @@ class PotentialTable:
         step = self.cell_size if step is None else float(step)
         n_steps = max(1, math.ceil(self.ray_range / step))
         t = np.arange(0, n_steps + 1) * step  # t = 0 checks the start cell
-        directions = ray_directions(points)
-        samples = points[:, None, None, :] + directions[:, :, None, :] * t[None, None, :, None]
-        samples = samples.reshape(-1, 3)
-        flat, raw = self.cell_index(samples)
-        n_z, n_rho, _ = self.shape
-        outside_table = (raw[:, 0] < 0) | (raw[:, 0] >= n_z) | (raw[:, 1] < 0) | (raw[:, 1] >= n_rho)
-        blocked = (self._impassable[flat] | outside_table).reshape(len(points), 10, n_steps + 1)
+        # float32 is ample here (0.1 mm at 1.5 m) and halves the cost of the march.
+        directions = ray_directions(points).astype(np.float32)
+        offsets = directions[:, :, None, :] * t.astype(np.float32)[None, None, :, None]
+        x, y, z = (points[:, None, None, i].astype(np.float32) + offsets[..., i] for i in range(3))
+        n_z, n_rho, n_theta = self.shape
+        s = np.float32(self.cell_size)
+        iz = np.floor((z - np.float32(self.z_min)) / s).astype(np.int32)
+        ir = np.floor((np.sqrt(x * x + y * y) - np.float32(self.rho_min)) / s).astype(np.int32)
+        theta = np.arctan2(y, x)
+        theta[theta < 0.0] += np.float32(TWO_PI)
+        it = np.minimum(np.floor(theta / np.float32(self.theta_step)).astype(np.int32), n_theta - 1)
+        in_table = (iz >= 0) & (iz < n_z) & (ir >= 0) & (ir < n_rho)
+        flat = (np.clip(iz, 0, n_z - 1) * n_rho + np.clip(ir, 0, n_rho - 1)) * n_theta + it
+        blocked = self._impassable[flat] | ~in_table
         first = np.argmax(blocked, axis=2)
-        hit = blocked[np.arange(len(points))[:, None], np.arange(10)[None, :], first]
-        return np.where(hit, np.minimum(t[first], self.ray_range), self.ray_range)
+        return np.where(blocked.any(axis=2), np.minimum(t[first], self.ray_range), self.ray_range)
 
     # ----- EC fields and incremental updates ----------------------------------------------
     def _influence_cells(self, component: ExternalComponent, reach: float) -> np.ndarray:

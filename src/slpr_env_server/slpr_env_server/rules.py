@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from slpr_env_server.components import ExternalComponent
-from slpr_env_server.layout_space import LayoutSpace
+from slpr_env_server.layout_space import BoundaryDistances, LayoutSpace
 from slpr_env_server.scene import RuleSpec
 
 
@@ -54,25 +54,25 @@ class RoutedPipes(ComponentTarget):
 class BoundaryTarget:
     """An analytic surface of the layout space; ``distance`` is signed (negative outside)."""
 
-    def distance(self, layout: LayoutSpace, z: np.ndarray, rho: np.ndarray) -> np.ndarray:
+    def distance(self, distances: BoundaryDistances) -> np.ndarray:
         raise NotImplementedError
 
 
 class Casing(BoundaryTarget):
-    def distance(self, layout, z, rho):
-        return layout.casing_clearance(z, rho)
+    def distance(self, distances):
+        return distances.casing
 
 
 class Nacelle(BoundaryTarget):
-    def distance(self, layout, z, rho):
-        return layout.nacelle_clearance(z, rho)
+    def distance(self, distances):
+        return distances.nacelle
 
 
 class LayoutBoundary(BoundaryTarget):
     """Casing, nacelle and both z end planes together: the nearest of them counts."""
 
-    def distance(self, layout, z, rho):
-        return layout.boundary_clearance_zr(z, rho)
+    def distance(self, distances):
+        return distances.layout
 
 
 def parse_target(text: str) -> ComponentTarget | BoundaryTarget:
@@ -147,16 +147,12 @@ class RuleSet:
             repulsive |= zone
         return total, repulsive
 
-    def boundary_field(self, z: np.ndarray, rho: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Analytic boundary potential at (z, rho) arrays (N,) mm -> (potential (N,), repulsive (N,) bool)."""
-        total = np.zeros(np.shape(z))
-        repulsive = np.zeros(np.shape(z), dtype=bool)
-        cache: dict[type, np.ndarray] = {}
+    def boundary_field(self, distances: BoundaryDistances) -> tuple[np.ndarray, np.ndarray]:
+        """Analytic boundary potential at the points of ``distances`` -> (potential (N,), repulsive (N,) bool)."""
+        total = np.zeros(np.shape(distances.z))
+        repulsive = np.zeros(np.shape(distances.z), dtype=bool)
         for rule in self.boundary_rules:
-            key = type(rule.target)
-            if key not in cache:
-                cache[key] = rule.target.distance(self.layout, z, rho)
-            value, zone = rule.field(cache[key] - 0.5 * self.diameter)
+            value, zone = rule.field(rule.target.distance(distances) - 0.5 * self.diameter)
             total += value
             repulsive |= zone
         return total, repulsive
