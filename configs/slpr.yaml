@@ -1,0 +1,45 @@
+# SLPR agent hyperparameters: the shipped defaults (identical to slpr_planner.rl.config's
+# dataclass defaults; a test keeps them equal). Table 1 of the paper unless noted; every
+# deviation is justified next to it. The paper's exact values: configs/slpr-paper.yaml.
+episodes: 5000            # completed training episodes (Table 1)
+candidates: 8             # shortest clean training routes kept for the exact check
+env:
+  max_steps: 30           # Table 1: 20. Measured trap: a 1.7 m route (about ten full steps) failed
+                          # to arrive on 2 of 6 seeds with 20 steps (early policies almost never
+                          # see the arrival reward); 30 fixed it on 8 of 8 at no cost on short tasks.
+  max_step_mm: 100.0      # bound of each of dx, dy, dz (action * 100 mm), as in the prototype;
+                          # null scales it with the layout space: (rho_max - rho_min) / 4
+  weight_range: [0.5, 2.0]  # w of a new control point; action 0 -> 1.0 (log-uniform map)
+  arrival_mm: 100.0       # d_max (Table 1)
+  sample_mm: 5.0          # Delta l (Table 1)
+  dense_samples: 64       # parameter samples per segment for the arc-length estimate
+reward:                   # mu_1..mu_5 of Eq. 22
+  progress: 0.01          # Table 1
+  length: 0.002           # Table 1
+  violation: 0.5          # Table 1: 0.05. Measured trap: PPO converged to a route straight through
+                          # the obstacle in 6 of 6 runs, because +10 on arrival dwarfs the ~-1.5 of
+                          # crossing it; 0.5-1.0 gave clean routes.
+  potential: 1.0          # Table 1
+  arrival: 10.0           # Table 1
+ppo:
+  num_envs: 32            # parallel episodes (paper: not given; 16-64 all learn, 32 is fastest here)
+  rollout_steps: 16       # steps per episode slot per update: 512 samples per update
+  gamma: 0.9              # Table 1
+  gae_lambda: 0.98        # Table 1
+  clip: 0.2               # Table 1
+  actor_lr: 1.0e-4        # Table 1
+  critic_lr: 5.0e-4       # Table 1
+  update_epochs: 4
+  minibatches: 2          # minibatches of 256
+  hidden_layers: 2        # Table 1
+  hidden_size: 256        # Table 1
+  init_log_std: -0.5      # initial action std 0.61 (actions are clipped to [-1, 1])
+  entropy_coef: 0.0
+  max_grad_norm: 0.5
+  normalize_advantages: true
+  anneal_lr: false
+  torch_threads: 1        # on 2 cores one thread per training run is as fast as two
+polish:                   # beyond the paper: shorten the chosen route, exact check as final gate
+  enabled: true
+  max_evaluations: 3000
+  violation_penalty_mm: 1000.0

@@ -1,0 +1,110 @@
+"""`slpr`: self-learning pipe routing (Zhang et al., "Self-Learning-Based Optimization for Free-form
+Pipe Routing in Aeroengine with Dynamic Design Environment", Sections 3.2 and 4.4).
+
+PPO trains a routing policy for the task on the potential table (``slpr_planner.rl.agent``), the
+better of the best clean training route and the final policy's route is polished for length
+(``rl.polish``, beyond the paper) and judged by the shared evaluation. Deviations from the paper
+(reward weight mu_3, step limit, best-route tracking, polishing) are documented in
+configs/slpr.yaml and ``rl.config``. Fine-tuning on a design change: ``from_model`` (a directory
+written with ``save_model``) plus a small ``episodes``; ``episodes=0`` applies the old policy.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from slpr_planner.planners.base import (GoalOccupied, NoValidRouteFound, PlanningCancelled,
+                                        StartOccupied, register_planner)
+from slpr_planner.ports import port_control_points
+from slpr_planner.route import Route
+
+
+class SlprPlanner:
+    """Options: config (AgentConfig, or a YAML path such as configs/slpr-paper.yaml; default the
+    shipped defaults), overrides (dotted keys, e.g. {"ppo.num_envs": 32}), seed, episodes (None:
+    the config's), from_model / save_model (checkpoint directories), training_csv (write the
+    training curve), recording (a rerun RecordingStream to log the curve to), polish (None: the
+    config's), training_progress (called with each TrainingProgress: the ROS action feedback)."""
+
+    name = "slpr"
+
+    def __init__(self, config=None, overrides: dict | None = None, seed: int = 0,
+                 episodes: int | None = None, from_model: str | Path | None = None,
+                 save_model: str | Path | None = None, training_csv: str | Path | None = None,
+                 recording=None, polish: bool | None = None, training_progress=None) -> None:
+        from dataclasses import replace
+
+        from slpr_planner.rl.config import AgentConfig, load_config
+
+        if not isinstance(config, AgentConfig):
+            config = load_config(config, overrides)
+        elif overrides:
+            raise ValueError("pass overrides with a config file path, not with an AgentConfig")
+        if polish is not None:
+            config = replace(config, polish=replace(config.polish, enabled=bool(polish)))
+        self.config: AgentConfig = config
+        self.seed = int(seed)
+        self.episodes = episodes
+        self.from_model = from_model
+        self.save_model = save_model
+        self.training_csv = training_csv
+        self.recording = recording
+        self.training_progress = training_progress
+        self.last_result = None  # the TrainResult of the last plan (curve, timings, checkpoint)
+
+    def create_plan(self, task, environment, *, cancel_checker=lambda: False,
+                    progress=None) -> Route:
+        from slpr_planner.rl.agent import train_route
+        from slpr_planner.rl.polish import polish_route
+
+        _check_ports(task, environment)
+        total = self.config.episodes if self.episodes is None else int(self.episodes)
+
+        def report(p) -> None:
+            if self.training_progress is not None:
+                self.training_progress(p)
+            if progress is not None:
+                clean = "-" if p.best_clean_length_mm is None else f"{p.best_clean_length_mm:.0f} mm"
+                progress(f"episode {p.episodes}/{p.total_episodes}, best return "
+                         f"{p.best_return:.2f}, clean {100 * p.clean_success_rate:.0f}%, "
+                         f"best clean {clean}", p.episodes / max(p.total_episodes, 1))
+
+        result = train_route(environment, task, self.config, self.seed, total, self.from_model,
+                             report, cancel_checker)
+        self.last_result = result
+        if self.save_model is not None:
+            result.checkpoint.save(self.save_model)
+        if self.training_csv is not None:
+            result.curve.to_csv(self.training_csv)
+        if self.recording is not None:
+            result.curve.log_to_rerun(self.recording, f"train/{task.id}")
+        if cancel_checker():
+            raise PlanningCancelled(f"routing of {task.id} cancelled")
+        if result.chosen is None:
+            raise NoValidRouteFound(
+                f"no training episode and not the final policy reached the target within "
+                f"{self.config.env.max_steps} steps ({result.episodes} episodes)")
+        route = result.chosen
+        if route.success and self.config.polish.enabled:
+            points, weights = result.chosen_free
+            route = polish_route(environment, task, points, weights, self.config.polish,
+                                 self.config.env).route
+        route.metrics.time_s = result.train_time_s + result.verify_time_s
+        return route
+
+
+def _check_ports(task, environment) -> None:
+    """StartOccupied / GoalOccupied when a port stub (P_s-P_1, P_{t-2}-P_t) is in a repulsive zone:
+    every route contains both stubs, so no training can make it valid."""
+    table = environment.table(task.diameter)
+    start3, end3 = port_control_points(task)
+    t = np.linspace(0.0, 1.0, 9)[:, None]
+    for stub, error, name in ((start3, StartOccupied, "start"), (end3, GoalOccupied, "target")):
+        samples = stub[0] + t * (stub[2] - stub[0])
+        if table.violations(samples).any():
+            raise error(f"the {name} port of {task.id} or its tangent stub (two diameters long) "
+                        f"lies in a repulsive zone of the scene's rules")
+
+
+register_planner("slpr", SlprPlanner)

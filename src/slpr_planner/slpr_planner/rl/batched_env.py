@@ -1,0 +1,362 @@
+"""The routing MDP of Section 4.4 over N episodes at once, in numpy: the hot path of SLPR training.
+
+Curve: the cubic NURBS over [P_s, P_0, P_1, free..., (P_{t-2}, P_{t-1}, P_t)] with a start-clamped
+uniform knot vector, U_i = clip(i - 3, 0, m) (m = n - 3 once the end is clamped, unbounded while the
+route is open), the same curve as ``slpr_planner.nurbs.OpenRoute`` / ``ports.route_curve`` with the
+parameter scaled by m. Because the knots only grow at the end, appending a control point never
+moves earlier segments, and clamping the end on arrival keeps every open segment as well; the
+newest segment j (on [j, j+1]) depends only on control points j..j+3 and on how close j is to the
+clamped ends. Its basis at fixed parameter samples is therefore one of a few (K, 4) matrices,
+precomputed once; one einsum evaluates the newest segment of every episode in homogeneous
+coordinates.
+
+Sampling (Delta l, Eq. 19-20): each segment is evaluated at ``dense_samples`` parameter values, its
+arc length is the cumulative chord length, and the potential samples are interpolated at the global
+arc lengths k * Delta l (k = 0, 1, ...; half-open per segment so a boundary sample is counted once),
+so a finished episode has sampled the whole route every Delta l from P_s, as the evaluation does.
+
+State (Eq. 15), 16 floats: [P_a / scale, (P_{t-2} - P_a) / scale, D / ray_range] with P_a the last
+control point, scale = the layout space's outer (nacelle) radius so coordinates are in [-1, 1], and
+D the 10 ray distances of the potential table. The task is P_{t-2} (not P_t as in Eq. 15) because
+arrival (Eq. 21) is judged against P_{t-2}. Each episode carries its own task, so one policy can be
+trained across the tasks of an engine (goal-conditioned by construction).
+
+Action (Eq. 16), 4 floats clipped to [-1, 1]: step = action[:3] * max_step_mm, weight = w_min *
+(w_max / w_min) ** ((action[3] + 1) / 2) (log-uniform, so action 0 is the geometric-mean weight).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from slpr_planner.rl import rewards
+from slpr_planner.rl.config import EnvConfig, RewardWeights
+
+STATE_SIZE = 16
+ACTION_SIZE = 4
+_PORT_POINTS = 3  # P_s, P_0, P_1 at the start; P_{t-2}, P_{t-1}, P_t at the end
+
+
+@dataclass(frozen=True)
+class RoutingTask:
+    """One routing task as the environment needs it: the port control points (mm).
+
+    start: (3, 3) [P_s, P_0, P_1]; end: (3, 3) [P_{t-2}, P_{t-1}, P_t].
+    """
+
+    task_id: str
+    diameter: float
+    start: np.ndarray
+    end: np.ndarray
+
+    @classmethod
+    def from_spec(cls, task) -> "RoutingTask":
+        """From a scene TaskSpec, with the port points of ``slpr_planner.ports``."""
+        from slpr_planner.ports import port_control_points
+
+        start, end = port_control_points(task)
+        return cls(task.id, float(task.diameter), np.asarray(start, float), np.asarray(end, float))
+
+
+@dataclass(frozen=True)
+class StateScales:
+    """The normalization of state and action, kept with a trained model so fine-tuning on a
+    changed scene sees the same inputs: position_mm divides P_a and the task vector, ray_range_mm
+    the ray distances; max_step_mm is the step bound of action[:3]."""
+
+    position_mm: float
+    ray_range_mm: float
+    max_step_mm: float
+
+    @classmethod
+    def for_scene(cls, layout, table, config: EnvConfig) -> "StateScales":
+        """position = the outer (nacelle) radius; step = config, or (rho_max - rho_min) / 4."""
+        step = (float(config.max_step_mm) if config.max_step_mm is not None
+                else (float(layout.rho_max) - float(layout.rho_min)) / 4.0)
+        return cls(float(layout.rho_max), float(table.ray_range), step)
+
+
+@dataclass
+class EpisodeEnds:
+    """The episodes that ended in one step (arrays over those episodes).
+
+    env: (E,) environment index; returns: (E,) undiscounted return; arrived: (E,) bool (terminated
+    at the target; the others were truncated at the step limit); violations: (E,) table violation
+    samples of the whole route; length_mm: (E,) route length (closed route if arrived, else the open
+    curve); steps: (E,); routes: for each clean arrival (arrived, zero violations), (env, free
+    points (k, 3), free weights (k,)).
+    """
+
+    env: np.ndarray
+    returns: np.ndarray
+    arrived: np.ndarray
+    violations: np.ndarray
+    length_mm: np.ndarray
+    steps: np.ndarray
+    routes: list[tuple[int, np.ndarray, np.ndarray]]
+
+
+@dataclass
+class StepResult:
+    """obs: (N, 16) state after the step (the final state for episodes that ended);
+    reward: (N,); terms: (N, 5) R1..R5 unweighted; terminated, truncated: (N,) bool; ends."""
+
+    obs: np.ndarray
+    reward: np.ndarray
+    terms: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    ends: EpisodeEnds
+
+
+def knot(index: np.ndarray | int, m: float = np.inf) -> np.ndarray:
+    """Knot U_i = clip(i - 3, 0, m) of the start-clamped uniform cubic knot vector."""
+    return np.clip(np.asarray(index, dtype=np.float64) - 3.0, 0.0, m)
+
+
+@lru_cache(maxsize=None)
+def segment_basis(start_key: int, end_key: int | None, samples: int) -> np.ndarray:
+    """(samples, 4) cubic B-spline basis of one segment at parameters evenly spaced over it.
+
+    start_key: min(j, 3) for segment j (its distance from the clamped start); end_key: min(n - 4 -
+    j, 3) for a route with n control points and a clamped end, None while the end is open. Columns
+    are the basis functions of control points j..j+3 (Cox-de Boor, Piegl & Tiller A2.2).
+    """
+    j = start_key
+    m = np.inf if end_key is None else float(j + end_key + 1)
+    knots = knot(np.arange(j, j + 8), m)  # window U_j .. U_{j+7}, local index = global - j
+    u = knots[3] + (knots[4] - knots[3]) * np.linspace(0.0, 1.0, samples)
+    span = 3
+    basis = np.zeros((samples, 4))
+    basis[:, 0] = 1.0
+    left = np.zeros((4, samples))
+    right = np.zeros((4, samples))
+    for degree in range(1, 4):
+        left[degree] = u - knots[span + 1 - degree]
+        right[degree] = knots[span + degree] - u
+        saved = np.zeros(samples)
+        for r in range(degree):
+            temp = basis[:, r] / (right[r + 1] + left[degree - r])
+            basis[:, r] = saved + right[r + 1] * temp
+            saved = left[degree - r] * temp
+        basis[:, degree] = saved
+    return basis
+
+
+def segment_parameters(j: int, n: int | None, samples: int) -> np.ndarray:
+    """The parameters (in knot units, U_i = i - 3) at which ``segment_basis`` samples segment j."""
+    m = np.inf if n is None else float(n - 3)
+    a, b = knot(j + 3, m), knot(j + 4, m)
+    return a + (b - a) * np.linspace(0.0, 1.0, samples)
+
+
+class BatchedRoutingEnv:
+    """N routing episodes stepped together; no automatic reset (call ``reset(mask)`` on ends).
+
+    table: the task diameter's ``PotentialTable`` (query, violations, rays, ray_range,
+    max_potential); layout: the ``LayoutSpace`` (rho_min, rho_max) that sets the state scales
+    unless ``scales`` is given (a loaded model's). tasks: episode i routes tasks[i % len].
+    """
+
+    def __init__(
+        self,
+        table,
+        layout,
+        tasks: list[RoutingTask],
+        num_envs: int,
+        config: EnvConfig = EnvConfig(),
+        reward_weights: RewardWeights = RewardWeights(),
+        scales: StateScales | None = None,
+    ) -> None:
+        self.table = table
+        self.config = config
+        self.reward_weights = reward_weights
+        self.num_envs = num_envs
+        self.scales = scales or StateScales.for_scene(layout, table, config)
+        self.tasks = list(tasks)
+        assign = np.arange(num_envs) % len(self.tasks)
+        self.task_index = assign
+        self.start = np.stack([self.tasks[i].start for i in assign])  # (N, 3, 3)
+        self.end = np.stack([self.tasks[i].end for i in assign])  # (N, 3, 3)
+        self.goal = self.end[:, 0]  # P_{t-2}, (N, 3)
+        capacity = 2 * _PORT_POINTS + config.max_steps
+        self.points = np.zeros((num_envs, capacity, 3))
+        self.weights = np.ones((num_envs, capacity))
+        self.count = np.full(num_envs, _PORT_POINTS)
+        self.steps = np.zeros(num_envs, dtype=np.int64)
+        self.arc_mm = np.zeros(num_envs)
+        self.returns = np.zeros(num_envs)
+        self.violations = np.zeros(num_envs, dtype=np.int64)
+        k = config.dense_samples
+        self._open_basis = np.stack([segment_basis(s, None, k) for s in range(4)])  # (4, K, 4)
+        self._rows = np.arange(num_envs)
+        self._window = np.arange(4)
+
+    # -- episode control ---------------------------------------------------------------------
+    def reset(self, mask: np.ndarray | None = None) -> np.ndarray:
+        """Restart the episodes in mask (all if None) from the port points; returns obs (N, 16)
+        (the rows not in mask are the state the last step returned)."""
+        idx = self._rows if mask is None else np.flatnonzero(mask)
+        self.points[idx, :_PORT_POINTS] = self.start[idx]
+        self.weights[idx] = 1.0
+        self.count[idx] = _PORT_POINTS
+        self.steps[idx] = 0
+        self.arc_mm[idx] = 0.0
+        self.returns[idx] = 0.0
+        self.violations[idx] = 0
+        if mask is None or not hasattr(self, "_obs"):
+            return self.observe()
+        obs = self._obs.copy()
+        obs[idx] = self._state(self.points[idx, _PORT_POINTS - 1], self.goal[idx])
+        self._obs = obs
+        return obs
+
+    def current_point(self) -> np.ndarray:
+        """P_a, the last control point of each episode, (N, 3) mm."""
+        return self.points[self._rows, self.count - 1]
+
+    def observe(self) -> np.ndarray:
+        """The state of Eq. 15 for every episode, (N, 16)."""
+        self._obs = self._state(self.current_point(), self.goal)
+        return self._obs
+
+    def _state(self, p: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        scale = self.scales.position_mm
+        rays = self.table.rays(p) / self.scales.ray_range_mm
+        return np.concatenate([p / scale, (goal - p) / scale, rays], axis=1)
+
+    def action_to_step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Map actions (N, 4) to the control point step (N, 3) mm and the weight (N,)."""
+        a = np.clip(actions, -1.0, 1.0)
+        w_min, w_max = self.config.weight_range
+        weight = w_min * (w_max / w_min) ** ((a[:, 3] + 1.0) * 0.5)
+        return a[:, :3] * self.scales.max_step_mm, weight
+
+    # -- the transition ----------------------------------------------------------------------
+    def step(self, actions: np.ndarray) -> StepResult:
+        """Append one control point per episode, evaluate the new segment (and the closing
+        segments where the target is reached), and return the rewards of Eq. 17-22."""
+        n_env, rows, cfg = self.num_envs, self._rows, self.config
+        delta, weight = self.action_to_step(actions)
+        previous = self.points[rows, self.count - 1]
+        new = previous + delta
+        d_before = np.linalg.norm(self.goal - previous, axis=1)
+        d_after = np.linalg.norm(self.goal - new, axis=1)
+        self.points[rows, self.count] = new
+        self.weights[rows, self.count] = weight
+        self.count += 1
+        self.steps += 1
+        arrived = d_after <= cfg.arrival_mm
+        closing = np.flatnonzero(arrived)
+        open_count = self.count.copy()
+        for k in range(_PORT_POINTS):  # append P_{t-2}, P_{t-1}, P_t with weight 1
+            self.points[closing, self.count[closing] + k] = self.end[closing, k]
+            self.weights[closing, self.count[closing] + k] = 1.0
+        self.count[closing] += _PORT_POINTS
+
+        # Rows to evaluate: the newest open segment of every episode, then 3 closing segments per
+        # arriving episode. j = index of the segment's first control point.
+        j_open = open_count - 4
+        owner = np.concatenate([rows, np.repeat(closing, 3)])
+        j = np.concatenate([j_open, (j_open[closing, None] + np.arange(1, 4)).ravel()])
+        basis = np.empty((owner.size, cfg.dense_samples, 4))
+        basis[:n_env] = self._open_basis[np.minimum(j_open, 3)]
+        if closing.size:
+            n_closed = self.count[closing]
+            j_close = j[n_env:].reshape(-1, 3)
+            for c in range(3):
+                end_key = n_closed - 4 - j_close[:, c]  # 2, 1, 0
+                start_key = np.minimum(j_close[:, c], 3)
+                for s in np.unique(start_key):
+                    sel = np.flatnonzero(start_key == s)
+                    basis[n_env + 3 * sel + c] = segment_basis(int(s), int(end_key[sel[0]]),
+                                                               cfg.dense_samples)
+        dense = self._evaluate(basis, owner, j)  # (M, K, 3)
+        self.last_segments = (owner, j, dense)  # for inspection: which segment each row is
+        chord = np.linalg.norm(np.diff(dense, axis=1), axis=2)  # (M, K-1)
+        cum = np.concatenate([np.zeros((owner.size, 1)), np.cumsum(chord, axis=1)], axis=1)
+        seg_len = cum[:, -1]
+
+        # Global arc length at the start of each row's segment.
+        start_arc = np.empty(owner.size)
+        start_arc[:n_env] = self.arc_mm
+        if closing.size:
+            close_len = seg_len[n_env:].reshape(-1, 3)
+            before = np.cumsum(close_len, axis=1) - close_len
+            start_arc[n_env:] = ((self.arc_mm[closing] + seg_len[closing])[:, None] + before).ravel()
+        added = np.bincount(owner, weights=seg_len, minlength=n_env)
+        self.arc_mm += added
+
+        samples, sample_owner = self._resample(dense, cum, seg_len, start_arc, owner)
+        potentials = self.table.query(samples)
+        violated = self.table.violations(samples)
+        self.violations += np.bincount(sample_owner, weights=violated, minlength=n_env).astype(np.int64)
+
+        terms = np.empty((n_env, 5))
+        terms[:, 0] = rewards.progress(d_before, d_after)
+        terms[:, 1] = rewards.segment_length(added)
+        terms[:, 2], terms[:, 3] = rewards.potential_terms(
+            potentials, sample_owner, n_env, float(self.table.max_potential))
+        terms[:, 4] = rewards.arrival(d_after, cfg.arrival_mm)
+        reward = rewards.total_reward(terms, self.reward_weights)
+        self.returns += reward
+
+        truncated = ~arrived & (self.steps >= cfg.max_steps)
+        ends = self._episode_ends(arrived, truncated, open_count)
+        return StepResult(self.observe(), reward, terms, arrived, truncated, ends)
+
+    def _evaluate(self, basis: np.ndarray, owner: np.ndarray, j: np.ndarray) -> np.ndarray:
+        """Points (M, K, 3) of segments j of episodes owner, from basis (M, K, 4)."""
+        idx = j[:, None] + self._window  # (M, 4)
+        ctrl = self.points[owner[:, None], idx]  # (M, 4, 3)
+        w = self.weights[owner[:, None], idx]  # (M, 4)
+        bw = basis * w[:, None, :]  # (M, K, 4)
+        homogeneous = np.matmul(bw, ctrl)  # (M, K, 3)
+        return homogeneous / bw.sum(axis=2, keepdims=True)
+
+    def _resample(self, dense, cum, seg_len, start_arc, owner):
+        """Interpolate each segment at the global arc lengths k * Delta l in [start, start + len).
+
+        Returns sample points (S, 3) and the episode index of each (S,).
+        """
+        step = self.config.sample_mm
+        first = np.ceil(start_arc / step - 1e-9) * step - start_arc  # local arc of the first sample
+        count = np.where(seg_len > first, np.ceil((seg_len - first) / step - 1e-9), 0).astype(np.int64)
+        count = np.maximum(count, 0)
+        total = int(count.sum())
+        row = np.repeat(np.arange(owner.size), count)
+        offset = np.arange(total) - np.repeat(np.cumsum(count) - count, count)
+        target = first[row] + step * offset  # local arc, (S,)
+        k = dense.shape[1]
+        # Search each sample's chord interval in its own row: rows are offset so the flattened
+        # cumulative lengths stay sorted and one searchsorted serves all rows.
+        lift = (np.arange(owner.size) * (cum[:, -1].max() + 1.0 + step))[:, None]
+        flat = (cum + lift).ravel()
+        pos = np.searchsorted(flat, target + lift[row, 0], side="right") - 1
+        span = np.clip(pos - row * k, 0, k - 2)
+        c0 = cum[row, span]
+        c1 = cum[row, span + 1]
+        frac = np.clip((target - c0) / np.maximum(c1 - c0, 1e-12), 0.0, 1.0)
+        p0 = dense[row, span]
+        p1 = dense[row, span + 1]
+        return p0 + frac[:, None] * (p1 - p0), owner[row]
+
+    def _episode_ends(self, arrived, truncated, open_count) -> EpisodeEnds:
+        ended = np.flatnonzero(arrived | truncated)
+        clean = ended[arrived[ended] & (self.violations[ended] == 0)]
+        routes = [
+            (int(e), self.points[e, _PORT_POINTS:open_count[e]].copy(),
+             self.weights[e, _PORT_POINTS:open_count[e]].copy())
+            for e in clean
+        ]
+        return EpisodeEnds(
+            env=ended,
+            returns=self.returns[ended].copy(),
+            arrived=arrived[ended],
+            violations=self.violations[ended].copy(),
+            length_mm=self.arc_mm[ended].copy(),
+            steps=self.steps[ended].copy(),
+            routes=routes,
+        )

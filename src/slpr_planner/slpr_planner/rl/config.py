@@ -1,0 +1,231 @@
+"""Hyperparameters of the SLPR agent, one documented dataclass per layer, loaded from YAML.
+
+Defaults are Table 1 of the paper except where a measured trap requires otherwise (see
+``configs/slpr.yaml`` for the justification of each deviation; ``configs/slpr-paper.yaml`` is the
+paper's values as a named preset for comparison).
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+
+class ConfigError(ValueError):
+    """A hyperparameter file or override the user can fix; str() names the file, key and reason."""
+
+
+@dataclass(frozen=True)
+class RewardWeights:
+    """Weights mu_1..mu_5 of Eq. 22 (R = sum mu_k R_k).
+
+    progress (R1, per mm towards P_{t-2}), length (R2, per mm of new segment), violation (R3, per
+    unit of negative sample potential), potential (R4, mean non-negative potential minus max(P_e)),
+    arrival (R5, once on reaching the target).
+    """
+
+    progress: float = 0.01
+    length: float = 0.002
+    violation: float = 0.5
+    potential: float = 1.0
+    arrival: float = 10.0
+
+    def as_array(self) -> tuple[float, float, float, float, float]:
+        return (self.progress, self.length, self.violation, self.potential, self.arrival)
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """The routing MDP (Eq. 15-16).
+
+    max_steps: steps per episode before truncation (paper 20; 30 by default, see slpr.yaml).
+    max_step_mm: bound of each of dx, dy, dz (action[:3] * max_step_mm); 100 mm as in the prototype,
+      equal to the arrival threshold so a step cannot overshoot the arrival sphere by much.
+      None scales it with the layout space: (rho_max - rho_min) / 4.
+    weight_range: [w_min, w_max] of a new control point's weight; action[3] in [-1, 1] maps
+      log-uniformly onto it, so action 0 is weight sqrt(w_min * w_max) (1.0 for [0.5, 2.0]).
+    arrival_mm: d_max of Eq. 21 (Table 1: 100 mm).
+    sample_mm: Delta l, arc-length sampling interval of the potential (Table 1: 5 mm).
+    dense_samples: parameter samples per curve segment for the chord-length arc-length estimate
+      from which the Delta l samples are interpolated (64: chord error < 0.01% on 100 mm segments).
+    """
+
+    max_steps: int = 30
+    max_step_mm: float | None = 100.0
+    weight_range: tuple[float, float] = (0.5, 2.0)
+    arrival_mm: float = 100.0
+    sample_mm: float = 5.0
+    dense_samples: int = 64
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """PPO (Eq. 12-14), CleanRL's continuous-action layout.
+
+    num_envs parallel episodes collect rollout_steps steps each per update; the batch is split into
+    minibatches for update_epochs passes. Separate Adam optimizers for actor and critic (Table 1
+    gives separate learning rates). torch_threads: intra-op threads while training (1: the small
+    networks gain nothing from a second thread on 2 cores, and parallel runs do not fight).
+    """
+
+    num_envs: int = 32
+    rollout_steps: int = 16
+    gamma: float = 0.9
+    gae_lambda: float = 0.98
+    clip: float = 0.2
+    actor_lr: float = 1e-4
+    critic_lr: float = 5e-4
+    update_epochs: int = 4
+    minibatches: int = 2
+    hidden_layers: int = 2
+    hidden_size: int = 256
+    init_log_std: float = -0.5
+    entropy_coef: float = 0.0
+    max_grad_norm: float = 0.5
+    normalize_advantages: bool = True
+    anneal_lr: bool = False
+    torch_threads: int = 1
+
+
+@dataclass(frozen=True)
+class PolishConfig:
+    """Route polishing after training (beyond the paper): shorten the chosen route under the rules.
+
+    enabled: polish at all. max_evaluations: Powell's budget of route evaluations.
+    violation_penalty_mm: length penalty per table violation sample (mm), far above any gain.
+    """
+
+    enabled: bool = True
+    max_evaluations: int = 3000
+    violation_penalty_mm: float = 1000.0
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """Everything a routing run needs: training budget, MDP, reward, PPO, polishing.
+
+    episodes: completed training episodes (Table 1: 5000). candidates: shortest clean routes seen in
+    training kept for the exact check (verified shortest first until one passes).
+    """
+
+    episodes: int = 5000
+    candidates: int = 8
+    env: EnvConfig = field(default_factory=EnvConfig)
+    reward: RewardWeights = field(default_factory=RewardWeights)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    polish: PolishConfig = field(default_factory=PolishConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+_SECTIONS = {"env": EnvConfig, "reward": RewardWeights, "ppo": PPOConfig, "polish": PolishConfig}
+
+
+def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> AgentConfig:
+    """Build an AgentConfig from nested plain data; unknown keys and bad types are ConfigError."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: expected a mapping of sections, got {type(data).__name__}")
+    top: dict[str, Any] = {}
+    for key, value in data.items():
+        if key in _SECTIONS:
+            top[key] = _build(_SECTIONS[key], value, f"{source}: {key}")
+        elif key in ("episodes", "candidates"):
+            top[key] = _coerce(int, value, f"{source}: {key}")
+        else:
+            known = ", ".join(["episodes", "candidates", *_SECTIONS])
+            raise ConfigError(f"{source}: unknown key '{key}' (known: {known})")
+    config = AgentConfig(**top)
+    _validate(config, source)
+    return config
+
+
+def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> AgentConfig:
+    """Load a hyperparameter YAML file (sections env, reward, ppo, polish) plus dotted overrides.
+
+    path None: the shipped defaults (the dataclass defaults, mirrored by configs/slpr.yaml).
+    overrides: e.g. {"episodes": 100, "ppo.num_envs": 32}, applied on top of the file.
+    """
+    data: dict[str, Any] = {}
+    source = "defaults" if path is None else str(path)
+    if path is not None:
+        path = Path(path)
+        try:
+            data = yaml.safe_load(path.read_text()) or {}
+        except OSError as error:
+            raise ConfigError(f"{path}: cannot read the hyperparameter file ({error.strerror})") from error
+        except yaml.YAMLError as error:
+            raise ConfigError(f"{path}: not valid YAML ({error})") from error
+        if not isinstance(data, dict):
+            raise ConfigError(f"{path}: expected a mapping of sections at the top level")
+    for dotted, value in (overrides or {}).items():
+        node = data
+        *parents, leaf = dotted.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"{source}: override '{dotted}': '{part}' is not a section")
+        node[leaf] = value
+    return config_from_dict(data, source)
+
+
+def _build(cls: type, value: Any, where: str) -> Any:
+    if not isinstance(value, dict):
+        raise ConfigError(f"{where}: expected a mapping, got {type(value).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for key, item in value.items():
+        if key not in fields:
+            raise ConfigError(f"{where}: unknown key '{key}' (known: {', '.join(fields)})")
+        default = getattr(cls(), key)
+        if isinstance(default, bool):
+            kwargs[key] = _coerce(bool, item, f"{where}.{key}")
+        elif isinstance(default, int):
+            kwargs[key] = _coerce(int, item, f"{where}.{key}")
+        elif isinstance(default, tuple):
+            if not isinstance(item, (list, tuple)) or len(item) != len(default):
+                raise ConfigError(f"{where}.{key}: expected a list of {len(default)} numbers")
+            kwargs[key] = tuple(_coerce(float, x, f"{where}.{key}") for x in item)
+        elif item is None:
+            kwargs[key] = None
+        else:
+            kwargs[key] = _coerce(float, item, f"{where}.{key}")
+    return cls(**kwargs)
+
+
+def _coerce(kind: type, value: Any, where: str) -> Any:
+    if kind is bool:
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"{where}: expected true or false, got {value!r}")
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"{where}: expected a number, got {value!r}")
+    if kind is int and float(value) != int(value):
+        raise ConfigError(f"{where}: expected a whole number, got {value!r}")
+    return kind(value)
+
+
+def _validate(config: AgentConfig, source: str) -> None:
+    checks = [
+        (config.episodes >= 0, "episodes must be >= 0"),
+        (config.candidates >= 1, "candidates must be >= 1"),
+        (config.env.max_steps >= 1, "env.max_steps must be >= 1"),
+        (config.env.max_step_mm is None or config.env.max_step_mm > 0, "env.max_step_mm must be > 0"),
+        (0 < config.env.weight_range[0] <= config.env.weight_range[1],
+         "env.weight_range must be [w_min, w_max] with 0 < w_min <= w_max"),
+        (config.env.arrival_mm > 0, "env.arrival_mm must be > 0"),
+        (config.env.sample_mm > 0, "env.sample_mm must be > 0"),
+        (config.env.dense_samples >= 2, "env.dense_samples must be >= 2"),
+        (config.ppo.num_envs >= 1, "ppo.num_envs must be >= 1"),
+        (config.ppo.rollout_steps >= 1, "ppo.rollout_steps must be >= 1"),
+        (0 <= config.ppo.gamma <= 1, "ppo.gamma must be in [0, 1]"),
+        (0 <= config.ppo.gae_lambda <= 1, "ppo.gae_lambda must be in [0, 1]"),
+        (config.ppo.minibatches >= 1, "ppo.minibatches must be >= 1"),
+        (config.ppo.actor_lr > 0 and config.ppo.critic_lr > 0, "ppo learning rates must be > 0"),
+    ]
+    for ok, reason in checks:
+        if not ok:
+            raise ConfigError(f"{source}: {reason}")

@@ -1,0 +1,49 @@
+"""Reward terms of the routing MDP, exactly Eq. 17-22 of the paper, on arrays of N episodes.
+
+Every function is vectorized over episodes; the potentials of one step's Delta l samples arrive as
+a flat array with the index of the episode that owns each sample (episodes have different sample
+counts per step), so the sums and means are ``np.bincount`` reductions.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from slpr_planner.rl.config import RewardWeights
+
+
+def progress(distance_before_mm: np.ndarray, distance_after_mm: np.ndarray) -> np.ndarray:
+    """R1 (Eq. 17): ||P_{t-2} - P_{a,i}|| - ||P_{t-2} - P_{a,i+1}||, mm; (N,)."""
+    return distance_before_mm - distance_after_mm
+
+
+def segment_length(length_mm: np.ndarray) -> np.ndarray:
+    """R2 (Eq. 18): minus the length of the curve added this step (mm); (N,)."""
+    return -length_mm
+
+
+def potential_terms(
+    potentials: np.ndarray, owner: np.ndarray, num_episodes: int, max_potential: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """R3 and R4 (Eq. 19-20) from the potentials of this step's Delta l samples.
+
+    potentials: (M,) sample potentials; owner: (M,) episode index of each sample.
+    R3 = sum of the negative potentials; R4 = mean of the non-negative potentials - max(P_e), or 0
+    when the episode has no non-negative sample this step. Returns (R3 (N,), R4 (N,)).
+    """
+    negative = potentials < 0.0
+    r3 = np.bincount(owner, weights=np.where(negative, potentials, 0.0), minlength=num_episodes)
+    count = np.bincount(owner, weights=(~negative).astype(np.float64), minlength=num_episodes)
+    total = np.bincount(owner, weights=np.where(negative, 0.0, potentials), minlength=num_episodes)
+    mean = np.divide(total, count, out=np.zeros(num_episodes), where=count > 0)
+    r4 = np.where(count > 0, mean - max_potential, 0.0)
+    return r3, r4
+
+
+def arrival(distance_after_mm: np.ndarray, arrival_mm: float) -> np.ndarray:
+    """R5 (Eq. 21): 1 where ||P_{t-2} - P_{a,i+1}|| <= d_max, else 0; (N,)."""
+    return (distance_after_mm <= arrival_mm).astype(np.float64)
+
+
+def total_reward(terms: np.ndarray, weights: RewardWeights) -> np.ndarray:
+    """R = sum_k mu_k R_k (Eq. 22); terms (N, 5) ordered R1..R5 -> (N,)."""
+    return terms @ np.asarray(weights.as_array())

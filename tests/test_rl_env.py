@@ -1,0 +1,147 @@
+"""The batched routing environment: curve exactness, closing, termination, state layout, gym door."""
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from slpr_env_server.environment import EngineEnvironment
+from slpr_env_server.scene import load_scene
+from slpr_planner.ports import port_control_points, route_curve
+from slpr_planner.rl.batched_env import (BatchedRoutingEnv, RoutingTask, segment_basis,
+                                         segment_parameters)
+from slpr_planner.rl.config import EnvConfig
+from slpr_planner.rl.gym_env import RoutingEnv
+
+SCENE = Path(__file__).resolve().parents[1] / "configs" / "scenes" / "test-small.yaml"
+
+
+@pytest.fixture(scope="module")
+def world():
+    scene = load_scene(SCENE)
+    return scene, EngineEnvironment.from_scene(scene)
+
+
+def _env(world, task_id, num_envs, **config):
+    scene, environment = world
+    task = scene.task(task_id)
+    env = BatchedRoutingEnv(environment.table(task.diameter), environment.layout,
+                            [RoutingTask.from_spec(task)], num_envs, EnvConfig(**config))
+    return task, env
+
+
+def _towards_goal(env, rng, noise=0.4):
+    g = env.goal - env.current_point()
+    a = 0.8 * g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-9)
+    a = np.concatenate([a, np.zeros((env.num_envs, 1))], axis=1)
+    return a + rng.uniform(-noise, noise, a.shape)
+
+
+def test_segments_equal_route_curve_and_closing_is_exact(world):
+    task, env = _env(world, "around-block", 6, max_step_mm=60.0)
+    env.reset()
+    rng = np.random.default_rng(0)
+    segments = {e: [] for e in range(6)}
+    checked = 0
+    for _ in range(25):
+        result = env.step(_towards_goal(env, rng))
+        for owner, j, dense in zip(*env.last_segments):
+            segments[owner].append((j, dense))
+        for e in np.flatnonzero(result.terminated):
+            n = env.count[e]
+            curve = route_curve(task, env.points[e, 3:n - 3], env.weights[e, 3:n - 3])
+            assert len(segments[e]) == n - 3  # every segment of the closed route, once
+            for j, dense in segments[e]:
+                u = segment_parameters(j, n, dense.shape[0]) / (n - 3)
+                np.testing.assert_allclose(dense, curve.evaluate(u), atol=1e-6)
+            assert env.arc_mm[e] == pytest.approx(curve.length(), rel=1e-4)
+            checked += 1
+        ended = result.terminated | result.truncated
+        for e in np.flatnonzero(ended):
+            segments[e] = []
+        env.reset(ended)
+    assert checked >= 3
+
+
+def test_uniform_segment_basis_is_the_classic_matrix():
+    u = np.array([0.0, 0.5, 1.0])
+    expected = np.array([[1, 4, 1, 0], [1, 23, 23, 1], [0, 1, 4, 1]]) / np.array([[6], [48], [6]])
+    np.testing.assert_allclose(segment_basis(3, None, 3), expected, atol=1e-12)
+    assert np.allclose(segment_basis(0, 0, 5).sum(axis=1), 1.0)  # partition of unity
+
+
+def test_arrival_closes_route_and_gives_r5(world):
+    task, env = _env(world, "free-short", 1)
+    env.reset()
+    start3, end3 = port_control_points(task)
+    for _ in range(10):
+        result = env.step(_towards_goal(env, np.random.default_rng(1), noise=0.0))
+        if result.terminated[0]:
+            break
+    assert result.terminated[0] and not result.truncated[0]
+    assert result.terms[0, 4] == 1.0
+    n = env.count[0]
+    np.testing.assert_array_equal(env.points[0, n - 3:n], end3)
+    np.testing.assert_array_equal(env.weights[0, n - 3:n], 1.0)
+    assert np.linalg.norm(env.points[0, n - 4] - end3[0]) <= 100.0
+    assert result.ends.arrived[0] and result.ends.violations[0] == 0
+    assert len(result.ends.routes) == 1
+
+
+def test_truncation_at_the_step_limit(world):
+    _, env = _env(world, "free-short", 2, max_steps=7)
+    env.reset()
+    for step in range(7):
+        result = env.step(np.zeros((2, 4)))  # standing still never arrives
+        assert not result.terminated.any()
+        assert result.truncated.all() == (step == 6)
+    assert result.ends.env.tolist() == [0, 1] and not result.ends.arrived.any()
+
+
+def test_state_layout_at_reset(world):
+    task, env = _env(world, "free-short", 3)
+    obs = env.reset()
+    start3, end3 = port_control_points(task)
+    scale = env.scales.position_mm
+    assert obs.shape == (3, 16) and scale == world[1].layout.rho_max
+    np.testing.assert_allclose(obs[:, :3], np.broadcast_to(start3[2] / scale, (3, 3)))
+    np.testing.assert_allclose(obs[:, 3:6], np.broadcast_to((end3[0] - start3[2]) / scale, (3, 3)))
+    rays = env.table.rays(start3[2:3])[0] / env.table.ray_range
+    np.testing.assert_allclose(obs[:, 6:], np.broadcast_to(rays, (3, 10)))
+
+
+def test_action_maps_to_bounded_step_and_log_uniform_weight(world):
+    _, env = _env(world, "free-short", 3)
+    step, weight = env.action_to_step(np.array([[1, -1, 0.5, -1], [0, 0, 0, 0], [3, 0, 0, 7]]))
+    np.testing.assert_allclose(step, [[100, -100, 50], [0, 0, 0], [100, 0, 0]])
+    np.testing.assert_allclose(weight, [0.5, 1.0, 2.0])
+
+
+def test_violations_match_the_evaluation_samples(world):
+    """Straight through the block: the environment's count equals the table verdict of the
+    evaluation's samples up to the sample phase (both sample every 5 mm from P_s)."""
+    scene, environment = world
+    task, env = _env(world, "around-block", 1)
+    env.reset()
+    for _ in range(10):
+        result = env.step(_towards_goal(env, np.random.default_rng(2), noise=0.0))
+        if result.terminated[0]:
+            break
+    n = env.count[0]
+    curve = route_curve(task, env.points[0, 3:n - 3], env.weights[0, 3:n - 3])
+    samples = curve.sample_by_arc_length(5.0)
+    table_count = int(np.count_nonzero(env.table.violations(samples)))
+    assert table_count > 10
+    assert abs(int(env.violations[0]) - table_count) <= 2
+
+
+@pytest.mark.filterwarnings("ignore:.*Box observation space:UserWarning")
+def test_gym_wrapper_passes_the_env_checker(world):
+    scene, environment = world
+    env = RoutingEnv(environment, scene.task("free-short"))
+    from gymnasium.utils.env_checker import check_env
+
+    check_env(env, skip_render_check=True)
+    obs, _ = env.reset(seed=0)
+    assert env.observation_space.contains(obs)
+    assert isinstance(env.action_space, gym.spaces.Box) and env.action_space.shape == (4,)
