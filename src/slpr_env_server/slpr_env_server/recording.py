@@ -74,9 +74,35 @@ def log_scene(
         log_ports(rec, task)
 
 
-def log_obstacle(rec: rr.RecordingStream, environment: EngineEnvironment, obstacle_id: str, octree: bool = False) -> None:
-    """Log one obstacle's mesh (and optionally its octree leaf centres) at the current version."""
-    rec.set_time("env_version", sequence=environment.version)
+def open_recording(application_id: str, path) -> rr.RecordingStream:
+    """A recording stream that writes to the .rrd file at path (parent folders created)."""
+    from pathlib import Path
+
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    rec = rr.RecordingStream(application_id)
+    rec.save(path)
+    return rec
+
+
+def log_environment_version(
+    rec: rr.RecordingStream, environment: EngineEnvironment, changed_ids, version: int | None = None
+) -> None:
+    """Log the obstacles a change touched at ``version`` (default the environment's own):
+    the new mesh of each that still exists, a clear for each that was removed."""
+    current = set(environment.obstacle_ids())
+    for obstacle_id in changed_ids:
+        if obstacle_id in current:
+            log_obstacle(rec, environment, obstacle_id, version=version)
+        else:
+            log_removed_obstacle(rec, environment, obstacle_id, version=version)
+
+
+def log_obstacle(
+    rec: rr.RecordingStream, environment: EngineEnvironment, obstacle_id: str, octree: bool = False,
+    version: int | None = None,
+) -> None:
+    """Log one obstacle's mesh (and optionally its octree leaf centres) at ``version`` (default: current)."""
+    rec.set_time("env_version", sequence=environment.version if version is None else version)
     obstacle = environment.obstacle(obstacle_id)
     mesh = obstacle.mesh
     rec.log(
@@ -92,9 +118,11 @@ def log_obstacle(rec: rr.RecordingStream, environment: EngineEnvironment, obstac
         rec.log(f"engine/octree/{obstacle_id}", rr.Points3D(obstacle.octree.leaf_centres, radii=1.0))
 
 
-def log_removed_obstacle(rec: rr.RecordingStream, environment: EngineEnvironment, obstacle_id: str) -> None:
-    """Clear a removed obstacle from the current version on."""
-    rec.set_time("env_version", sequence=environment.version)
+def log_removed_obstacle(
+    rec: rr.RecordingStream, environment: EngineEnvironment, obstacle_id: str, version: int | None = None
+) -> None:
+    """Clear a removed obstacle from ``version`` (default: the current one) on."""
+    rec.set_time("env_version", sequence=environment.version if version is None else version)
     rec.log(f"engine/obstacles/{obstacle_id}", rr.Clear(recursive=True))
 
 

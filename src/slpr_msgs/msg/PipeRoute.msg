@@ -20,5 +20,7 @@ float64 mean_potential
 float64 min_bend_radius
 # Minimum clearance between the pipe wall and every obstacle/boundary by the exact mesh check.
 float64 min_clearance
+# Seconds the method spent planning (training included).
+float64 planning_time
 # The environment version this route was checked against.
 uint64 environment_version

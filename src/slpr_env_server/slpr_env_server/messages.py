@@ -1,0 +1,161 @@
+"""Conversions between slpr_msgs (metres, REP 103) and the environment library (millimetres).
+
+Everything a ROS peer can get wrong in an obstacle message is caught here and raised as a
+``SceneError`` whose sentence names the field, so the node can answer with a rejection event.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import trimesh
+from geometry_msgs.msg import Point
+from pydantic import ValidationError
+from scipy.spatial.transform import Rotation
+from shape_msgs.msg import Mesh, MeshTriangle, SolidPrimitive
+from slpr_msgs.msg import Obstacle, ObstacleSet, ObstacleUpdate, PotentialTable
+
+from slpr_env_server.errors import SceneError
+from slpr_env_server.potential_table import PotentialTable as Table
+from slpr_env_server.scene import ObstacleSpec, format_loc
+from slpr_env_server.shapes import MAX_VERTICES
+
+MM_PER_M = 1000.0
+OPERATIONS = {ObstacleUpdate.ADD: "ADD", ObstacleUpdate.MODIFY: "MODIFY", ObstacleUpdate.REMOVE: "REMOVE"}
+SOURCE = "/slpr/obstacle_updates"
+
+
+def _reject(key: str, reason: str) -> SceneError:
+    return SceneError(SOURCE, key, reason)
+
+
+def _finite(values: np.ndarray, key: str) -> np.ndarray:
+    if not np.all(np.isfinite(values)):
+        raise _reject(key, f"must be finite numbers, got {np.asarray(values).round(6).tolist()}")
+    return values
+
+
+def _xyz(p) -> np.ndarray:
+    return np.array([p.x, p.y, p.z], dtype=float)
+
+
+def _pose_mm(pose, key: str) -> tuple[np.ndarray, Rotation]:
+    center = _finite(_xyz(pose.position), f"{key}.pose.position") * MM_PER_M
+    q = _finite(np.array([pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w]),
+                f"{key}.pose.orientation")
+    norm = float(np.linalg.norm(q))
+    if norm < 1e-9:
+        raise _reject(f"{key}.pose.orientation", "quaternion is all zeros (use w=1 for no rotation)")
+    return center, Rotation.from_quat(q / norm)
+
+
+def _primitive_spec(msg: Obstacle, key: str) -> dict:
+    prim: SolidPrimitive = msg.primitive
+    dims = _finite(np.asarray(prim.dimensions, dtype=float), f"{key}.primitive.dimensions") * MM_PER_M
+    center, rotation = _pose_mm(msg.pose, key)
+    need = {SolidPrimitive.BOX: 3, SolidPrimitive.SPHERE: 1, SolidPrimitive.CYLINDER: 2}
+    if prim.type not in need:
+        raise _reject(f"{key}.primitive.type", f"supported: BOX=1, SPHERE=2, CYLINDER=3; got {prim.type}")
+    if len(dims) != need[prim.type]:
+        raise _reject(f"{key}.primitive.dimensions",
+                      f"needs {need[prim.type]} values for primitive type {prim.type}, got {len(dims)}")
+    if prim.type == SolidPrimitive.BOX:
+        return {"box": {"center": center.tolist(), "size": dims.tolist(),
+                        "rotation_deg": rotation.as_euler("xyz", degrees=True).tolist()}}
+    if prim.type == SolidPrimitive.SPHERE:
+        return {"sphere": {"center": center.tolist(), "radius": float(dims[0])}}
+    height, radius = dims  # shape_msgs: CYLINDER_HEIGHT=0, CYLINDER_RADIUS=1
+    return {"cylinder": {"center": center.tolist(), "axis": rotation.apply([0.0, 0.0, 1.0]).tolist(),
+                         "radius": float(radius), "height": float(height)}}
+
+
+def _mesh_mm(mesh: Mesh, key: str) -> trimesh.Trimesh:
+    if len(mesh.vertices) == 0 or len(mesh.triangles) == 0:
+        raise _reject(f"{key}.mesh", "mesh is empty (no vertices or triangles)")
+    if len(mesh.vertices) > MAX_VERTICES:
+        raise _reject(f"{key}.mesh", f"mesh has {len(mesh.vertices)} vertices, more than the limit of "
+                                     f"{MAX_VERTICES}; decimate it")
+    vertices = _finite(np.array([[v.x, v.y, v.z] for v in mesh.vertices], dtype=float), f"{key}.mesh.vertices")
+    faces = np.array([list(t.vertex_indices) for t in mesh.triangles], dtype=np.int64)
+    if faces.min() < 0 or faces.max() >= len(vertices):
+        raise _reject(f"{key}.mesh.triangles", f"vertex index out of range 0..{len(vertices) - 1}")
+    return trimesh.Trimesh(vertices * MM_PER_M, faces, process=True)
+
+
+def obstacle_from_msg(msg: Obstacle, key: str = "obstacle") -> ObstacleSpec:
+    """An ObstacleSpec (mm) from an Obstacle message (m); SceneError with the field and reason."""
+    if not msg.id.strip():
+        raise _reject(f"{key}.id", "must not be empty")
+    if msg.geometry == Obstacle.MESH:
+        spec = ObstacleSpec.from_trimesh(msg.id, _mesh_mm(msg.mesh, key), attractive=msg.attractive)
+    elif msg.geometry == Obstacle.PRIMITIVE:
+        try:
+            spec = ObstacleSpec.model_validate({"id": msg.id, "attractive": msg.attractive,
+                                                **_primitive_spec(msg, key)})
+        except ValidationError as error:
+            first = error.errors()[0]
+            raise _reject(f"{key}.{format_loc(first['loc'])}", first["msg"].removeprefix("Value error, ")) from None
+    else:
+        raise _reject(f"{key}.geometry", f"must be MESH=1 or PRIMITIVE=2, got {msg.geometry}")
+    try:
+        spec.to_mesh()
+    except ValueError as error:
+        raise _reject(f"{key}.{spec.kind}", str(error)) from None
+    return spec
+
+
+def check_operation(update: ObstacleUpdate) -> str:
+    """The operation's name; SceneError for 0 (unset) or an unknown value."""
+    if update.operation not in OPERATIONS:
+        raise _reject("operation", f"must be ADD=1, MODIFY=2 or REMOVE=3, got {update.operation}"
+                                   + (" (unset)" if update.operation == 0 else ""))
+    return OPERATIONS[update.operation]
+
+
+def obstacle_to_msg(obstacle_id: str, mesh: trimesh.Trimesh, attractive: bool) -> Obstacle:
+    """An Obstacle message carrying the exact mesh the environment uses (engine frame, metres)."""
+    vertices = np.asarray(mesh.vertices, dtype=float) / MM_PER_M
+    return Obstacle(
+        id=obstacle_id, geometry=Obstacle.MESH, attractive=attractive,
+        mesh=Mesh(vertices=[Point(x=float(x), y=float(y), z=float(z)) for x, y, z in vertices],
+                  triangles=[MeshTriangle(vertex_indices=[int(i) for i in f]) for f in mesh.faces]))
+
+
+def obstacle_set_to_msg(version: int, obstacles: list[Obstacle], frame_id: str, stamp) -> ObstacleSet:
+    msg = ObstacleSet(version=version, obstacles=obstacles)
+    msg.header.frame_id, msg.header.stamp = frame_id, stamp
+    return msg
+
+
+def table_to_msg(table: Table, version: int, frame_id: str, stamp) -> PotentialTable:
+    """The table (mm) as a PotentialTable message (m); data row-major over (z, rho, theta)."""
+    msg = PotentialTable(version=version, diameter=table.diameter / MM_PER_M, z_min=table.z_min / MM_PER_M,
+                         rho_min=table.rho_min / MM_PER_M, cell_size=table.cell_size / MM_PER_M,
+                         shape=[int(n) for n in table.shape])
+    msg.data = np.ascontiguousarray(table.data, dtype=np.float32).ravel()
+    msg.header.frame_id, msg.header.stamp = frame_id, stamp
+    return msg
+
+
+def table_data_from_msg(msg: PotentialTable) -> np.ndarray:
+    """The message's potentials as a float32 array of its (n_z, n_rho, n_theta) shape."""
+    shape = tuple(int(n) for n in msg.shape)
+    data = np.asarray(msg.data, dtype=np.float32)
+    if data.size != math.prod(shape):
+        raise ValueError(f"PotentialTable data has {data.size} values, shape {shape} needs {math.prod(shape)}")
+    return data.reshape(shape)
+
+
+def scenario_updates(scene, scenario_id: str, frame_id: str = "engine") -> list[ObstacleUpdate]:
+    """A scene scenario as the ObstacleUpdate messages a user would publish (adds, modifies, removes)."""
+    scenario = scene.scenario(scenario_id)
+    updates = []
+    for operation, specs in ((ObstacleUpdate.ADD, scenario.add), (ObstacleUpdate.MODIFY, scenario.modify)):
+        for spec in specs:
+            updates.append(ObstacleUpdate(operation=operation, obstacle=obstacle_to_msg(
+                spec.id, spec.to_mesh(scene.base_dir), spec.attractive)))
+    updates += [ObstacleUpdate(operation=ObstacleUpdate.REMOVE, obstacle=Obstacle(id=i)) for i in scenario.remove]
+    for update in updates:
+        update.header.frame_id = frame_id
+    return updates

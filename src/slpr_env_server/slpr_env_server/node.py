@@ -1,0 +1,170 @@
+"""env_server: owns the engine scene, keeps the potential tables current, publishes every change.
+
+A thin rclpy adapter over ``EngineEnvironment``. Obstacle updates are queued as they arrive and
+applied in one batch per timer tick, so a burst is coalesced: tables and the obstacle set are
+published once per batch, always for a fully applied state. Every update, accepted or not, gets an
+EnvironmentEvent; a rejected one leaves the environment exactly as it was.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from pathlib import Path
+
+import rclpy
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from slpr_msgs.msg import EnvironmentEvent, ObstacleSet, ObstacleUpdate, PotentialTable
+
+from slpr_env_server import messages
+from slpr_env_server.environment import EngineEnvironment
+from slpr_env_server.errors import SceneError
+from slpr_env_server.scene import load_scene
+
+DEFAULT_SCENE = str(Path(__file__).resolve().parents[3] / "configs" / "scenes" / "engine-default.yaml")
+TOPIC_UPDATES = "/slpr/obstacle_updates"
+TOPIC_EVENTS = "/slpr/environment_events"
+TOPIC_TABLE = "/slpr/potential_table"
+TOPIC_OBSTACLES = "/slpr/obstacles"
+
+
+def latched(depth: int) -> QoSProfile:
+    return QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+class EnvServer(Node):
+    def __init__(self) -> None:
+        super().__init__("env_server")
+        self.declare_parameter("scene", DEFAULT_SCENE, ParameterDescriptor(description="scene YAML file (mm)"))
+        self.declare_parameter("frame_id", "engine", ParameterDescriptor(description="frame of every message"))
+        self.declare_parameter("cell_size", 0.0, ParameterDescriptor(
+            description="potential table cell size in mm; 0 = the pipe diameter (the paper's choice)"))
+        self.declare_parameter("rrd", "", ParameterDescriptor(description="Rerun recording path; empty = none"))
+        self.declare_parameter("coalesce_s", 0.05, ParameterDescriptor(
+            description="updates arriving within this period are applied and published as one batch"))
+        self.declare_parameter("scenario", "", ParameterDescriptor(
+            description="set to a scenario id of the scene file to apply it (at start or at run time)"))
+        self.frame_id = self.get_parameter("frame_id").value
+        scene = load_scene(self.get_parameter("scene").value)
+        cell_size = self.get_parameter("cell_size").value or None
+        self.environment = EngineEnvironment.from_scene(scene, cell_size=cell_size)
+        self.diameters = sorted({task.diameter for task in scene.tasks})
+        self.recording = self._open_recording(self.get_parameter("rrd").value)
+
+        self.table_pub = self.create_publisher(PotentialTable, TOPIC_TABLE, latched(max(1, len(self.diameters))))
+        self.obstacles_pub = self.create_publisher(ObstacleSet, TOPIC_OBSTACLES, latched(1))
+        self.event_pub = self.create_publisher(EnvironmentEvent, TOPIC_EVENTS, 100)
+        self.pending: deque[ObstacleUpdate] = deque()
+        self.create_subscription(ObstacleUpdate, TOPIC_UPDATES, self._on_update, 1000)
+        self.create_timer(self.get_parameter("coalesce_s").value, self.apply_pending)
+        self.add_on_set_parameters_callback(self._on_parameters)
+
+        scenario = self.get_parameter("scenario").value
+        self.publish_state(self._apply_scenario(scenario)[0] if scenario else [])
+        self.get_logger().info(
+            f"scene {scene.name!r}: {len(self.environment.obstacle_ids())} obstacles, tables for diameters "
+            f"{self.diameters} mm, version {self.environment.version}")
+
+    def _open_recording(self, path: str):
+        if not path:
+            return None
+        from slpr_env_server import recording
+
+        rec = recording.open_recording("slpr_env_server", path)
+        recording.log_scene(rec, self.environment)
+        return rec
+
+    def _on_update(self, update: ObstacleUpdate) -> None:
+        self.pending.append(update)
+
+    def apply_pending(self) -> None:
+        """Apply every queued update in arrival order, then publish the final state once."""
+        if not self.pending:
+            return
+        changed: list[str] = []
+        while self.pending:
+            update = self.pending.popleft()
+            ok, message = self._apply(update)
+            if ok:
+                changed.append(update.obstacle.id)
+            event = EnvironmentEvent(version=self.environment.version, changed_ids=[update.obstacle.id],
+                                     accepted=ok, message=message)
+            event.header.frame_id, event.header.stamp = self.frame_id, self.get_clock().now().to_msg()
+            self.event_pub.publish(event)
+        if changed:
+            self.publish_state(changed)
+
+    def _apply(self, update: ObstacleUpdate) -> tuple[bool, str]:
+        try:
+            operation = messages.check_operation(update)
+            if operation == "REMOVE":
+                self.environment.remove_obstacle(update.obstacle.id)
+            else:
+                spec = messages.obstacle_from_msg(update.obstacle)
+                if operation == "ADD":
+                    self.environment.add_obstacle(spec)
+                else:
+                    self.environment.modify_obstacle(spec)
+        except SceneError as error:
+            self.get_logger().warning(f"rejected update of {update.obstacle.id!r}: {error}")
+            return False, str(error)
+        self.get_logger().info(f"{operation} {update.obstacle.id!r}: version {self.environment.version}")
+        return True, ""
+
+    def _apply_scenario(self, scenario_id: str) -> tuple[list[str], str]:
+        """Apply a scene scenario as one change; (changed ids, "") or ([], why it was refused)."""
+        try:
+            changed = self.environment.apply_scenario(scenario_id)
+        except SceneError as error:
+            self.get_logger().warning(f"scenario {scenario_id!r} refused: {error}")
+            return [], str(error)
+        event = EnvironmentEvent(version=self.environment.version, changed_ids=changed, accepted=True)
+        event.header.frame_id, event.header.stamp = self.frame_id, self.get_clock().now().to_msg()
+        self.event_pub.publish(event)
+        return changed, ""
+
+    def _on_parameters(self, params) -> SetParametersResult:
+        for param in params:
+            if param.name == "scenario" and param.value:
+                changed, reason = self._apply_scenario(param.value)
+                if reason:
+                    return SetParametersResult(successful=False, reason=reason)
+                self.publish_state(changed)
+            elif param.name in ("scene", "cell_size", "frame_id"):
+                return SetParametersResult(successful=False, reason=f"{param.name} is read at start only")
+        return SetParametersResult(successful=True)
+
+    def publish_state(self, changed_ids: list[str] = ()) -> None:
+        """Latch the obstacle set and one table per task diameter for the current version."""
+        stamp = self.get_clock().now().to_msg()
+        env = self.environment
+        obstacles = [messages.obstacle_to_msg(i, env.obstacle_mesh(i), env.obstacle(i).attractive)
+                     for i in env.obstacle_ids()]
+        self.obstacles_pub.publish(messages.obstacle_set_to_msg(env.version, obstacles, self.frame_id, stamp))
+        for diameter in self.diameters:
+            self.table_pub.publish(messages.table_to_msg(env.table(diameter), env.version, self.frame_id, stamp))
+        if self.recording is not None:
+            from slpr_env_server import recording
+
+            recording.log_environment_version(self.recording, env, changed_ids)
+            self.recording.flush(timeout_sec=5.0)
+
+
+def main(args: list[str] | None = None) -> None:
+    rclpy.init(args=args)
+    try:
+        node = EnvServer()
+    except SceneError as error:
+        print(f"env_server: {error}", flush=True)
+        rclpy.try_shutdown()
+        raise SystemExit(2) from None
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()

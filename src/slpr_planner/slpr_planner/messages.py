@@ -1,0 +1,120 @@
+"""Conversions between slpr_msgs (metres, frame `engine`) and planner types (millimetres)."""
+
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+from geometry_msgs.msg import Point, PoseStamped
+from nav_msgs.msg import Path as PathMsg
+from pydantic import ValidationError
+from slpr_msgs.msg import ObstacleSet, PipeRoute, PipeTask, Port
+from visualization_msgs.msg import Marker, MarkerArray
+
+from slpr_env_server.errors import SceneError
+from slpr_env_server.scene import TaskSpec, format_loc
+from slpr_planner.route import Route
+
+MM_PER_M = 1000.0
+PATH_STEP_MM = 5.0
+
+
+def _xyz_mm(v) -> list[float]:
+    return [v.x * MM_PER_M, v.y * MM_PER_M, v.z * MM_PER_M]
+
+
+def task_from_msg(msg: PipeTask) -> TaskSpec:
+    """A TaskSpec (mm) from a PipeTask (m); SceneError naming the field when it is unusable."""
+    raw = {"id": msg.id, "diameter": msg.diameter * MM_PER_M,
+           "start": {"point": _xyz_mm(msg.start.position), "direction": [msg.start.direction.x,
+                                                                         msg.start.direction.y,
+                                                                         msg.start.direction.z]},
+           "target": {"point": _xyz_mm(msg.target.position), "direction": [msg.target.direction.x,
+                                                                           msg.target.direction.y,
+                                                                           msg.target.direction.z]}}
+    if not msg.id.strip():
+        raise SceneError("RoutePipe goal", "task.id", "must not be empty")
+    try:
+        return TaskSpec.model_validate(raw)
+    except ValidationError as error:
+        first = error.errors()[0]
+        raise SceneError("RoutePipe goal", f"task.{format_loc(first['loc'])}",
+                         first["msg"].removeprefix("Value error, ")) from None
+
+
+def task_to_msg(task: TaskSpec) -> PipeTask:
+    def port(spec) -> Port:
+        p = Port()
+        p.position.x, p.position.y, p.position.z = (float(c) / MM_PER_M for c in spec.point)
+        p.direction.x, p.direction.y, p.direction.z = (float(c) for c in spec.direction)
+        return p
+
+    return PipeTask(id=task.id, diameter=task.diameter / MM_PER_M, start=port(task.start), target=port(task.target))
+
+
+def obstacles_from_msg(msg: ObstacleSet) -> dict[str, tuple[trimesh.Trimesh, bool]]:
+    """The obstacle set as id -> (mesh in mm, attractive), in the env_server's order."""
+    out = {}
+    for obstacle in msg.obstacles:
+        vertices = np.array([[v.x, v.y, v.z] for v in obstacle.mesh.vertices], dtype=float) * MM_PER_M
+        faces = np.array([list(t.vertex_indices) for t in obstacle.mesh.triangles], dtype=np.int64)
+        out[obstacle.id] = (trimesh.Trimesh(vertices, faces, process=False), bool(obstacle.attractive))
+    return out
+
+
+def path_msg(route: Route, frame_id: str, stamp) -> PathMsg:
+    path = PathMsg()
+    path.header.frame_id, path.header.stamp = frame_id, stamp
+    if route.curve is None:
+        return path
+    for x, y, z in route.curve.sample_by_arc_length(PATH_STEP_MM) / MM_PER_M:
+        pose = PoseStamped()
+        pose.header = path.header
+        pose.pose.position = Point(x=float(x), y=float(y), z=float(z))
+        pose.pose.orientation.w = 1.0
+        path.poses.append(pose)
+    return path
+
+
+def route_to_msg(route: Route, version: int, frame_id: str, stamp) -> PipeRoute:
+    """A PipeRoute (m) for a route (mm), checked against environment `version`."""
+    msg = PipeRoute(task_id=route.task, method=route.method, success=bool(route.success), message=route.message,
+                    diameter=route.diameter / MM_PER_M, environment_version=int(version))
+    msg.header.frame_id, msg.header.stamp = frame_id, stamp
+    msg.path = path_msg(route, frame_id, stamp)
+    if route.curve is not None:
+        curve = route.curve
+        msg.degree = int(curve.degree)
+        msg.knots = [float(k) for k in curve.knots]
+        msg.control_points = [Point(x=float(x), y=float(y), z=float(z)) for x, y, z in curve.control_points / MM_PER_M]
+        msg.weights = [float(w) for w in curve.weights]
+    if route.metrics is not None:
+        m = route.metrics
+        msg.length = m.length / MM_PER_M
+        msg.violation_points = int(m.violation_points)
+        msg.mean_potential = float(m.mean_potential)
+        msg.min_bend_radius = float(m.min_bend_radius) / MM_PER_M if np.isfinite(m.min_bend_radius) else float("inf")
+        msg.min_clearance = float(m.min_clearance) / MM_PER_M
+        msg.planning_time = float(m.time_s)
+    return msg
+
+
+def tube_marker(route: Route, marker_id: int, frame_id: str, stamp) -> Marker:
+    """The route as a LINE_STRIP as wide as the pipe, green when valid, red otherwise (RViz)."""
+    marker = Marker(ns=route.task, id=marker_id, type=Marker.LINE_STRIP, action=Marker.ADD)
+    marker.header.frame_id, marker.header.stamp = frame_id, stamp
+    marker.scale.x = route.diameter / MM_PER_M
+    marker.color.a = 1.0
+    marker.color.r, marker.color.g, marker.color.b = (0.1, 0.8, 0.2) if route.success else (0.9, 0.1, 0.1)
+    marker.pose.orientation.w = 1.0
+    marker.points = [pose.pose.position for pose in path_msg(route, frame_id, stamp).poses]
+    return marker
+
+
+def markers_msg(routes: list[Route], frame_id: str, stamp) -> MarkerArray:
+    return MarkerArray(markers=[tube_marker(r, i, frame_id, stamp) for i, r in enumerate(routes)])
+
+
+def topic_name(task_id: str) -> str:
+    """A ROS-legal topic segment for a task id ('pipe-1' -> 'pipe_1')."""
+    cleaned = "".join(c if c.isalnum() or c == "_" else "_" for c in task_id)
+    return cleaned if cleaned[:1].isalpha() else f"t_{cleaned}"

@@ -1,0 +1,190 @@
+"""End to end: env_server and planner as real processes, driven over DDS like a user would.
+
+Small budgets (a few hundred PPO episodes on the small scene) keep each test to seconds of
+training; the rest is process start-up and discovery.
+"""
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import pytest
+from geometry_msgs.msg import Point
+from rclpy.action import ActionClient
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from shape_msgs.msg import Mesh, MeshTriangle, SolidPrimitive
+from slpr_msgs.action import RoutePipe
+from slpr_msgs.msg import EnvironmentEvent, Obstacle, ObstacleUpdate, PipeRoute
+
+from ros_support import process, ros_node, spin_until
+from slpr_env_server.messages import scenario_updates
+from slpr_env_server.scene import load_scene
+from slpr_planner.messages import task_to_msg
+
+SCENE = Path(__file__).resolve().parents[1] / "configs" / "scenes" / "test-small.yaml"
+EPISODES = 300
+LATCHED = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def node_command(executable: str, **params) -> list[str]:
+    args = [executable, "--ros-args"]
+    for name, value in params.items():
+        args += ["-p", f"{name}:={value}"]
+    return args
+
+
+def planner_command(tmp: Path, **extra) -> list[str]:
+    params = {"scene": SCENE, "model_dir": tmp / "models", "rrd": tmp / "planner.rrd", "episodes": EPISODES,
+              "finetune_episodes": 150}
+    return node_command("planner", **(params | extra))
+
+
+class Graph:
+    """The test's view of the graph: routes and events received, updates published."""
+
+    def __init__(self, node, executor):
+        self.node, self.executor = node, executor
+        self.routes: list[PipeRoute] = []
+        self.events: list[EnvironmentEvent] = []
+        node.create_subscription(PipeRoute, "/slpr/routes", lambda m: self.routes.append(m), LATCHED)
+        node.create_subscription(EnvironmentEvent, "/slpr/environment_events", lambda m: self.events.append(m), 100)
+        self.updates = node.create_publisher(ObstacleUpdate, "/slpr/obstacle_updates", 100)
+
+    def wait(self, done, timeout_s: float, *children) -> bool:
+        def finished():
+            for child in children:
+                assert child.poll() is None, f"{child.args[0]} died:\n{child.stdout.read()}"
+            return done()
+        return spin_until(self.executor, finished, timeout_s)
+
+    def latest(self, task_id: str) -> PipeRoute | None:
+        mine = [r for r in self.routes if r.task_id == task_id]
+        return mine[-1] if mine else None
+
+    def route_via_action(self, task, timeout_s: float = 120.0):
+        client = ActionClient(self.node, RoutePipe, "/slpr/route_pipe")
+        assert client.wait_for_server(timeout_sec=60.0), "planner's action server never came up"
+        feedback: list = []
+        goal = RoutePipe.Goal(task=task_to_msg(task), method="slpr", episodes=EPISODES)
+        for _ in range(3):  # a request sent while discovery is still matching endpoints can be lost
+            sent = client.send_goal_async(goal, feedback_callback=lambda f: feedback.append(f.feedback))
+            if spin_until(self.executor, sent.done, 20.0):
+                break
+        assert sent.done() and sent.result().accepted, "the planner did not accept the goal"
+        result = sent.result().get_result_async()
+        assert spin_until(self.executor, result.done, timeout_s)
+        return result.result().result.route, feedback
+
+
+def mesh_update(operation: int, obstacle_id: str, vertices, triangles) -> ObstacleUpdate:
+    update = ObstacleUpdate(operation=operation)
+    update.header.frame_id = "engine"
+    update.obstacle = Obstacle(id=obstacle_id, geometry=Obstacle.MESH, mesh=Mesh(
+        vertices=[Point(x=float(x), y=float(y), z=float(z)) for x, y, z in vertices],
+        triangles=[MeshTriangle(vertex_indices=list(t)) for t in triangles]))
+    return update
+
+
+def box_update(operation: int, obstacle_id: str, center_m, size_m) -> ObstacleUpdate:
+    update = ObstacleUpdate(operation=operation)
+    update.obstacle = Obstacle(id=obstacle_id, geometry=Obstacle.PRIMITIVE,
+                               primitive=SolidPrimitive(type=SolidPrimitive.BOX, dimensions=list(size_m)))
+    update.obstacle.pose.position = Point(x=center_m[0], y=center_m[1], z=center_m[2])
+    update.obstacle.pose.orientation.w = 1.0
+    return update
+
+
+def invalid_updates() -> list[tuple[str, ObstacleUpdate]]:
+    tetra = [(0.36, 0.0, 0.1), (0.38, 0.0, 0.1), (0.36, 0.02, 0.1), (0.36, 0.0, 0.12)]
+    faces = [(0, 2, 1), (0, 1, 3), (0, 3, 2), (1, 2, 3)]
+    nan = [(math.nan, 0.0, 0.1), *tetra[1:]]
+    unset = box_update(ObstacleUpdate.ADD, "unset", (0.36, 0.0, 0.1), (0.02, 0.02, 0.02))
+    unset.operation = 0
+    return [
+        ("NaN vertex", mesh_update(ObstacleUpdate.ADD, "nan-mesh", nan, faces)),
+        ("empty mesh", mesh_update(ObstacleUpdate.ADD, "empty", [], [])),
+        ("unknown id", box_update(ObstacleUpdate.MODIFY, "no-such-obstacle", (0.36, 0.0, 0.1), (0.02, 0.02, 0.02))),
+        ("remove unknown", ObstacleUpdate(operation=ObstacleUpdate.REMOVE, obstacle=Obstacle(id="ghost"))),
+        ("duplicate id", box_update(ObstacleUpdate.ADD, "block", (0.36, 0.0, 0.1), (0.02, 0.02, 0.02))),
+        ("out of space", box_update(ObstacleUpdate.ADD, "far-away", (5.0, 5.0, 5.0), (0.02, 0.02, 0.02))),
+        ("zero size", box_update(ObstacleUpdate.ADD, "flat", (0.36, 0.0, 0.1), (0.02, 0.0, 0.02))),
+        ("unset operation", unset),
+    ]
+
+
+@pytest.fixture()
+def env_server():
+    with process(node_command("env_server", scene=SCENE)) as proc:
+        yield proc
+
+
+def test_route_block_reject_and_reroute(tmp_path, env_server):
+    scene = load_scene(SCENE)
+    with process(planner_command(tmp_path)) as planner, ros_node("user") as (node, executor):
+        graph = Graph(node, executor)
+        route, feedback = graph.route_via_action(scene.task("free-short"))
+        assert route.success, route.message
+        assert route.task_id == "free-short" and route.header.frame_id == "engine"
+        assert route.path.poses and route.length > 0.29  # metres: a 300 mm straight run at least
+        assert feedback and feedback[-1].total_episodes == EPISODES
+        assert max(f.episode for f in feedback) <= EPISODES
+
+        # Invalid updates: each rejected with a reason, the version does not move, nodes stay up.
+        bad = invalid_updates()
+        for _, update in bad:
+            graph.updates.publish(update)
+        assert graph.wait(lambda: len(graph.events) >= len(bad), 30.0, env_server, planner)
+        for (what, _), event in zip(bad, graph.events):
+            assert not event.accepted, what
+            assert event.message, what
+            assert event.version == 0, what
+
+        # A wall across the straight route: the planner re-routes around it for version 1.
+        for update in scenario_updates(scene, "blocked"):
+            graph.updates.publish(update)
+        assert graph.wait(lambda: any(e.accepted for e in graph.events), 30.0, env_server, planner)
+        accepted = [e for e in graph.events if e.accepted]
+        assert accepted[0].version == 1 and accepted[0].changed_ids == ["wall"]
+        assert graph.wait(lambda: (graph.latest("free-short") or route).environment_version == 1, 120.0,
+                          env_server, planner)
+        rerouted = graph.latest("free-short")
+        assert rerouted.success, rerouted.message
+        assert rerouted.violation_points == 0 and rerouted.min_clearance >= 0.0
+        assert rerouted.length > route.length  # it had to go around the wall
+        assert env_server.poll() is None and planner.poll() is None
+
+
+def test_planner_restart_restores_saved_routes_and_records(tmp_path, env_server):
+    from rerun.chunk import RrdReader
+
+    first = planner_command(tmp_path, route_on_start="true", tasks="[free-short]")
+    with ros_node("user") as (node, executor):
+        graph = Graph(node, executor)
+        with process(first) as planner:
+            assert graph.wait(lambda: graph.latest("free-short") is not None, 120.0, env_server, planner)
+            trained = graph.latest("free-short")
+            assert trained.success, trained.message
+        assert (tmp_path / "models" / "free-short" / "route.json").is_file()
+
+        graph.routes.clear()
+        started = time.monotonic()
+        restart = planner_command(tmp_path, route_on_start="true", tasks="[free-short]",
+                                  rrd=tmp_path / "restarted.rrd")
+        with process(restart) as planner:
+            assert graph.wait(lambda: graph.latest("free-short") is not None, 60.0, env_server, planner)
+            restored = graph.latest("free-short")
+            elapsed = time.monotonic() - started
+        log = planner.stdout.read()
+    assert restored.success and restored.length == pytest.approx(trained.length, abs=1e-6)
+    assert "restored" in log, log
+    assert "training" not in log.lower(), log
+    assert elapsed < 60.0
+
+    chunks = list(RrdReader(tmp_path / "planner.rrd").stream())
+    entities = {str(chunk.entity_path) for chunk in chunks}
+    assert "/engine/casing" in entities and "/engine/obstacles/block" in entities
+    assert any(e.startswith("/routes/free-short/") for e in entities), sorted(entities)
+    assert any(e.startswith("/train/") for e in entities), sorted(entities)
+    timelines = {name for chunk in chunks for name in chunk.timeline_names}
+    assert "env_version" in timelines
