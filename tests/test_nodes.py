@@ -9,6 +9,7 @@ import math
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from geometry_msgs.msg import Point
 from rclpy.action import ActionClient
@@ -188,3 +189,75 @@ def test_planner_restart_restores_saved_routes_and_records(tmp_path, env_server)
     assert any(e.startswith("/train/") for e in entities), sorted(entities)
     timelines = {name for chunk in chunks for name in chunk.timeline_names}
     assert "env_version" in timelines
+
+
+def random_valid_updates(rng, count: int) -> list[ObstacleUpdate]:
+    """ADD, MODIFY and REMOVE of small boxes in a sector no task of the small scene crosses."""
+    updates, alive, serial = [], [], 0
+    for _ in range(count):
+        theta = np.radians(rng.uniform(205.0, 245.0))
+        rho, z = rng.uniform(0.33, 0.42), rng.uniform(0.05, 0.35)
+        center = (rho * np.cos(theta), rho * np.sin(theta), z)
+        size = tuple(rng.uniform(0.01, 0.03, size=3))
+        choice = rng.integers(3) if alive else 0
+        if choice == 0:
+            serial += 1
+            alive.append(f"debris-{serial}")
+            updates.append(box_update(ObstacleUpdate.ADD, alive[-1], center, size))
+        elif choice == 1:
+            updates.append(box_update(ObstacleUpdate.MODIFY, alive[rng.integers(len(alive))], center, size))
+        else:
+            gone = alive.pop(rng.integers(len(alive)))
+            updates.append(ObstacleUpdate(operation=ObstacleUpdate.REMOVE, obstacle=Obstacle(id=gone)))
+    return updates
+
+
+def test_burst_of_valid_and_invalid_updates(tmp_path, env_server):
+    from slpr_msgs.msg import ObstacleSet
+
+    from slpr_env_server.environment import EngineEnvironment
+    from slpr_planner.evaluation import judged_route
+    from slpr_planner.messages import obstacles_from_msg
+    from slpr_planner.route import Route
+    from slpr_planner.routing_service import RoutingService
+
+    rng = np.random.default_rng(7)
+    valid = random_valid_updates(rng, 50)
+    invalid = [u for _, u in invalid_updates()]
+    burst = []
+    for i, update in enumerate(valid):
+        burst += [update, invalid[(i * 3) % len(invalid)]]
+    scene = load_scene(SCENE)
+    with process(planner_command(tmp_path, route_on_start="true", tasks="[free-short]")) as planner, \
+            ros_node("user") as (node, executor):
+        graph = Graph(node, executor)
+        states: list[ObstacleSet] = []
+        node.create_subscription(ObstacleSet, "/slpr/obstacles", lambda m: states.append(m), LATCHED)
+        assert graph.wait(lambda: graph.latest("free-short") is not None, 120.0, env_server, planner)
+        for update in burst:
+            graph.updates.publish(update)
+        assert graph.wait(lambda: len(graph.events) >= len(burst), 60.0, env_server, planner)
+        verdicts = [e.accepted for e in graph.events[:len(burst)]]
+        assert verdicts == [True, False] * len(valid), "every valid update accepted, every invalid one rejected"
+        final = max(e.version for e in graph.events)
+        assert final == len(valid)
+        assert graph.wait(lambda: graph.latest("free-short").environment_version == final, 120.0, env_server, planner)
+        assert graph.wait(lambda: states and states[-1].version == final, 30.0, env_server, planner)
+        route_msg = graph.latest("free-short")
+    assert route_msg.success, route_msg.message
+
+    # Judge the published route independently, on the environment the env_server ended with.
+    mirror = RoutingService(EngineEnvironment.from_scene(scene))
+    mirror.sync(obstacles_from_msg(states[-1]), final)
+    expected_ids = {o.id for o in scene.obstacles}
+    alive = set()
+    for update in valid:
+        if update.operation == ObstacleUpdate.REMOVE:
+            alive.discard(update.obstacle.id)
+        else:
+            alive.add(update.obstacle.id)
+    assert set(mirror.environment.obstacle_ids()) == expected_ids | alive
+    saved = Route.from_json(tmp_path / "models" / "free-short" / "route.json")
+    verdict = judged_route(mirror.environment, scene.task("free-short"), saved.curve, saved.method)
+    assert verdict.success, verdict.message
+    assert verdict.metrics.length == pytest.approx(route_msg.length * 1000.0, rel=1e-9)
