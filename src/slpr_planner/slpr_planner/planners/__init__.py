@@ -1,5 +1,5 @@
 """Routing methods behind one interface; importing this package registers the built-in ones."""
-from slpr_planner.planners import bent, slpr, straight  # noqa: F401  (each registers its method)
+from slpr_planner.planners import bent, bsrrt, ompl_planners, qpso, sac, slpr, straight  # noqa: F401  (each registers its method)
 from slpr_planner.planners.base import (GoalOccupied, NoValidRouteFound, Planner,  # noqa: F401
                                         PlannerConfigError,
                                         PlannerTimedOut, PlanningCancelled, RoutingError,

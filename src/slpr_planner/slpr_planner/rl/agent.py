@@ -196,6 +196,65 @@ class TrainResult:
         return self.steps / max(self.train_time_s, 1e-9)
 
 
+class CleanRouteTracker:
+    """Episode bookkeeping shared by the RL methods: the training curve (up to ``target``
+    episodes) and the ``capacity`` shortest distinct clean routes (arrived, zero table
+    violations). ``record`` takes every environment step's result (``.ends``)."""
+
+    def __init__(self, target: int, capacity: int) -> None:
+        self.target = target
+        self.capacity = capacity
+        self.curve = TrainingCurve()
+        self.best_length: float | None = None
+        self._heap: list[tuple[float, int, Candidate]] = []  # max-heap by length (negated)
+        self._seen: set[float] = set()
+
+    def record(self, result) -> None:
+        ends = result.ends
+        if ends.env.size == 0:
+            return
+        keep = slice(0, max(self.target - len(self.curve), 0))
+        clean = ends.arrived & (ends.violations == 0)
+        first_episode = len(self.curve)
+        self.curve.append(ends.returns[keep], ends.arrived[keep], clean[keep], ends.length_mm[keep])
+        kept_envs = set(ends.env[keep].tolist())
+        lengths = dict(zip(ends.env.tolist(), ends.length_mm.tolist()))
+        for env_index, points, weights in ends.routes:
+            length = round(lengths[env_index], 6)
+            if env_index not in kept_envs or length in self._seen:
+                continue
+            candidate = Candidate(length, points, weights, first_episode)
+            if len(self._heap) < self.capacity:
+                heapq.heappush(self._heap, (-length, first_episode, candidate))
+            elif length < -self._heap[0][0]:
+                heapq.heapreplace(self._heap, (-length, first_episode, candidate))
+            else:
+                continue
+            self._seen.add(length)
+            self.best_length = length if self.best_length is None else min(self.best_length, length)
+
+    def shortest_first(self) -> list[Candidate]:
+        return [c for _, _, c in sorted(self._heap, key=lambda item: -item[0])]
+
+
+def choose_route(environment, task, tracker: CleanRouteTracker,
+                 final_free: tuple[np.ndarray, np.ndarray] | None, method: str):
+    """(best_clean, final, chosen, chosen_free): the shortest tracked clean route that passes
+    the exact check, the final policy's route (final_free, None if it did not arrive) and the
+    better of the two (valid first, then length); routes judged by the evaluation as method."""
+    final = None if final_free is None else _judge(environment, task, *final_free, method)
+    best_clean, best_free = None, None
+    for candidate in tracker.shortest_first():
+        route = _judge(environment, task, candidate.free_points, candidate.free_weights, method)
+        if route.success:
+            best_clean, best_free = route, (candidate.free_points, candidate.free_weights)
+            break
+    chosen, chosen_free = best_clean, best_free
+    if final is not None and (chosen is None or _better(final, chosen)):
+        chosen, chosen_free = final, final_free
+    return best_clean, final, chosen, chosen_free
+
+
 def train_route(
     environment,
     task,
@@ -226,36 +285,8 @@ def train_route(
     if init_from is not None:
         ppo.load_state_dict(init_from.ppo_state)
 
-    curve = TrainingCurve()
-    candidates: list[tuple[float, int, Candidate]] = []  # max-heap by length (negated)
-    seen_lengths: set[float] = set()
-    best_clean_length = [None]
-
-    def on_step(result) -> None:
-        ends = result.ends
-        if ends.env.size == 0:
-            return
-        room = target - len(curve)
-        keep = slice(0, max(room, 0))
-        clean = ends.arrived & (ends.violations == 0)
-        first_episode = len(curve)
-        curve.append(ends.returns[keep], ends.arrived[keep], clean[keep], ends.length_mm[keep])
-        kept_envs = set(ends.env[keep].tolist())
-        lengths = dict(zip(ends.env.tolist(), ends.length_mm.tolist()))
-        for env_index, points, weights in ends.routes:
-            length = round(lengths[env_index], 6)
-            if env_index not in kept_envs or length in seen_lengths:
-                continue
-            candidate = Candidate(length, points, weights, first_episode)
-            if len(candidates) < config.candidates:
-                heapq.heappush(candidates, (-length, first_episode, candidate))
-            elif length < -candidates[0][0]:
-                heapq.heapreplace(candidates, (-length, first_episode, candidate))
-            else:
-                continue
-            seen_lengths.add(length)
-            best = best_clean_length[0]
-            best_clean_length[0] = length if best is None else min(best, length)
+    tracker = CleanRouteTracker(target, config.candidates)
+    curve = tracker.curve
 
     def stop() -> bool:
         if cancel_checker():
@@ -264,23 +295,15 @@ def train_route(
 
     trainer = Trainer(ppo, env)
     report = None if progress is None else (
-        lambda: progress(_progress(curve, target, best_clean_length[0], trainer.steps)))
+        lambda: progress(_progress(curve, target, tracker.best_length, trainer.steps)))
     started = time.perf_counter()
-    trainer.run(stop, on_step, report, lambda: len(curve) / max(target, 1))
+    trainer.run(stop, tracker.record, report, lambda: len(curve) / max(target, 1))
     train_time = time.perf_counter() - started
 
     started = time.perf_counter()
     final_free = policy_route(ppo, table, environment.layout, routing_task, config, env.scales)
-    final = None if final_free is None else _judge(environment, task, *final_free)
-    best_clean, best_free = None, None
-    for _, _, candidate in sorted(candidates, key=lambda c: -c[0]):
-        route = _judge(environment, task, candidate.free_points, candidate.free_weights)
-        if route.success:
-            best_clean, best_free = route, (candidate.free_points, candidate.free_weights)
-            break
-    chosen, chosen_free = best_clean, best_free
-    if final is not None and (chosen is None or _better(final, chosen)):
-        chosen, chosen_free = final, final_free
+    best_clean, final, chosen, chosen_free = choose_route(environment, task, tracker, final_free,
+                                                          "slpr")
     verify_time = time.perf_counter() - started
 
     trained = (init_from.episodes if init_from is not None else 0) + len(curve)
@@ -290,9 +313,10 @@ def train_route(
                        trainer.steps, train_time, verify_time)
 
 
-def policy_route(ppo: PPO, table, layout, routing_task: RoutingTask, config: AgentConfig,
+def policy_route(ppo, table, layout, routing_task: RoutingTask, config: AgentConfig,
                  scales: StateScales) -> tuple[np.ndarray, np.ndarray] | None:
-    """Roll out the policy's mean action once; (free points, weights) if it arrives, else None."""
+    """Roll out the policy's mean action once (ppo: anything with ``deterministic_action(obs)``,
+    PPO or SAC); (free points, weights) if it arrives, else None."""
     env = BatchedRoutingEnv(table, layout, [routing_task], 1, config.env, config.reward, scales)
     obs = env.reset()
     for _ in range(config.env.max_steps):
@@ -306,8 +330,8 @@ def policy_route(ppo: PPO, table, layout, routing_task: RoutingTask, config: Age
     return None
 
 
-def _judge(environment, task, free_points, free_weights) -> Route:
-    return judged_route(environment, task, route_curve(task, free_points, free_weights), "slpr",
+def _judge(environment, task, free_points, free_weights, method: str = "slpr") -> Route:
+    return judged_route(environment, task, route_curve(task, free_points, free_weights), method,
                         free_control_points=len(free_points))
 
 

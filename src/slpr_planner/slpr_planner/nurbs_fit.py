@@ -1,0 +1,125 @@
+"""Fit a port-tangent cubic NURBS to a collision-free polyline with few free control points.
+
+Sampling planners (OMPL, any method that returns a piecewise-linear path from P_1 to P_{t-2})
+need their path turned into the route every method is judged by: the clamped cubic over
+[P_s, P_0, P_1, free..., P_{t-2}, P_{t-1}, P_t] of ``ports.route_curve``. The fit has three steps:
+
+1. Control points = the polyline's interior vertices (weights 1): the curve follows the path but
+   cuts its corners.
+2. Repair: while the curve fails (table violations, or the exact check), insert the midpoint of
+   the control-polygon leg nearest to each failing stretch. A cubic B-spline converges to its control polygon under
+   refinement, and the polygon is the planner's validated path, so the curve is pulled back
+   into free space where it cut a corner into a repulsive zone.
+3. Reduce: greedily drop the control point whose removal gives the shortest still-valid route,
+   until no removal keeps it valid ("as few control points as keep it valid").
+
+Validity while fitting is the judgement's: the table's verdict on the 5 mm samples, then, for
+table-clean curves, the exact mesh check (the table's cells are a pipe diameter wide, so a clean
+table verdict is necessary, not sufficient); the result is judged with
+``evaluation.judged_route``.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from slpr_planner.evaluation import SAMPLE_STEP_MM, judged_route
+from slpr_planner.exact_check import min_clearance
+from slpr_planner.ports import port_control_points, route_curve
+from slpr_planner.route import Route
+
+
+@dataclass
+class FitResult:
+    """route: the judged route; free_points (k, 3) mm of it; fitted_from: polyline vertices."""
+
+    route: Route
+    free_points: np.ndarray
+    fitted_from: int
+
+
+def table_valid(table, task, free_points: np.ndarray) -> bool:
+    """Zero table violations on the 5 mm samples of the route over free_points (k, 3)."""
+    curve = route_curve(task, free_points)
+    return not table.violations(curve.sample_by_arc_length(SAMPLE_STEP_MM)).any()
+
+
+def route_faults(environment, task, free_points: np.ndarray) -> np.ndarray:
+    """Where the route over free_points (k, 3) fails the judgement, (F, 3) mm: its table
+    violation samples, else the exact check's worst axis sample if the pipe wall cuts a
+    surface; empty (0, 3) when the route is valid. The exact check runs only on table-clean
+    routes (it is the expensive one)."""
+    curve = route_curve(task, free_points)
+    samples = curve.sample_by_arc_length(SAMPLE_STEP_MM)
+    bad = environment.table(task.diameter).violations(samples)
+    if bad.any():
+        return samples[bad]
+    clearance = min_clearance(environment, curve, task.diameter)
+    return clearance.location[None] if clearance.min_clearance < 0.0 else np.zeros((0, 3))
+
+
+def _route_length(task, free_points: np.ndarray) -> float:
+    return route_curve(task, free_points).length()
+
+
+def _nearest_legs(polygon: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Index i of the leg polygon[i]-polygon[i+1] nearest to each of points (S, 3)."""
+    a, b = polygon[:-1], polygon[1:]
+    ab = b - a
+    t = np.einsum("sld,ld->sl", points[:, None] - a, ab) / np.maximum((ab * ab).sum(1), 1e-12)
+    foot = a + np.clip(t, 0.0, 1.0)[..., None] * ab
+    return np.argmin(np.linalg.norm(points[:, None] - foot, axis=2), axis=1)
+
+
+def repair(environment, task, free_points: np.ndarray, max_rounds: int = 8) -> np.ndarray | None:
+    """Insert leg midpoints where the route fails (``route_faults``); None if still invalid."""
+    start3, end3 = port_control_points(task)
+    free = np.asarray(free_points, float).reshape(-1, 3)
+    for _ in range(max_rounds):
+        faults = route_faults(environment, task, free)
+        if not len(faults):
+            return free
+        # Polygon from P_1 to P_{t-2}: the planner's path; legs 0..k between them.
+        polygon = np.vstack([start3[2:], free, end3[:1]])
+        legs = np.unique(_nearest_legs(polygon, faults))
+        midpoints = 0.5 * (polygon[legs] + polygon[legs + 1])
+        # Leg i lies between polygon[i] and polygon[i+1] = free[i]: insert at free index i.
+        free = np.insert(free, legs, midpoints, axis=0)
+    return None
+
+
+def reduce(task, free_points: np.ndarray, valid: Callable[[np.ndarray], bool]) -> list[np.ndarray]:
+    """Greedy removal: the sequence of ever smaller valid control sets, first = free_points."""
+    history = [free_points]
+    free = free_points
+    while len(free):
+        options = [np.delete(free, i, axis=0) for i in range(len(free))]
+        lengths = np.array([_route_length(task, f) for f in options])
+        chosen = None
+        for i in np.argsort(lengths):  # shortest first: the first valid one is the best removal
+            if valid(options[i]):
+                chosen = options[i]
+                break
+        if chosen is None:
+            break
+        free = chosen
+        history.append(free)
+    return history
+
+
+def fit_route(environment, task, polyline: np.ndarray, method: str) -> FitResult | None:
+    """The judged route fitted to polyline (m, 3) mm from P_1 to P_{t-2}; None if no valid fit.
+
+    polyline's first and last vertices are P_1 and P_{t-2} (the planner's start and goal); they
+    are port control points already, so the interior vertices are the initial free points.
+    """
+    polyline = np.asarray(polyline, float).reshape(-1, 3)
+    free = repair(environment, task, polyline[1:-1])
+    if free is None:
+        return None
+    free = reduce(task, free, lambda f: not len(route_faults(environment, task, f)))[-1]
+    route = judged_route(environment, task, route_curve(task, free), method,
+                         free_control_points=len(free))
+    return FitResult(route, free, len(polyline)) if route.success else None
