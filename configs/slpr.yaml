@@ -43,3 +43,9 @@ polish:                   # beyond the paper: shorten the chosen route, exact ch
   enabled: true
   max_evaluations: 3000
   violation_penalty_mm: 1000.0
+  drop_points: true       # then drop free control points while the route stays valid (exact
+                          # check) and within drop_tolerance of its length: fewer bends to make
+                          # (manufacturability). Measured on pipe-1: 11 -> 2 points, 3% shorter.
+  drop_tolerance: 0.02    # relative length increase allowed per dropped point
+  drop_tries: 3           # removals tried per round, cheapest first
+  drop_evaluations: 1500  # Powell's budget per tried removal that is not valid as is

@@ -92,3 +92,60 @@ def test_the_module_runs_as_a_command(scene):
                             capture_output=True, text=True, env=env, timeout=60)
     assert result.returncode == 0, result.stderr
     assert json.loads(result.stdout)["success"]
+
+
+SMALL = os.path.join(os.path.dirname(__file__), "..", "configs", "scenes", "test-small.yaml")
+SLPR = os.path.join(os.path.dirname(sys.executable), "slpr")
+
+
+def _slpr(*argv, timeout=120):
+    return subprocess.run([SLPR, *argv], capture_output=True, text=True, timeout=timeout)
+
+
+def test_slpr_training_flags_then_fine_tuning_from_the_model(tmp_path):
+    """The real command: train with every training flag, then apply the old policy and
+    fine-tune it after a scenario, from the saved model."""
+    out, model, curve, rrd = (tmp_path / n for n in ("r.json", "model", "curve.csv", "r.rrd"))
+    result = _slpr("route", "--scene", SMALL, "--task", "free-short", "--method", "slpr",
+                   "--episodes", "200", "--seed", "1", "--set", "ppo.num_envs=16",
+                   "--save-model", str(model), "--training-csv", str(curve), "--rrd", str(rrd),
+                   "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    route = json.loads(out.read_text())
+    assert route["success"] and route["method"] == "slpr" and route["metrics"]["raw_length"]
+    assert "best clean" in result.stderr and "200/200" in result.stderr  # the progress bar
+    assert len(curve.read_text().splitlines()) == 201
+    assert (model / "model.pt").is_file() and json.loads((model / "model.json").read_text())[
+        "config"]["ppo"]["num_envs"] == 16
+    assert rrd.stat().st_size > 0
+    tuned = tmp_path / "tuned.json"
+    result = _slpr("route", "--scene", SMALL, "--task", "free-short", "--method", "slpr",
+                   "--scenario", "blocked", "--from-model", str(model), "--episodes", "50",
+                   "--config", os.path.join(os.path.dirname(SMALL), "..", "slpr-paper.yaml"),
+                   "--out", str(tuned))
+    route = json.loads(tuned.read_text())
+    assert route["scenario"] == "blocked" and route["method"] == "slpr", result.stderr
+    assert "50/50" in result.stderr
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--method", "slpr", "--from-model", "{tmp}"], "--save-model"),
+    (["--method", "slpr", "--set", "ppo.gama=1"], "unknown key 'gama'"),
+    (["--method", "slpr", "--set", "ppo.num_envs"], "--set expects KEY=VALUE"),
+    (["--method", "slpr", "--config", "{tmp}/none.yaml"], "none.yaml"),
+    (["--method", "bent", "--episodes", "5"], "does not take these settings"),
+])
+def test_training_flag_errors_are_one_line(tmp_path, capsys, argv, needle):
+    argv = [a.format(tmp=tmp_path) for a in argv]
+    assert main(["route", "--scene", SMALL, "--task", "free-short", *argv]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0]
+
+
+def test_demo_defaults_to_the_repository_scene():
+    from slpr_planner.cli import build_parser
+
+    args = build_parser().parse_args(["demo", "--tasks", "pipe-1", "pipe-2"])
+    assert os.path.isfile(args.scene) and args.scene.endswith("engine-default.yaml")
+    assert (args.out, args.tasks, args.episodes, args.finetune_episodes) == (
+        "results/demo", ["pipe-1", "pipe-2"], 0, 100)

@@ -1,4 +1,5 @@
 """The batched routing environment: curve exactness, closing, termination, state layout, gym door."""
+import copy
 from pathlib import Path
 
 import gymnasium as gym
@@ -145,3 +146,30 @@ def test_gym_wrapper_passes_the_env_checker(world):
     obs, _ = env.reset(seed=0)
     assert env.observation_space.contains(obs)
     assert isinstance(env.action_space, gym.spaces.Box) and env.action_space.shape == (4,)
+
+
+def test_rays_equal_a_cartesian_march(world):
+    """The table's index-space rays (the state's D) equal marching the Cartesian directions of
+    ``ray_directions`` sample by sample, before and after an incremental change."""
+    from slpr_env_server.potential_table import ray_directions
+
+    scene, environment = world
+    environment = copy.deepcopy(environment)
+    table = environment.table(19.0)
+    rng = np.random.default_rng(3)
+    zrt = np.column_stack([rng.uniform(-20, 420, 300), rng.uniform(280, 470, 300),
+                           rng.uniform(-np.pi, np.pi, 300)])
+    points = np.column_stack([zrt[:, 1] * np.cos(zrt[:, 2]), zrt[:, 1] * np.sin(zrt[:, 2]), zrt[:, 0]])
+
+    def march(p):
+        t = np.arange(0, int(np.ceil(table.ray_range / table.cell_size)) + 1) * table.cell_size
+        samples = p[:, None, None, :] + ray_directions(p)[:, :, None, :] * t[None, None, :, None]
+        flat, raw = table.cell_index(samples.reshape(-1, 3))
+        outside = ((raw[:, 0] < 0) | (raw[:, 0] >= table.shape[0]) | (raw[:, 1] < 0)
+                   | (raw[:, 1] >= table.shape[1]))
+        blocked = (table.repulsive.ravel()[flat] | outside).reshape(samples.shape[:3])
+        return np.where(blocked.any(2), np.minimum(t[blocked.argmax(2)], table.ray_range), table.ray_range)
+
+    np.testing.assert_array_equal(table.rays(points), march(points))
+    environment.apply_scenario("blocked")
+    np.testing.assert_array_equal(table.rays(points), march(points))

@@ -119,6 +119,8 @@ class PotentialTable:
         self._ec_repulsive = np.zeros(size, dtype=bool)
         self._data = np.zeros(size, dtype=np.float32)
         self._impassable = np.zeros(size, dtype=bool)
+        self._runs: np.ndarray | None = None  # caches of rays(): see _free_runs, _padded_impassable
+        self._padded: tuple[int, np.ndarray] | None = None
         self._recompute(None)
 
     # ----- geometry -------------------------------------------------------------------------
@@ -188,27 +190,87 @@ class PotentialTable:
         Marches in ``step`` mm (default: the cell size) up to ``ray_range``; a cell is impassable
         when its centre is in a repulsive zone or outside the layout space, and everything beyond
         the table is impassable. Resolution: one step. 0 where the point itself is in such a cell.
+
+        Fast because the directions are those of the point's own cylindrical frame. Along +-rho
+        and +-z a ray walks one index line of the table, so its answer is the run of free cells
+        from the start cell, precomputed per cell (``_free_runs``, rebuilt lazily after a change);
+        along the rho-z diagonals theta stays fixed and the indices move linearly; along the
+        theta tangents z stays fixed, rho = hypot(rho0, t) and theta = theta0 +- atan(t / rho0).
+        The result equals a Cartesian march with the same samples. (A -rho ray leaves the table
+        below rho_min before it could cross the engine axis.)
         """
         points = np.asarray(points, dtype=float)
         step = self.cell_size if step is None else float(step)
         n_steps = max(1, math.ceil(self.ray_range / step))
         t = np.arange(0, n_steps + 1) * step  # t = 0 checks the start cell
-        # float32 is ample here (0.1 mm at 1.5 m) and halves the cost of the march.
-        directions = ray_directions(points).astype(np.float32)
-        offsets = directions[:, :, None, :] * t.astype(np.float32)[None, None, :, None]
-        x, y, z = (points[:, None, None, i].astype(np.float32) + offsets[..., i] for i in range(3))
         n_z, n_rho, n_theta = self.shape
-        s = np.float32(self.cell_size)
-        iz = np.floor((z - np.float32(self.z_min)) / s).astype(np.int32)
-        ir = np.floor((np.sqrt(x * x + y * y) - np.float32(self.rho_min)) / s).astype(np.int32)
-        theta = np.arctan2(y, x)
-        theta[theta < 0.0] += np.float32(TWO_PI)
-        it = np.minimum(np.floor(theta / np.float32(self.theta_step)).astype(np.int32), n_theta - 1)
-        in_table = (iz >= 0) & (iz < n_z) & (ir >= 0) & (ir < n_rho)
-        flat = (np.clip(iz, 0, n_z - 1) * n_rho + np.clip(ir, 0, n_rho - 1)) * n_theta + it
-        blocked = self._impassable[flat] | ~in_table
+        s = self.cell_size
+        z, rho, theta = _cylindrical(points)
+        fz, fr = (z - self.z_min) / s, (rho - self.rho_min) / s
+        it0 = np.minimum(np.floor(theta / self.theta_step), n_theta - 1).astype(np.int64)
+        out = np.empty((len(points), 10))
+
+        # +-rho, +-z: the k-th sample is in cell floor(f +- k step / s); the first blocked one is
+        # at the end of the free run (cells outside the table count as blocked).
+        iz0, ir0 = np.floor(fz), np.floor(fr)
+        inside = (iz0 >= 0) & (iz0 < n_z) & (ir0 >= 0) & (ir0 < n_rho)
+        cell = (np.clip(iz0, 0, n_z - 1).astype(np.int64) * n_rho
+                + np.clip(ir0, 0, n_rho - 1).astype(np.int64)) * n_theta + it0
+        run = self._free_runs()[:, cell].T * inside[:, None]  # (N, 4)
+        frac = np.repeat(np.column_stack([fr - ir0, fz - iz0]), 2, axis=1)
+        ratio = s / step
+        plus = np.ceil((run - frac) * ratio - 1e-9)  # smallest k with f + k / ratio >= i0 + run
+        minus = np.floor((run - 1 + frac) * ratio + 1e-9) + 1  # ... f - k / ratio < i0 - run + 1
+        k = np.where(run == 0, 0.0, np.maximum(np.where([True, False, True, False], plus, minus), 0))
+        out[:, :4] = np.where(k <= n_steps, np.minimum(k * step, self.ray_range), self.ray_range)
+
+        # Diagonals and tangents: march the samples in index space, on the table padded with
+        # impassable cells so no sample needs a bounds check.
+        pad, padded = self._padded_impassable(n_steps * step)
+        n_zp, n_rp = n_z + 2 * pad, n_rho + 2 * pad
+        kk = (t / s)[None, None, :]
+        h = 1.0 / math.sqrt(2.0)
+        fzp = np.clip(fz, -1.0, n_z)[:, None, None] + pad  # a start outside is blocked anyway
+        frp = np.clip(fr, -1.0, n_rho)[:, None, None] + pad
+        diag_z = np.floor(fzp + np.array([h, -h, h, -h])[None, :, None] * kk).astype(np.int64)
+        diag_r = np.floor(frp + np.array([h, h, -h, -h])[None, :, None] * kk).astype(np.int64)
+        diagonal = (diag_z * n_rp + diag_r) * n_theta + it0[:, None, None]
+        rho_t = np.floor((np.hypot(rho[:, None], t) - self.rho_min) / s + pad)
+        tangent_r = np.clip(rho_t, 0, n_rp - 1).astype(np.int64)[:, None, :]
+        turn = np.arctan2(t, rho[:, None])[:, None, :] * np.array([1.0, -1.0])[None, :, None]
+        tangent_t = (np.floor((theta[:, None, None] + turn) / self.theta_step) % n_theta).astype(np.int64)
+        tangent = (np.floor(fzp[:, :, :1]).astype(np.int64) * n_rp + tangent_r) * n_theta + tangent_t
+        blocked = padded[np.concatenate([tangent, diagonal], axis=1)]
         first = np.argmax(blocked, axis=2)
-        return np.where(blocked.any(axis=2), np.minimum(t[first], self.ray_range), self.ray_range)
+        out[:, 4:] = np.where(blocked.any(axis=2), np.minimum(t[first], self.ray_range), self.ray_range)
+        return out
+
+    def _padded_impassable(self, reach_mm: float) -> tuple[int, np.ndarray]:
+        """(pad, flat bool array): ``repulsive`` with ``pad`` impassable cells added on both sides
+        in z and rho, pad >= reach_mm / cell size + 2. Cached until the next change."""
+        pad = math.ceil(reach_mm / self.cell_size) + 2
+        if self._padded is None or self._padded[0] < pad:
+            padded = np.pad(self.repulsive, ((pad, pad), (pad, pad), (0, 0)), constant_values=True)
+            self._padded = (pad, padded.ravel())
+        return self._padded
+
+    def _free_runs(self) -> np.ndarray:
+        """(4, M) int: for every cell, how many free cells start there along +rho, -rho, +z, -z
+        (0 for an impassable cell; the table's edge ends a run). Cached until the next change."""
+        if self._runs is None:
+            free = ~self.repulsive
+            runs = np.zeros((4, *self.shape), dtype=np.int64)
+            for axis, offset in ((1, 0), (0, 2)):
+                size = self.shape[axis]
+                plus, minus = np.moveaxis(runs[offset], axis, 0), np.moveaxis(runs[offset + 1], axis, 0)
+                f = np.moveaxis(free, axis, 0)
+                plus[size - 1], minus[0] = f[size - 1], f[0]
+                for i in range(size - 2, -1, -1):
+                    plus[i] = np.where(f[i], plus[i + 1] + 1, 0)
+                for i in range(1, size):
+                    minus[i] = np.where(f[i], minus[i - 1] + 1, 0)
+            self._runs = runs.reshape(4, -1)
+        return self._runs
 
     # ----- EC fields and incremental updates ----------------------------------------------
     def _influence_cells(self, component: ExternalComponent, reach: float) -> np.ndarray:
@@ -295,4 +357,5 @@ class PotentialTable:
             inside, self._ec_potential[region] + self._boundary_potential[region], self.outside_value
         ).astype(np.float32)
         self._impassable[region] = ~inside | self._boundary_repulsive[region] | self._ec_repulsive[region]
+        self._runs = self._padded = None
         self._max_potential = float(self._data.max())

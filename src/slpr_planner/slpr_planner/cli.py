@@ -2,8 +2,15 @@
 
   slpr route --scene FILE --task ID [--method M] [--scenario ID] [--seed N] [--out FILE.json]
              [--rrd FILE.rrd] [--param KEY=VALUE ...]
+             [--episodes N] [--config FILE] [--set KEY=VALUE ...] [--save-model DIR]
+             [--from-model DIR] [--training-csv FILE]          (methods that train: slpr)
   slpr evaluate --scene FILE ROUTE.json [--scenario ID] [--out FILE.json]
   slpr export ROUTE.json [--scene FILE] --format stl|glb|step|csv [--out FILE]
+  slpr demo [--scene FILE] [--out DIR] [--tasks ID ...] [--episodes N] [--finetune-episodes N]
+
+Fine-tuning after a design change (Section 5.4 of the paper): route with --save-model on the
+unchanged scene, then --scenario ID --from-model DIR --episodes 100 (--episodes 0 applies the old
+policy as is). The scenario is applied before planning, so the model trains on the changed table.
 
 Exit codes: 0 done (route/evaluate: the route is a success), 1 the route is not a success,
 2 a user error (one line on stderr, no traceback).
@@ -18,6 +25,8 @@ from pathlib import Path
 import yaml
 
 USER_ERROR = 2
+REPOSITORY = Path(__file__).resolve().parents[3]
+DEFAULT_DEMO_SCENE = REPOSITORY / "configs" / "scenes" / "engine-default.yaml"
 
 
 class CliError(Exception):
@@ -35,15 +44,50 @@ def _load_environment(scene_path: str, scenario: str | None):
     return scene, environment
 
 
-def _config(pairs: list[str]) -> dict:
-    """--param KEY=VALUE pairs, values parsed as YAML scalars (numbers, booleans, strings)."""
+def _config(pairs: list[str], flag: str = "--param", dotted: bool = False) -> dict:
+    """KEY=VALUE pairs, values parsed as YAML scalars (numbers, booleans, strings, null).
+    dotted: keys are dotted hyperparameter paths (--set ppo.num_envs=32), kept as written."""
     config = {}
     for pair in pairs:
         key, sep, value = pair.partition("=")
         if not sep or not key:
-            raise CliError(f"--param expects KEY=VALUE, got '{pair}'")
-        config[key.replace("-", "_")] = yaml.safe_load(value)
+            raise CliError(f"{flag} expects KEY=VALUE, got '{pair}'")
+        config[key if dotted else key.replace("-", "_")] = yaml.safe_load(value)
     return config
+
+
+def _training_settings(args) -> dict:
+    """The planner settings of the training flags that were given (slpr's keyword names)."""
+    settings = {"episodes": args.episodes, "save_model": args.save_model,
+                "from_model": args.from_model, "training_csv": args.training_csv,
+                "config": args.config}
+    if args.set:
+        settings["overrides"] = _config(args.set, "--set", dotted=True)
+    return {key: value for key, value in settings.items() if value is not None}
+
+
+class _TrainingBar:
+    """tqdm progress bar on stderr for planners that train: episodes, best return, clean-success
+    rate (last 100 episodes) and the best clean length (table verdict) so far."""
+
+    def __init__(self) -> None:
+        self.bar = None
+
+    def __call__(self, p) -> None:
+        from tqdm import tqdm
+
+        if self.bar is None:
+            self.bar = tqdm(total=p.total_episodes, unit="ep", file=sys.stderr, dynamic_ncols=True,
+                            desc="training")
+        clean = "-" if p.best_clean_length_mm is None else f"{p.best_clean_length_mm:.0f}mm"
+        self.bar.set_postfix_str(f"best return {p.best_return:.2f}, clean "
+                                 f"{100 * p.clean_success_rate:.0f}%, best clean {clean}",
+                                 refresh=False)
+        self.bar.update(min(p.episodes, p.total_episodes) - self.bar.n)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
 
 
 def _summary(route) -> str:
@@ -58,19 +102,12 @@ def _summary(route) -> str:
             f"time {m.time_s:.2f} s")
 
 
-def _write_recording(path: str, route, environment) -> None:
-    import rerun as rr
-
+def _write_recording(rec, route, environment) -> None:
+    """Log the scene and the route (tube, samples coloured by potential) and flush the file."""
+    from slpr_env_server.recording import log_scene
     from slpr_planner.recording import log_route
 
-    rec = rr.RecordingStream("slpr")
-    rec.save(path)
-    try:
-        from slpr_env_server.recording import log_scene
-    except ImportError:  # the scene logger lands with the environment server
-        log_scene = None
-    if log_scene is not None:
-        log_scene(rec, environment)
+    log_scene(rec, environment)
     log_route(rec, route, environment)
     rec.flush()
 
@@ -80,13 +117,25 @@ def cmd_route(args) -> int:
 
     scene, environment = _load_environment(args.scene, args.scenario)
     task = scene.task(args.task)
-    config = _config(args.param)
+    config = _config(args.param) | _training_settings(args)
     if args.seed is not None:
         config["seed"] = args.seed
     planner = get_planner(args.method, **config)
-    route = run_planner(planner, task, environment, scenario=args.scenario,
-                        progress=lambda text, fraction: print(
-                            f"[{fraction:4.0%}] {text}", file=sys.stderr))
+    rec = None
+    if args.rrd:
+        from slpr_env_server.recording import open_recording
+
+        rec = open_recording("slpr", args.rrd)
+    bar = _TrainingBar()
+    progress = lambda text, fraction: print(f"[{fraction:4.0%}] {text}", file=sys.stderr)
+    if hasattr(planner, "training_progress"):  # a planner that trains: the bar instead of lines
+        planner.training_progress, progress = bar, None
+        if rec is not None:
+            planner.recording = rec  # the training curve goes into the same recording
+    try:
+        route = run_planner(planner, task, environment, scenario=args.scenario, progress=progress)
+    finally:
+        bar.close()
     text = route.to_json()
     if args.out:
         Path(args.out).write_text(text + "\n")
@@ -96,8 +145,8 @@ def cmd_route(args) -> int:
     for bend in route.extras.get("bend_table", []):
         print(f"  bend: feed {bend.feed_mm:.1f} mm, rotation {bend.rotation_deg:.1f} deg, "
               f"angle {bend.angle_deg:.1f} deg", file=sys.stderr)
-    if args.rrd:
-        _write_recording(args.rrd, route, environment)
+    if rec is not None:
+        _write_recording(rec, route, environment)
     return 0 if route.success else 1
 
 
@@ -142,6 +191,18 @@ def cmd_export(args) -> int:
     return 0
 
 
+def cmd_demo(args) -> int:
+    from slpr_planner.demo import run_demo
+
+    try:
+        rows = run_demo(Path(args.scene), Path(args.out), args.tasks, args.episodes,
+                        args.finetune_episodes)
+    except (RuntimeError, TimeoutError) as error:  # a node died or never answered: say which, keep the logs
+        print(f"slpr demo: {error} (node logs in {args.out})", file=sys.stderr)
+        return 1
+    return 0 if all(row.success for row in rows) else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     from slpr_planner.export import FORMATS
 
@@ -157,6 +218,16 @@ def build_parser() -> argparse.ArgumentParser:
     route.add_argument("--rrd", help="Rerun recording of the scene and the route")
     route.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
                        help="method setting, e.g. bend_radius=40 (repeatable)")
+    train = route.add_argument_group("methods that train (slpr)")
+    train.add_argument("--episodes", type=int, help="training episodes (default: the config's; "
+                       "0 with --from-model applies the loaded policy as is)")
+    train.add_argument("--config", help="hyperparameter YAML (default: the shipped defaults, "
+                       "configs/slpr.yaml; the paper's Table 1: configs/slpr-paper.yaml)")
+    train.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                       help="hyperparameter override, dotted, e.g. ppo.num_envs=64 (repeatable)")
+    train.add_argument("--save-model", metavar="DIR", help="write the trained model here")
+    train.add_argument("--from-model", metavar="DIR", help="start from this model (fine-tuning)")
+    train.add_argument("--training-csv", metavar="FILE", help="write the training curve as CSV")
     route.set_defaults(run=cmd_route)
     evaluate = sub.add_parser("evaluate", help="re-evaluate a route JSON on a scene")
     evaluate.add_argument("route", help="route JSON file")
@@ -170,20 +241,40 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("--format", required=True, choices=FORMATS)
     export.add_argument("--out", help="output file (default: ROUTE with the format's suffix)")
     export.set_defaults(run=cmd_export)
+    demo = sub.add_parser("demo", help="run the ROS service on a scene, publish its scenarios, "
+                          "print the results table")
+    demo.add_argument("--scene", default=str(DEFAULT_DEMO_SCENE),
+                      help="scene YAML file (default: configs/scenes/engine-default.yaml)")
+    demo.add_argument("--out", default="results/demo", help="output folder (default: results/demo)")
+    demo.add_argument("--tasks", nargs="+", metavar="ID", help="task ids (default: all)")
+    demo.add_argument("--episodes", type=int, default=0,
+                      help="training episodes per task (default 0: the planner's config)")
+    demo.add_argument("--finetune-episodes", type=int, default=100,
+                      help="fine-tuning episodes after each scenario (default 100)")
+    demo.set_defaults(run=cmd_demo)
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
+def _user_errors() -> tuple[type[Exception], ...]:
+    """The exception types that are user mistakes (one line, exit 2). A model-file error is one
+    only once the agent is loaded, so `slpr evaluate` never imports torch just to name it."""
     from slpr_planner.export import ExportError
     from slpr_planner.planners.base import PlannerConfigError
+    from slpr_planner.rl.config import ConfigError
     from slpr_planner.route import RouteFileError
     from slpr_env_server.errors import SceneError
 
+    errors = (CliError, RouteFileError, ExportError, PlannerConfigError, SceneError, ConfigError,
+              OSError)
+    agent = sys.modules.get("slpr_planner.rl.agent")
+    return errors + ((agent.CheckpointError,) if agent is not None else ())
+
+
+def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.run(args)
-    except (CliError, RouteFileError, ExportError, PlannerConfigError, SceneError,
-            OSError) as exc:
+    except _user_errors() as exc:  # evaluated only when an exception arrives
         print(f"slpr {args.command}: error: {exc}", file=sys.stderr)
         return USER_ERROR
 

@@ -96,11 +96,19 @@ class PolishConfig:
 
     enabled: polish at all. max_evaluations: Powell's budget of route evaluations.
     violation_penalty_mm: length penalty per table violation sample (mm), far above any gain.
+    drop_points: then remove free control points one at a time while the re-polished route stays
+      valid (exact check) and within drop_tolerance (relative) of the length before the removal:
+      fewer control points is fewer bends to make (manufacturability). drop_tries: removals tried
+      per round (cheapest first); drop_evaluations: Powell's budget per try.
     """
 
     enabled: bool = True
     max_evaluations: int = 3000
     violation_penalty_mm: float = 1000.0
+    drop_points: bool = True
+    drop_tolerance: float = 0.02
+    drop_tries: int = 3
+    drop_evaluations: int = 1500
 
 
 @dataclass(frozen=True)
