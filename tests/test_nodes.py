@@ -261,3 +261,43 @@ def test_burst_of_valid_and_invalid_updates(tmp_path, env_server):
     verdict = judged_route(mirror.environment, scene.task("free-short"), saved.curve, saved.method)
     assert verdict.success, verdict.message
     assert verdict.metrics.length == pytest.approx(route_msg.length * 1000.0, rel=1e-9)
+
+
+def crossing_task():
+    """A task across free-short's straight route: from theta -15 to +15 deg at z 200 mm, rho 360 mm."""
+    from slpr_env_server.scene import TaskSpec
+
+    a = np.radians(15.0)
+    start = (360 * np.cos(-a), 360 * np.sin(-a), 200.0)
+    target = (360 * np.cos(a), 360 * np.sin(a), 200.0)
+    tangent = lambda t: (-np.sin(t), np.cos(t), 0.0)  # +theta direction
+    return TaskSpec.model_validate({"id": "crossing", "diameter": 19.0,
+                                    "start": {"point": start, "direction": tangent(-a)},
+                                    "target": {"point": target, "direction": tangent(a)}})
+
+
+def test_registered_pipes_keep_later_pipes_apart(tmp_path, env_server):
+    from slpr_msgs.msg import ObstacleSet
+
+    from slpr_planner.messages import pipes_from_msg
+    from slpr_planner.route import Route
+
+    scene = load_scene(SCENE)
+    with process(planner_command(tmp_path, register_pipes="true")) as planner, ros_node("user") as (node, ex):
+        graph = Graph(node, ex)
+        states: list[ObstacleSet] = []
+        node.create_subscription(ObstacleSet, "/slpr/obstacles", lambda m: states.append(m), LATCHED)
+        first, _ = graph.route_via_action(scene.task("free-short"))
+        assert first.success, first.message
+        assert graph.wait(lambda: states and "pipe:free-short" in pipes_from_msg(states[-1]), 30.0,
+                          env_server, planner), "the routed pipe was not registered with the env_server"
+        second, _ = graph.route_via_action(crossing_task())
+        assert second.success, second.message
+        assert env_server.poll() is None and planner.poll() is None
+    first_axis = Route.from_json(tmp_path / "models" / "free-short" / "route.json").curve.sample_by_arc_length(1.0)
+    second_axis = Route.from_json(tmp_path / "models" / "crossing" / "route.json").curve.sample_by_arc_length(1.0)
+    gaps = np.linalg.norm(first_axis[:, None, :] - second_axis[None, :, :], axis=2)
+    assert gaps.min() >= 19.0, f"the pipes interfere: axes {gaps.min():.1f} mm apart, need >= 19 mm"
+    # Without the registered pipe the shortest crossing route runs straight through the first pipe.
+    chord_gap = np.linalg.norm(np.array([360.0 * np.cos(np.radians(15.0)), 0.0]) - np.array([360.0, 0.0]))
+    assert chord_gap < 19.0

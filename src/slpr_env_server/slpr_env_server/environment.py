@@ -133,9 +133,23 @@ class EngineEnvironment:
             raise SceneError("pipe update", f"add {pipe_id!r}", str(error)) from None
         self._set(pipe)
 
+    def modify_pipe(self, pipe_id: str, centerline: np.ndarray, diameter: float) -> None:
+        """Replace a registered pipe's centreline and diameter (one change, one version)."""
+        self.pipe(pipe_id)
+        try:
+            pipe = RoutedPipe(pipe_id, centerline, diameter)
+        except ValueError as error:
+            raise SceneError("pipe update", f"modify {pipe_id!r}", str(error)) from None
+        self._set(pipe)
+
+    def pipe(self, pipe_id: str) -> RoutedPipe:
+        component = self._components.get(pipe_id)
+        if component is None or component.kind != "pipe":
+            raise SceneError("pipe update", f"id {pipe_id!r}", f"no such pipe; known: {', '.join(self.pipe_ids()) or 'none'}")
+        return component
+
     def remove_pipe(self, pipe_id: str) -> None:
-        if pipe_id not in self._components or self._components[pipe_id].kind != "pipe":
-            raise SceneError("pipe update", f"remove {pipe_id!r}", f"no such pipe; known: {', '.join(self.pipe_ids()) or 'none'}")
+        self.pipe(pipe_id)
         self._remove(pipe_id)
 
     # ----- internals --------------------------------------------------------------------------

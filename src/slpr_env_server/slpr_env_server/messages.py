@@ -97,12 +97,31 @@ def obstacle_from_msg(msg: Obstacle, key: str = "obstacle") -> ObstacleSpec:
             first = error.errors()[0]
             raise _reject(f"{key}.{format_loc(first['loc'])}", first["msg"].removeprefix("Value error, ")) from None
     else:
-        raise _reject(f"{key}.geometry", f"must be MESH=1 or PRIMITIVE=2, got {msg.geometry}")
+        raise _reject(f"{key}.geometry", f"must be MESH=1, PRIMITIVE=2 or PIPE=3, got {msg.geometry}")
     try:
         spec.to_mesh()
     except ValueError as error:
         raise _reject(f"{key}.{spec.kind}", str(error)) from None
     return spec
+
+
+def pipe_from_msg(msg: Obstacle, key: str = "obstacle") -> tuple[np.ndarray, float]:
+    """(centreline (N,3) mm, outer diameter mm) of a PIPE obstacle; SceneError naming the field."""
+    if not msg.id.strip():
+        raise _reject(f"{key}.id", "must not be empty")
+    if len(msg.centerline) < 2:
+        raise _reject(f"{key}.centerline", f"needs at least 2 points, got {len(msg.centerline)}")
+    centerline = _finite(np.array([[p.x, p.y, p.z] for p in msg.centerline], dtype=float), f"{key}.centerline")
+    if not (math.isfinite(msg.diameter) and msg.diameter > 0.0):
+        raise _reject(f"{key}.diameter", f"must be a positive number of metres, got {msg.diameter}")
+    return centerline * MM_PER_M, msg.diameter * MM_PER_M
+
+
+def pipe_to_msg(pipe_id: str, centerline: np.ndarray, diameter: float) -> Obstacle:
+    """A PIPE obstacle message from a centreline (N,3) mm and a diameter mm."""
+    points = np.asarray(centerline, dtype=float) / MM_PER_M
+    return Obstacle(id=pipe_id, geometry=Obstacle.PIPE, diameter=float(diameter) / MM_PER_M,
+                    centerline=[Point(x=float(x), y=float(y), z=float(z)) for x, y, z in points])
 
 
 def check_operation(update: ObstacleUpdate) -> str:

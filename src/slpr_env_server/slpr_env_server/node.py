@@ -16,7 +16,7 @@ from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-from slpr_msgs.msg import EnvironmentEvent, ObstacleSet, ObstacleUpdate, PotentialTable
+from slpr_msgs.msg import EnvironmentEvent, Obstacle, ObstacleSet, ObstacleUpdate, PotentialTable
 
 from slpr_env_server import messages
 from slpr_env_server.environment import EngineEnvironment
@@ -98,20 +98,30 @@ class EnvServer(Node):
             self.publish_state(changed)
 
     def _apply(self, update: ObstacleUpdate) -> tuple[bool, str]:
+        env, obstacle = self.environment, update.obstacle
         try:
             operation = messages.check_operation(update)
             if operation == "REMOVE":
-                self.environment.remove_obstacle(update.obstacle.id)
-            else:
-                spec = messages.obstacle_from_msg(update.obstacle)
-                if operation == "ADD":
-                    self.environment.add_obstacle(spec)
+                if obstacle.id in env.pipe_ids():
+                    env.remove_pipe(obstacle.id)
                 else:
-                    self.environment.modify_obstacle(spec)
+                    env.remove_obstacle(obstacle.id)
+            elif obstacle.geometry == Obstacle.PIPE:
+                centerline, diameter = messages.pipe_from_msg(obstacle)
+                if operation == "ADD":
+                    env.add_pipe(obstacle.id, centerline, diameter)
+                else:
+                    env.modify_pipe(obstacle.id, centerline, diameter)
+            else:
+                spec = messages.obstacle_from_msg(obstacle)
+                if operation == "ADD":
+                    env.add_obstacle(spec)
+                else:
+                    env.modify_obstacle(spec)
         except SceneError as error:
-            self.get_logger().warning(f"rejected update of {update.obstacle.id!r}: {error}")
+            self.get_logger().warning(f"rejected update of {obstacle.id!r}: {error}")
             return False, str(error)
-        self.get_logger().info(f"{operation} {update.obstacle.id!r}: version {self.environment.version}")
+        self.get_logger().info(f"{operation} {obstacle.id!r}: version {env.version}")
         return True, ""
 
     def _apply_scenario(self, scenario_id: str) -> tuple[list[str], str]:
@@ -143,6 +153,7 @@ class EnvServer(Node):
         env = self.environment
         obstacles = [messages.obstacle_to_msg(i, env.obstacle_mesh(i), env.obstacle(i).attractive)
                      for i in env.obstacle_ids()]
+        obstacles += [messages.pipe_to_msg(i, env.pipe(i).centerline, env.pipe(i).diameter) for i in env.pipe_ids()]
         self.obstacles_pub.publish(messages.obstacle_set_to_msg(env.version, obstacles, self.frame_id, stamp))
         for diameter in self.diameters:
             self.table_pub.publish(messages.table_to_msg(env.table(diameter), env.version, self.frame_id, stamp))

@@ -22,6 +22,7 @@ CASING_COLOR = (150, 150, 160, 255)
 NACELLE_COLOR = (120, 160, 200, 60)
 OBSTACLE_COLOR = (200, 90, 60, 255)
 ATTRACTIVE_COLOR = (80, 170, 90, 255)
+PIPE_COLOR = (90, 90, 220, 255)
 
 
 def revolution_surface(layout: LayoutSpace, radius) -> tuple[np.ndarray, np.ndarray]:
@@ -87,14 +88,23 @@ def open_recording(application_id: str, path) -> rr.RecordingStream:
 def log_environment_version(
     rec: rr.RecordingStream, environment: EngineEnvironment, changed_ids, version: int | None = None
 ) -> None:
-    """Log the obstacles a change touched at ``version`` (default the environment's own):
-    the new mesh of each that still exists, a clear for each that was removed."""
-    current = set(environment.obstacle_ids())
-    for obstacle_id in changed_ids:
-        if obstacle_id in current:
-            log_obstacle(rec, environment, obstacle_id, version=version)
+    """Log the ECs a change touched at ``version`` (default the environment's own): the new
+    geometry of each obstacle or registered pipe that still exists, a clear for each removed one."""
+    obstacles, pipes = set(environment.obstacle_ids()), set(environment.pipe_ids())
+    for component_id in changed_ids:
+        if component_id in obstacles:
+            log_obstacle(rec, environment, component_id, version=version)
+        elif component_id in pipes:
+            log_pipe(rec, environment, component_id, version=version)
         else:
-            log_removed_obstacle(rec, environment, obstacle_id, version=version)
+            log_removed_obstacle(rec, environment, component_id, version=version)
+
+
+def log_pipe(rec: rr.RecordingStream, environment: EngineEnvironment, pipe_id: str, version: int | None = None) -> None:
+    """A registered pipe (rule target ``pipes``) as a tube of its diameter at ``engine/pipes/<id>``."""
+    rec.set_time("env_version", sequence=environment.version if version is None else version)
+    pipe = environment.pipe(pipe_id)
+    rec.log(f"engine/pipes/{pipe_id}", rr.LineStrips3D([pipe.centerline], radii=[pipe.diameter / 2], colors=[PIPE_COLOR]))
 
 
 def log_obstacle(
@@ -121,9 +131,10 @@ def log_obstacle(
 def log_removed_obstacle(
     rec: rr.RecordingStream, environment: EngineEnvironment, obstacle_id: str, version: int | None = None
 ) -> None:
-    """Clear a removed obstacle from ``version`` (default: the current one) on."""
+    """Clear a removed obstacle (or registered pipe) from ``version`` (default: the current one) on."""
     rec.set_time("env_version", sequence=environment.version if version is None else version)
     rec.log(f"engine/obstacles/{obstacle_id}", rr.Clear(recursive=True))
+    rec.log(f"engine/pipes/{obstacle_id}", rr.Clear(recursive=True))
 
 
 def log_ports(rec: rr.RecordingStream, task: TaskSpec) -> None:

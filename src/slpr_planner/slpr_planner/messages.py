@@ -7,10 +7,11 @@ import trimesh
 from geometry_msgs.msg import Point, PoseStamped
 from nav_msgs.msg import Path as PathMsg
 from pydantic import ValidationError
-from slpr_msgs.msg import ObstacleSet, PipeRoute, PipeTask, Port
+from slpr_msgs.msg import Obstacle, ObstacleSet, ObstacleUpdate, PipeRoute, PipeTask, Port
 from visualization_msgs.msg import Marker, MarkerArray
 
 from slpr_env_server.errors import SceneError
+from slpr_env_server.messages import pipe_to_msg
 from slpr_env_server.scene import TaskSpec, format_loc
 from slpr_planner.route import Route
 
@@ -52,13 +53,28 @@ def task_to_msg(task: TaskSpec) -> PipeTask:
 
 
 def obstacles_from_msg(msg: ObstacleSet) -> dict[str, tuple[trimesh.Trimesh, bool]]:
-    """The obstacle set as id -> (mesh in mm, attractive), in the env_server's order."""
+    """The set's obstacles as id -> (mesh in mm, attractive), in the env_server's order."""
     out = {}
     for obstacle in msg.obstacles:
+        if obstacle.geometry == Obstacle.PIPE:
+            continue
         vertices = np.array([[v.x, v.y, v.z] for v in obstacle.mesh.vertices], dtype=float) * MM_PER_M
         faces = np.array([list(t.vertex_indices) for t in obstacle.mesh.triangles], dtype=np.int64)
         out[obstacle.id] = (trimesh.Trimesh(vertices, faces, process=False), bool(obstacle.attractive))
     return out
+
+
+def pipes_from_msg(msg: ObstacleSet) -> dict[str, tuple[np.ndarray, float]]:
+    """The set's registered pipes as id -> (centreline (N,3) mm, outer diameter mm)."""
+    return {o.id: (np.array([[p.x, p.y, p.z] for p in o.centerline], dtype=float) * MM_PER_M, o.diameter * MM_PER_M)
+            for o in msg.obstacles if o.geometry == Obstacle.PIPE}
+
+
+def pipe_update(operation: int, pipe_id: str, centerline_mm: np.ndarray, diameter_mm: float, frame_id: str):
+    """The ObstacleUpdate that registers (ADD/MODIFY) a routed pipe with the env_server."""
+    update = ObstacleUpdate(operation=operation, obstacle=pipe_to_msg(pipe_id, centerline_mm, diameter_mm))
+    update.header.frame_id = frame_id
+    return update
 
 
 def path_msg(route: Route, frame_id: str, stamp) -> PathMsg:

@@ -23,12 +23,12 @@ from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from slpr_msgs.action import RoutePipe
-from slpr_msgs.msg import ObstacleSet, PipeRoute
+from slpr_msgs.msg import ObstacleSet, ObstacleUpdate, PipeRoute
 from visualization_msgs.msg import MarkerArray
 
 from slpr_env_server.environment import EngineEnvironment
 from slpr_env_server.errors import SceneError
-from slpr_env_server.node import DEFAULT_SCENE, TOPIC_OBSTACLES
+from slpr_env_server.node import DEFAULT_SCENE, TOPIC_OBSTACLES, TOPIC_UPDATES
 from slpr_env_server.scene import load_scene
 from slpr_planner import messages
 from slpr_planner.route import Route
@@ -69,6 +69,8 @@ class PlannerNode(Node):
         tasks = p("tasks", [""], "subset of the scene's tasks to route on start; empty = all")
         self.frame_id = p("frame_id", "engine", "frame of every message")
         seed = p("seed", 0, "random seed of the training runs")
+        self.register_pipes = p("register_pipes", False,
+                                "register each routed pipe with env_server as an EC (rule target `pipes`)")
 
         self.scene = load_scene(scene_path)
         environment = EngineEnvironment.from_scene(self.scene)
@@ -80,6 +82,7 @@ class PlannerNode(Node):
 
         self.routes_pub = self.create_publisher(PipeRoute, TOPIC_ROUTES, latched(100))
         self.markers_pub = self.create_publisher(MarkerArray, TOPIC_MARKERS, latched(1))
+        self.updates_pub = self.create_publisher(ObstacleUpdate, TOPIC_UPDATES, 100)
         self.path_pubs: dict[str, object] = {}
         self.jobs: queue.Queue = queue.Queue()
         self.latest_state: ObstacleSet | None = None
@@ -185,7 +188,8 @@ class PlannerNode(Node):
             state, self.latest_state = self.latest_state, None
         if state is None:
             return  # an older queued sync already applied the newest state
-        change = self.service.sync(messages.obstacles_from_msg(state), int(state.version))
+        change = self.service.sync(messages.obstacles_from_msg(state), int(state.version),
+                                   messages.pipes_from_msg(state))
         self.get_logger().info(f"environment version {state.version}: changed {change.changed_ids or 'nothing'}")
         if self.recording is not None:
             from slpr_env_server import recording
@@ -226,9 +230,20 @@ class PlannerNode(Node):
             self.path_pubs[topic] = self.create_publisher(PathMsg, topic, latched(1))
         self.path_pubs[topic].publish(messages.path_msg(route, self.frame_id, stamp))
         self.markers_pub.publish(messages.markers_msg(list(self.service.routes.values()), self.frame_id, stamp))
+        if self.register_pipes and route.success and self.service.routes.get(route.task) is route:
+            self._register_pipe(route.task)
         status = "ok" if route.success else f"FAILED: {route.message}"
         length = f"{route.metrics.length:.1f} mm" if route.metrics else "-"
         self.get_logger().info(f"route {route.task} ({route.method}) v{self.service.version}: {length} {status}")
+
+
+    def _register_pipe(self, task_id: str) -> None:
+        registered = self.service.register_pipe(task_id)
+        if registered is None:
+            return
+        pipe_id, is_new, centerline, diameter = registered
+        operation = ObstacleUpdate.ADD if is_new else ObstacleUpdate.MODIFY
+        self.updates_pub.publish(messages.pipe_update(operation, pipe_id, centerline, diameter, self.frame_id))
 
 
 def main(args: list[str] | None = None) -> None:

@@ -11,7 +11,8 @@ exact mesh check (evaluation.judged_route) passed on the current environment.
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -25,6 +26,8 @@ from slpr_planner.exact_check import mesh_signed_distance
 from slpr_planner.planners import get_planner, run_planner
 from slpr_planner.route import Route, RouteFileError
 
+PIPE_PREFIX = "pipe:"  # id of a routed pipe registered as an EC: pipe:<task id>
+PIPE_SAMPLE_MM = 5.0
 ROUTE_FILE = "route.json"
 TASK_FILE = "task.json"
 MESH_MATCH_MM = 1e-6  # vertices closer than this count as the same mesh (m <-> mm round trips)
@@ -55,6 +58,11 @@ def _same_mesh(a: trimesh.Trimesh, b: trimesh.Trimesh) -> bool:
             and bool(np.allclose(a.vertices, b.vertices, atol=MESH_MATCH_MM, rtol=0.0)))
 
 
+def _same_pipe(pipe, centerline: np.ndarray, diameter: float) -> bool:
+    return (pipe.centerline.shape == np.shape(centerline) and abs(pipe.diameter - diameter) < MESH_MATCH_MM
+            and bool(np.allclose(pipe.centerline, centerline, atol=MESH_MATCH_MM, rtol=0.0)))
+
+
 class RoutingService:
     """Routes tasks on a mirrored environment and re-routes them when it changes."""
 
@@ -75,10 +83,24 @@ class RoutingService:
         self.restored: set[str] = set()
 
     # ----- the environment mirror ---------------------------------------------------------
-    def sync(self, obstacles: dict[str, tuple[trimesh.Trimesh, bool]], version: int) -> EnvironmentChange:
-        """Make the local environment hold exactly `obstacles` (id -> (mesh mm, attractive))."""
+    def sync(self, obstacles: dict[str, tuple[trimesh.Trimesh, bool]], version: int,
+             pipes: dict[str, tuple[np.ndarray, float]] | None = None) -> EnvironmentChange:
+        """Make the local environment hold exactly `obstacles` (id -> (mesh mm, attractive)) and
+        registered `pipes` (id -> (centreline mm, diameter mm))."""
         env = self.environment
         change = EnvironmentChange(version=version)
+        for pipe_id, (centerline, diameter) in (pipes or {}).items():
+            if pipe_id not in env.pipe_ids():
+                env.add_pipe(pipe_id, centerline, diameter)
+            elif not _same_pipe(env.pipe(pipe_id), centerline, diameter):
+                env.modify_pipe(pipe_id, centerline, diameter)
+            else:
+                continue
+            change.changed_ids.append(pipe_id)
+        for pipe_id in env.pipe_ids():
+            if pipe_id not in (pipes or {}):
+                env.remove_pipe(pipe_id)
+                change.changed_ids.append(pipe_id)
         for obstacle_id in env.obstacle_ids():
             if obstacle_id not in obstacles:
                 change.previous_meshes[obstacle_id] = env.obstacle_mesh(obstacle_id)
@@ -122,7 +144,8 @@ class RoutingService:
             if task_dir is not None:
                 options["save_model"] = str(task_dir)
         planner = get_planner(method, **options)
-        route = run_planner(planner, task, self.environment, cancel_checker=cancel_checker, progress=progress)
+        with self._without_own_pipe(task.id):
+            route = run_planner(planner, task, self.environment, cancel_checker=cancel_checker, progress=progress)
         self.tasks[task.id] = task
         if route.success:
             self.routes[task.id] = route
@@ -153,8 +176,7 @@ class RoutingService:
             return None
         self.tasks[task.id] = task
         if saved.curve is not None:
-            rejudged = judged_route(self.environment, task, saved.curve, saved.method,
-                                    free_control_points=saved.metrics.control_points if saved.metrics else None)
+            rejudged = self._judge(task, saved)
             if rejudged.success:
                 self.routes[task.id] = rejudged
                 self.restored.add(task.id)
@@ -166,6 +188,42 @@ class RoutingService:
     def is_restored(self, task_id: str) -> bool:
         """Whether the remembered route of task_id came from disk rather than from a plan this run."""
         return task_id in self.restored
+
+    # ----- multi-pipe routing -------------------------------------------------------------
+    @contextmanager
+    def _without_own_pipe(self, task_id: str) -> Iterator[None]:
+        """A task's own registered pipe is not an obstacle to itself: lift it while planning or judging."""
+        pipe_id = PIPE_PREFIX + task_id
+        if pipe_id not in self.environment.pipe_ids():
+            yield
+            return
+        pipe = self.environment.pipe(pipe_id)
+        self.environment.remove_pipe(pipe_id)
+        try:
+            yield
+        finally:
+            self.environment.add_pipe(pipe_id, pipe.centerline, pipe.diameter)
+
+    def _judge(self, task: TaskSpec, route: Route) -> Route:
+        with self._without_own_pipe(task.id):
+            return judged_route(self.environment, task, route.curve, route.method,
+                                free_control_points=route.metrics.control_points if route.metrics else None)
+
+    def register_pipe(self, task_id: str) -> tuple[str, bool, np.ndarray, float] | None:
+        """Make task_id's route an EC locally (later pipes keep clearance from it at once);
+        (pipe id, whether it is new, centreline mm, diameter mm) for the env_server update, or
+        None when the registered pipe already is this route (nothing to tell anyone)."""
+        route = self.routes[task_id]
+        pipe_id = PIPE_PREFIX + task_id
+        centerline = route.curve.sample_by_arc_length(PIPE_SAMPLE_MM)
+        is_new = pipe_id not in self.environment.pipe_ids()
+        if is_new:
+            self.environment.add_pipe(pipe_id, centerline, route.diameter)
+        elif _same_pipe(self.environment.pipe(pipe_id), centerline, route.diameter):
+            return None
+        else:
+            self.environment.modify_pipe(pipe_id, centerline, route.diameter)
+        return pipe_id, is_new, centerline, route.diameter
 
     # ----- reacting to change -------------------------------------------------------------
     def _near(self, route: Route, meshes: dict[str, trimesh.Trimesh], diameter: float) -> list[str]:
@@ -179,8 +237,7 @@ class RoutingService:
         decisions = {}
         for task_id, route in self.routes.items():
             task = self.tasks[task_id]
-            rejudged = judged_route(self.environment, task, route.curve, route.method,
-                                    free_control_points=route.metrics.control_points if route.metrics else None)
+            rejudged = self._judge(task, route)
             if not rejudged.success:
                 decisions[task_id] = RerouteDecision(task_id, "fine-tuned", f"now invalid: {rejudged.message}")
                 continue
