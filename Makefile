@@ -4,5 +4,8 @@
 setup:
 	@bash scripts/setup.sh
 
+demo: setup
+	.venv/bin/slpr demo
+
 test: setup
 	.venv/bin/python -m pytest

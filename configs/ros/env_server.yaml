@@ -1,0 +1,10 @@
+# Parameters of `env_server` (ros2 run slpr_env_server env_server --ros-args --params-file configs/ros/env_server.yaml).
+# Paths are relative to the working directory the node is started from.
+env_server:
+  ros__parameters:
+    scene: configs/scenes/engine-default.yaml   # scene YAML (mm)
+    frame_id: engine
+    cell_size: 0.0        # mm; 0 = the pipe diameter (the paper's choice)
+    rrd: ""               # Rerun recording; empty = none
+    coalesce_s: 0.05      # updates arriving within this period are applied and published as one batch
+    scenario: ""          # set (here or at run time) to a scenario id of the scene to apply it

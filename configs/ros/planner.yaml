@@ -1,0 +1,13 @@
+# Parameters of `planner` (ros2 run slpr_planner planner --ros-args --params-file configs/ros/planner.yaml).
+planner:
+  ros__parameters:
+    scene: configs/scenes/engine-default.yaml   # the same scene file as env_server's (task list, rules)
+    method: slpr            # default method for goals that name none
+    model_dir: results/models   # each task's model and route; empty = not saved
+    rrd: results/planner.rrd
+    route_on_start: true    # route every task (or `tasks`) once the first environment state arrives
+    tasks: [""]             # subset of task ids; [""] = all
+    episodes: 0             # training episodes for a new route; 0 = configs/slpr.yaml's
+    finetune_episodes: 100  # after a change (Section 5.4)
+    seed: 0
+    frame_id: engine
