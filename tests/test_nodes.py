@@ -16,7 +16,7 @@ from rclpy.action import ActionClient
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from shape_msgs.msg import Mesh, MeshTriangle, SolidPrimitive
 from slpr_msgs.action import RoutePipe
-from slpr_msgs.msg import EnvironmentEvent, Obstacle, ObstacleUpdate, PipeRoute
+from slpr_msgs.msg import EnvironmentEvent, Obstacle, ObstacleUpdate, PipeRoute, PipeTask
 
 from ros_support import process, ros_node, spin_until
 from slpr_env_server.messages import scenario_updates
@@ -63,11 +63,13 @@ class Graph:
         mine = [r for r in self.routes if r.task_id == task_id]
         return mine[-1] if mine else None
 
-    def route_via_action(self, task, timeout_s: float = 120.0):
+    def route_via_action(self, task, timeout_s: float = 120.0, method: str = "slpr"):
+        """Send a RoutePipe goal (a TaskSpec, or a PipeTask message as is); (route, feedback)."""
         client = ActionClient(self.node, RoutePipe, "/slpr/route_pipe")
         assert client.wait_for_server(timeout_sec=60.0), "planner's action server never came up"
         feedback: list = []
-        goal = RoutePipe.Goal(task=task_to_msg(task), method="slpr", episodes=EPISODES)
+        task_msg = task if isinstance(task, PipeTask) else task_to_msg(task)
+        goal = RoutePipe.Goal(task=task_msg, method=method, episodes=EPISODES)
         for _ in range(3):  # a request sent while discovery is still matching endpoints can be lost
             sent = client.send_goal_async(goal, feedback_callback=lambda f: feedback.append(f.feedback))
             if spin_until(self.executor, sent.done, 20.0):
@@ -130,6 +132,17 @@ def test_route_block_reject_and_reroute(tmp_path, env_server):
         assert route.path.poses and route.length > 0.29  # metres: a 300 mm straight run at least
         assert feedback and feedback[-1].total_episodes == EPISODES
         assert max(f.episode for f in feedback) <= EPISODES
+
+        # Bad goals get a failed result with the reason; the planner stays up.
+        nan_goal = task_to_msg(scene.task("free-short"))
+        nan_goal.start.position.x = math.nan
+        in_obstacle = task_to_msg(scene.task("around-block"))
+        in_obstacle.target.position.z = 0.2  # the centre of obstacle `block`
+        for bad_task, expected in ((nan_goal, "finite"), (in_obstacle, "target")):
+            failed, _ = graph.route_via_action(bad_task)
+            assert not failed.success and expected in failed.message, failed.message
+        unknown, _ = graph.route_via_action(scene.task("free-short"), method="no-such-method")
+        assert not unknown.success and unknown.message.startswith("UnknownMethod"), unknown.message
 
         # Invalid updates: each rejected with a reason, the version does not move, nodes stay up.
         bad = invalid_updates()

@@ -23,7 +23,7 @@ from slpr_env_server.environment import EngineEnvironment
 from slpr_env_server.scene import ObstacleSpec, TaskSpec
 from slpr_planner.evaluation import judged_route
 from slpr_planner.exact_check import mesh_signed_distance
-from slpr_planner.planners import get_planner, run_planner
+from slpr_planner.planners import RoutingError, get_planner, run_planner
 from slpr_planner.route import Route, RouteFileError
 
 PIPE_PREFIX = "pipe:"  # id of a routed pipe registered as an EC: pipe:<task id>
@@ -143,7 +143,11 @@ class RoutingService:
             task_dir = self.task_dir(task.id)
             if task_dir is not None:
                 options["save_model"] = str(task_dir)
-        planner = get_planner(method, **options)
+        try:
+            planner = get_planner(method, **options)
+        except RoutingError as error:  # unknown method or bad options: the caller's mistake
+            return Route(task=task.id, method=method, scene=self.environment.scene.name, diameter=task.diameter,
+                         success=False, message=f"{type(error).__name__}: {error}")
         with self._without_own_pipe(task.id):
             route = run_planner(planner, task, self.environment, cancel_checker=cancel_checker, progress=progress)
         self.tasks[task.id] = task
