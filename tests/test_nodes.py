@@ -314,3 +314,26 @@ def test_registered_pipes_keep_later_pipes_apart(tmp_path, env_server):
     # Without the registered pipe the shortest crossing route runs straight through the first pipe.
     chord_gap = np.linalg.norm(np.array([360.0 * np.cos(np.radians(15.0)), 0.0]) - np.array([360.0, 0.0]))
     assert chord_gap < 19.0
+
+
+def test_cancel_a_long_training_goal(tmp_path, env_server):
+    from action_msgs.msg import GoalStatus
+
+    scene = load_scene(SCENE)
+    with process(planner_command(tmp_path)) as planner, ros_node("user") as (node, executor):
+        client = ActionClient(node, RoutePipe, "/slpr/route_pipe")
+        assert client.wait_for_server(timeout_sec=60.0)
+        feedback: list = []
+        goal = RoutePipe.Goal(task=task_to_msg(scene.task("around-block")), method="slpr", episodes=1_000_000)
+        sent = client.send_goal_async(goal, feedback_callback=lambda f: feedback.append(f.feedback))
+        assert spin_until(executor, sent.done, 30.0) and sent.result().accepted
+        assert spin_until(executor, lambda: bool(feedback), 60.0), "no feedback while training"
+        cancel = sent.result().cancel_goal_async()
+        assert spin_until(executor, cancel.done, 10.0)
+        result = sent.result().get_result_async()
+        assert spin_until(executor, result.done, 30.0), "training did not stop after the cancel"
+        assert result.result().status == GoalStatus.STATUS_CANCELED
+        route = result.result().result.route
+        assert not route.success and "cancel" in route.message.lower(), route.message
+        assert feedback[-1].episode < 1_000_000
+        assert planner.poll() is None

@@ -47,11 +47,13 @@ def latched(depth: int) -> QoSProfile:
 
 @dataclass
 class RouteJob:
+    """One RoutePipe goal on its way through the worker; `done` is set once `result` is."""
+
     task: object
     method: str
     episodes: int | None
-    goal_handle: object | None = None
-    done: threading.Event | None = None
+    goal_handle: object
+    done: threading.Event
     result: Route | None = None
 
 
@@ -164,23 +166,21 @@ class PlannerNode(Node):
                                        diameter=job.task.diameter, success=False,
                                        message=f"internal error: {type(error).__name__}: {error}")
             finally:
-                if isinstance(job, RouteJob) and job.done is not None:
+                if isinstance(job, RouteJob):
                     job.done.set()
 
     def _route(self, job: RouteJob) -> None:
         handle = job.goal_handle
 
         def feedback(progress) -> None:
-            if handle is None:
-                return
             handle.publish_feedback(RoutePipe.Feedback(
                 episode=int(progress.episodes), total_episodes=int(progress.total_episodes),
                 best_return=float(progress.best_return),
                 best_length=float(progress.best_clean_length_mm or 0.0) / MM_PER_M))
 
-        cancel = (lambda: handle.is_cancel_requested) if handle is not None else (lambda: False)
         job.result = self.service.route(job.task, method=job.method, episodes=job.episodes,
-                                        training_progress=feedback, cancel_checker=cancel)
+                                        training_progress=feedback,
+                                        cancel_checker=lambda: handle.is_cancel_requested)
         self.publish(job.result)
 
     def _sync(self) -> None:
