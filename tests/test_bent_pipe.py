@@ -1,4 +1,6 @@
 """Constant-curvature pipes: exact arcs, port tangency, bend radius, bend table, the bent method."""
+from pathlib import Path
+
 import numpy as np
 import pytest
 from slpr_env_server.environment import EngineEnvironment
@@ -6,7 +8,9 @@ from slpr_env_server.scene import load_scene
 
 from slpr_planner.bent_pipe import BendGeometryError, bend_points_from_curve, bend_table, \
     bent_curve
-from slpr_planner.planners import get_planner, run_planner
+from slpr_planner.planners import PlannerConfigError, get_planner, run_planner
+
+REPO = Path(__file__).resolve().parents[1]
 
 SQUARE = np.array([[0, 0, 0], [100, 0, 0], [100, 100, 0], [100, 100, 100.0]])
 
@@ -77,3 +81,95 @@ def test_bent_method_routes_around_an_obstacle_tangent_to_both_ports(tmp_path):
     tangents = curve.derivative([0.0, 1.0])
     tangents /= np.linalg.norm(tangents, axis=1, keepdims=True)
     np.testing.assert_allclose(tangents, [[0, 0, 1], [0, 0, -1]], atol=1e-9)
+
+
+def test_a_straight_polyline_is_a_straight_tube():
+    curve = bent_curve(np.array([[0, 0, 0], [0, 0, 50.0], [0, 0, 300.0]]), 38.0)
+    assert curve.length() == pytest.approx(300.0, rel=1e-12)
+    assert curve.min_bend_radius() == np.inf
+    np.testing.assert_allclose(curve.evaluate([0.0, 0.5, 1.0]),
+                               [[0, 0, 0], [0, 0, 150], [0, 0, 300]], atol=1e-9)
+
+
+def test_knots_end_exactly_at_one_for_any_leg_lengths():
+    # regression: breaks were cumsum / np.sum, whose pairwise rounding could put the last
+    # break a bit above 1.0, before the closing knot 1.0 ("knot vector must be non-decreasing")
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        steps = rng.normal(size=(int(rng.integers(2, 9)), 3))
+        steps *= rng.uniform(150.0, 400.0, (len(steps), 1)) / np.linalg.norm(steps, axis=1,
+                                                                               keepdims=True)
+        vertices = np.vstack([np.zeros(3), np.cumsum(steps, axis=0)])
+        try:
+            curve = bent_curve(vertices, 20.0)
+        except BendGeometryError:  # a random fold-back or an overlap of bends: a user error
+            continue
+        assert np.all(np.diff(curve.knots) >= 0) and curve.knots[-1] == 1.0
+
+
+@pytest.fixture(scope="module")
+def small_environment():
+    return EngineEnvironment.from_scene(load_scene(REPO / "configs" / "scenes" / "test-small.yaml"))
+
+
+@pytest.fixture(scope="module")
+def default_environment():
+    return EngineEnvironment.from_scene(load_scene(REPO / "configs" / "scenes" /
+                                                   "engine-default.yaml"))
+
+
+def _assert_bent_and_port_tangent(route, task, radius: float) -> None:
+    assert route.success, route.message
+    assert route.metrics.violation_points == 0 and route.metrics.exact_verdict
+    assert route.metrics.min_bend_radius >= radius * (1 - 1e-6)
+    curve = route.curve
+    np.testing.assert_allclose(curve.evaluate([0.0, 1.0]), [task.start.point, task.target.point],
+                               atol=1e-9)
+    tangents = curve.derivative([0.0, 1.0])
+    tangents /= np.linalg.norm(tangents, axis=1, keepdims=True)
+    np.testing.assert_allclose(tangents, [task.start.direction, -np.asarray(task.target.direction)],
+                               atol=1e-9)
+
+
+@pytest.mark.parametrize("task_id", ["free-short", "around-block"])
+def test_bent_method_on_the_small_scene(small_environment, task_id):
+    # regression: both crashed with "knot vector must be non-decreasing"
+    task = small_environment.scene.task(task_id)
+    route = run_planner(get_planner("bent"), task, small_environment)
+    _assert_bent_and_port_tangent(route, task, 2 * task.diameter)
+    assert route.extras["bend_radius_mm"] == 2 * task.diameter
+    if task_id == "free-short":  # ports face each other: one straight tube, no bends
+        assert route.extras["bend_table"] == [] and route.metrics.length == pytest.approx(300.0)
+
+
+@pytest.mark.parametrize("task_id", ["pipe-7", "pipe-9"])
+def test_bent_method_joins_short_legs_on_the_default_scene(default_environment, task_id):
+    # pipe-7: the start stub's first bend folded back; pipe-9: an 11 mm jog between two nearly
+    # parallel legs; both now fit bends of the default 2 D radius (merged onto the port ray or
+    # passing next to an obstacle, as judged)
+    task = default_environment.scene.task(task_id)
+    route = run_planner(get_planner("bent"), task, default_environment)
+    _assert_bent_and_port_tangent(route, task, 2 * task.diameter)
+
+
+def test_smaller_dies_are_tried_down_to_the_minimum_radius(small_environment):
+    assert get_planner("bent").radii(19.0) == pytest.approx([38.0, 34.53, 31.37, 28.5], abs=0.01)
+    assert get_planner("bent", bend_radius=60.0, min_bend_radius=60.0).radii(19.0) == [60.0]
+    task = small_environment.scene.task("around-block")
+    route = run_planner(get_planner("bent", bend_radius=200.0), task, small_environment)
+    assert route.success and route.extras["bend_radius_mm"] < 200.0
+    _assert_bent_and_port_tangent(route, task, route.extras["bend_radius_mm"])
+    only = run_planner(get_planner("bent", bend_radius=200.0, min_bend_radius=200.0), task,
+                       small_environment)
+    assert not only.success and only.curve is None
+    assert only.message.startswith("NoValidRouteFound: no bent pipe of bend radius 200.0 mm")
+    with pytest.raises(PlannerConfigError, match="bend_radius must be > 0 mm"):
+        get_planner("bent", bend_radius=0.0)
+
+
+def test_an_occupied_port_is_reported_before_searching(tmp_path):
+    path = tmp_path / "scene.yaml"
+    path.write_text(SCENE.replace("point: [550.0, 0.0, 150.0]", "point: [550.0, 0.0, 240.0]"))
+    environment = EngineEnvironment.from_scene(load_scene(path))
+    route = run_planner(get_planner("bent"), environment.scene.task("over-the-wall"), environment)
+    assert not route.success and route.message.startswith("StartOccupied: the start port")

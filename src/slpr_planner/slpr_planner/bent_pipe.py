@@ -100,7 +100,10 @@ def bent_curve(vertices: np.ndarray, radius: float) -> NurbsCurve:
         weights.extend([np.cos(angle / 2), 1.0])
         lengths.append(radius * angle)
     straight_to(vertices[-1])
-    breaks = np.concatenate([[0.0], np.cumsum(lengths)]) / np.sum(lengths)
+    # normalise by the cumulative sum's own last entry (not np.sum, which adds pairwise and can
+    # differ in the last bit) so the final break is exactly 1.0 and the knots never decrease
+    cumulative = np.cumsum(lengths)
+    breaks = np.concatenate([[0.0], cumulative / cumulative[-1]])
     knots = np.concatenate([[0.0], np.repeat(breaks, 2), [1.0]])
     return NurbsCurve(2, knots, np.array(points), np.array(weights))
 

@@ -13,6 +13,9 @@ import time
 from collections.abc import Callable
 from typing import Protocol
 
+import numpy as np
+
+from slpr_planner.ports import port_control_points
 from slpr_planner.route import Route
 
 CancelChecker = Callable[[], bool]
@@ -90,10 +93,31 @@ def get_planner(name: str, **config) -> Planner:
     return factory(**config)
 
 
+def check_ports(task, environment) -> None:
+    """StartOccupied / GoalOccupied when a port stub (P_s-P_1, P_{t-2}-P_t) is in a repulsive zone.
+
+    Every route of every method contains both stubs, so no search can make such a task valid;
+    planners call this first to fail fast with the reason instead of searching in vain.
+    """
+    table = environment.table(task.diameter)
+    start3, end3 = port_control_points(task)
+    t = np.linspace(0.0, 1.0, 9)[:, None]
+    for stub, error, name in ((start3, StartOccupied, "start"), (end3, GoalOccupied, "target")):
+        samples = stub[0] + t * (stub[2] - stub[0])
+        if table.violations(samples).any():
+            raise error(f"the {name} port of {task.id} or its tangent stub (two diameters long) "
+                        f"lies in a repulsive zone of the scene's rules")
+
+
 def run_planner(planner: Planner, task, environment, *, scenario: str | None = None,
                 cancel_checker: CancelChecker = lambda: False,
                 progress: Progress | None = None) -> Route:
-    """Run a planner and always return a Route: RoutingErrors become success false + message."""
+    """Run a planner and return a Route: RoutingErrors become success false + message.
+
+    Only RoutingErrors are caught. A planner turns every failure a user's task or scene can cause
+    (occupied port, no path, bends that do not fit) into one; any other exception is a bug in
+    the planner and propagates with its traceback rather than being filed as a failed route.
+    """
     started = time.perf_counter()
     try:
         route = planner.create_plan(task, environment, cancel_checker=cancel_checker,

@@ -9,7 +9,9 @@
 3. Bend points [P_s, P_1, kept..., P_{t-2}, P_t], made bendable (`make_bendable`): a port
    stub is lengthened along its port ray when its bend needs more straight than two
    diameters, two bends too close together are merged where their outer legs meet.
-4. The bent pipe (bent_pipe.bent_curve) is judged by the common evaluation.
+4. The bent pipe (bent_pipe.bent_curve) is judged by the common evaluation. When step 3 fails
+   or the pipe is judged invalid, step 3 is redone letting new legs pass next to obstacles,
+   then with smaller bend radii down to `MIN_RADIUS_D` diameters (`BentPlanner`).
 """
 from __future__ import annotations
 
@@ -21,13 +23,17 @@ from scipy.spatial import cKDTree
 from slpr_planner.bent_pipe import BendGeometryError, bend_table, bent_curve, feed_lengths, \
     simplify_vertices
 from slpr_planner.evaluation import judged_route
-from slpr_planner.planners.base import NoValidRouteFound, PlanningCancelled, register_planner
+from slpr_planner.planners.base import NoValidRouteFound, PlannerConfigError, PlanningCancelled, \
+    check_ports, register_planner
 from slpr_planner.ports import port_control_points
 from slpr_planner.route import Route
 
 NEAR_PENALTY = 4.0
 PORT_FREEDOM_CELLS = 2.5  # cells around P_1 / P_{t-2} where near-obstacle cells are allowed
 LEG_STRETCH = (1.0, 1.25, 1.5, 2.0, 2.5, 3.0, 4.0, 6.0)  # stub lengths tried, x current
+PREFERRED_RADIUS_D = 2.0  # default die radius, x pipe diameter
+RADIUS_RATIO = 0.875  # each smaller die tried is at least this fraction of the previous one
+MIN_RADIUS_D = 1.5  # default smallest die radius, x pipe diameter (see BentPlanner)
 
 
 class CellGraph:
@@ -81,14 +87,19 @@ class CellGraph:
             path.append(predecessors[path[-1]])
         return self.centers[path[::-1]]
 
-    def visible(self, a: np.ndarray, ends: np.ndarray) -> np.ndarray:
-        """For each end (K, 3): is the segment a -> end clear? (K,) bool."""
+    def visible(self, a: np.ndarray, ends: np.ndarray, keep_off_near: bool = True) -> np.ndarray:
+        """For each end (K, 3): is the segment a -> end clear? (K,) bool.
+
+        Clear means free of violations and, with keep_off_near, of near-obstacle cells too.
+        """
         step = self.table.cell_size / 4
         counts = np.maximum(np.ceil(np.linalg.norm(ends - a, axis=1) / step).astype(int), 1)
         owner = np.repeat(np.arange(len(ends)), counts + 1)
         t = np.concatenate([np.linspace(0.0, 1.0, c + 1) for c in counts])
         samples = a + t[:, None] * (ends[owner] - a)
-        bad = self.table.violations(samples) | self.near.ravel()[self.tree.query(samples)[1]]
+        bad = self.table.violations(samples)
+        if keep_off_near:
+            bad |= self.near.ravel()[self.tree.query(samples)[1]]
         return ~np.bincount(owner, weights=bad, minlength=len(ends)).astype(bool)
 
 
@@ -129,8 +140,11 @@ def _closest_points(p1, d1, p2, d2) -> tuple[np.ndarray, np.ndarray]:
 def _merge_candidates(vertices: np.ndarray, k: int) -> list[np.ndarray]:
     """Bend points that could replace bend points k and k+1 (best first).
 
-    Where the neighbouring legs meet, else the middle of the short leg; a bend point next to a
-    port (index 1 or m-1) stays on its port ray.
+    Where the neighbouring legs meet, else the middle of the short leg. A bend point next to a
+    port (index 1 or m-1) stays on its port ray, in front of the port (so the pipe still leaves
+    or enters along the port direction): where the legs meet, then at the stub lengths of
+    `LEG_STRETCH` (the offset between two nearly parallel legs is then taken up by the long leg
+    instead of a short jog).
     """
     m = len(vertices) - 1
     if k == 1 and k + 1 == m - 1:
@@ -138,10 +152,19 @@ def _merge_candidates(vertices: np.ndarray, k: int) -> list[np.ndarray]:
     before, after = vertices[k] - vertices[k - 1], vertices[k + 2] - vertices[k + 1]
     on_before, on_after = _closest_points(vertices[k - 1], before, vertices[k + 1], after)
     if k == 1:
-        return [on_before]
+        return _on_port_ray(vertices, on_before, at_start=True)
     if k + 1 == m - 1:
-        return [on_after]
+        return _on_port_ray(vertices, on_after, at_start=False)
     return [(on_before + on_after) / 2, on_before, on_after, (vertices[k] + vertices[k + 1]) / 2]
+
+
+def _on_port_ray(vertices: np.ndarray, meet: np.ndarray, at_start: bool) -> list[np.ndarray]:
+    """Candidate bend points on the start (or target) port ray: meet (a point on the ray) if it
+    is in front of the port, then the stub end moved out by each `LEG_STRETCH` factor."""
+    port, stub_end = (vertices[0], vertices[1]) if at_start else (vertices[-1], vertices[-2])
+    stub = stub_end - port
+    stretched = [port + factor * stub for factor in LEG_STRETCH[1:]]
+    return ([meet] if (meet - port) @ stub > 0 else []) + stretched
 
 
 def _stretch_stub(vertices: np.ndarray, at_start: bool, radius: float) -> np.ndarray | None:
@@ -173,14 +196,21 @@ def _square_turn(vertices: np.ndarray, at_start: bool) -> np.ndarray:
     return out if at_start else out[::-1]
 
 
-def make_bendable(vertices: np.ndarray, radius: float, graph: CellGraph) -> np.ndarray:
+def make_bendable(vertices: np.ndarray, radius: float, graph: CellGraph,
+                  keep_off_near: bool = True) -> np.ndarray:
     """Bend points whose legs are all long enough for bends of radius (mm).
 
     A too-short port stub is lengthened along its port ray, or, when its bend folds back too
     far for that, the path turns square off the ray (`_square_turn`); a too-short inner leg is
-    merged into one bend point where the neighbouring legs meet. Every new leg must be in line
-    of sight; BendGeometryError when nothing works.
+    merged into one bend point where the neighbouring legs meet (`_merge_candidates`; taken only
+    if its legs are less short than the leg it replaces, so a merge never folds the pipe back).
+    Every new leg must be in line of sight (`CellGraph.visible` with keep_off_near);
+    BendGeometryError when nothing works.
     """
+
+    def clear(a: np.ndarray, b: np.ndarray) -> bool:
+        return bool(graph.visible(a, b[None], keep_off_near)[0])
+
     squared: set[bool] = set()
     for _ in range(4 * len(vertices) + 4):
         vertices = simplify_vertices(vertices)
@@ -195,8 +225,8 @@ def make_bendable(vertices: np.ndarray, radius: float, graph: CellGraph) -> np.n
                 squared.add(at_start)
                 stretched = _square_turn(vertices, at_start)
                 j = 1 if at_start else len(stretched) - 3
-                if not graph.visible(stretched[j], stretched[j + 1][None])[0] or \
-                        not graph.visible(stretched[j + 1], stretched[j + 2][None])[0]:
+                if not clear(stretched[j], stretched[j + 1]) or \
+                        not clear(stretched[j + 1], stretched[j + 2]):
                     stretched = None
             if stretched is None:
                 raise BendGeometryError(f"the {'start' if at_start else 'target'} stub cannot "
@@ -204,9 +234,12 @@ def make_bendable(vertices: np.ndarray, radius: float, graph: CellGraph) -> np.n
             vertices = stretched
             continue
         for point in _merge_candidates(vertices, k):
-            if graph.visible(vertices[k - 1], point[None])[0] and \
-                    graph.visible(point, vertices[k + 2][None])[0]:
-                vertices = np.vstack([vertices[:k], point, vertices[k + 2:]])
+            merged = np.vstack([vertices[:k], point, vertices[k + 2:]])
+            new_legs = np.linalg.norm(np.diff(merged[k - 1:k + 2], axis=0), axis=1)
+            improves = new_legs.min() > 1e-9 and \
+                feed_lengths(merged, radius)[k - 1:k + 1].min() > feeds[k]
+            if improves and clear(vertices[k - 1], point) and clear(point, vertices[k + 2]):
+                vertices = merged
                 break
         else:
             raise BendGeometryError(f"leg {k} is {-feeds[k]:.1f} mm too short for its bends "
@@ -215,17 +248,38 @@ def make_bendable(vertices: np.ndarray, radius: float, graph: CellGraph) -> np.n
 
 
 class BentPlanner:
-    """Constant-curvature pipe; bend_radius in mm (default 2 x diameter)."""
+    """Constant-curvature pipe; bend radii in mm.
+
+    bend_radius is the die radius tried first (default 2 x diameter). When no pipe of that
+    radius fits, smaller dies down to min_bend_radius are tried (default 1.5 x diameter, a
+    common minimum centreline radius for bent tube; pass min_bend_radius=bend_radius to allow
+    only one die). At each radius the bend points first keep a cell off obstacles, then may
+    pass next to them (the judgement of the finished pipe decides). The radius used is in
+    extras["bend_radius_mm"] and the route's min_bend_radius.
+    """
 
     name = "bent"
 
-    def __init__(self, bend_radius: float | None = None, seed: int | None = None) -> None:
+    def __init__(self, bend_radius: float | None = None, min_bend_radius: float | None = None,
+                 seed: int | None = None) -> None:
         """seed is accepted for a uniform CLI and unused: the method is deterministic."""
+        for key, value in (("bend_radius", bend_radius), ("min_bend_radius", min_bend_radius)):
+            if value is not None and not value > 0:
+                raise PlannerConfigError(f"bent: {key} must be > 0 mm, got {value}")
         self.bend_radius = bend_radius
+        self.min_bend_radius = min_bend_radius
+
+    def radii(self, diameter: float) -> list[float]:
+        """Die radii to try (mm): the preferred one, then geometric steps of at most
+        `RADIUS_RATIO` down to the smallest (2 D, 1.81 D, 1.65 D, 1.5 D by default)."""
+        preferred = self.bend_radius or PREFERRED_RADIUS_D * diameter
+        smallest = min(self.min_bend_radius or MIN_RADIUS_D * diameter, preferred)
+        steps = int(np.ceil(np.log(smallest / preferred) / np.log(RADIUS_RATIO) - 1e-9))
+        return [float(r) for r in np.geomspace(preferred, smallest, steps + 1)]
 
     def create_plan(self, task, environment, *, cancel_checker=lambda: False,
                     progress=None) -> Route:
-        radius = self.bend_radius or 2.0 * task.diameter
+        check_ports(task, environment)
         start3, end3 = port_control_points(task)
         table = environment.table(task.diameter)
         if progress:
@@ -239,21 +293,43 @@ class BentPlanner:
         inner = string_pull(graph, np.vstack([start3[2], path, end3[0]]))[1:-1]
         if len(inner) == 0:
             inner = ((start3[2] + end3[0]) / 2)[None]
-        if progress:
-            progress("fitting bends", 0.7)
-        try:
-            vertices = make_bendable(np.vstack([start3[0], start3[2], inner, end3[0], end3[2]]),
-                                     radius, graph)
-        except BendGeometryError as exc:
-            raise NoValidRouteFound(f"no bent pipe of bend radius {radius:.1f} mm fits the "
-                                    f"path: {exc}") from None
-        if progress:
-            progress("bending", 0.8)
-        curve = bent_curve(vertices, radius)
-        bends, _ = bend_table(vertices, radius)
-        route = judged_route(environment, task, curve, self.name, free_control_points=len(bends))
-        route.extras["bend_table"] = bends
-        return route
+        polyline = np.vstack([start3[0], start3[2], inner, end3[0], end3[2]])
+        return self._bend(polyline, graph, task, environment, cancel_checker, progress)
+
+    def _bend(self, polyline: np.ndarray, graph: CellGraph, task, environment, cancel_checker,
+              progress) -> Route:
+        """The first valid bent pipe along polyline (M, 3) over the radii and visibility modes;
+        else the judged pipe of the preferred radius, or NoValidRouteFound if none could bend."""
+        radii = self.radii(task.diameter)
+        first_judged, failures = None, {}  # radius -> why its last try failed
+        for radius in radii:
+            for keep_off_near in (True, False):
+                if cancel_checker():
+                    raise PlanningCancelled("cancelled while fitting bends")
+                if progress:
+                    progress(f"fitting bends of radius {radius:.1f} mm", 0.7)
+                try:
+                    vertices = make_bendable(polyline, radius, graph, keep_off_near)
+                    curve = bent_curve(vertices, radius)
+                except BendGeometryError as exc:
+                    failures[radius] = str(exc)
+                    continue
+                bends, _ = bend_table(vertices, radius)
+                route = judged_route(environment, task, curve, self.name,
+                                     free_control_points=len(bends))
+                route.extras.update(bend_table=bends, bend_radius_mm=radius)
+                if route.success:
+                    return route
+                failures[radius] = route.message
+                first_judged = first_judged or route
+        tried = f"{radii[0]:.1f} mm" if len(radii) == 1 else \
+            f"{radii[0]:.1f} mm down to {radii[-1]:.1f} mm"
+        ends = dict.fromkeys([radii[0], radii[-1]])  # the preferred and the smallest radius
+        why = "; ".join(f"at {r:.1f} mm: {failures[r]}" for r in ends)
+        if first_judged is None:
+            raise NoValidRouteFound(f"no bent pipe of bend radius {tried} fits the path ({why})")
+        first_judged.message = f"no bent pipe of bend radius {tried} is valid ({why})"
+        return first_judged
 
 
 register_planner("bent", BentPlanner)

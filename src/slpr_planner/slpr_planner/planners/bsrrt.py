@@ -31,8 +31,7 @@ import numpy as np
 
 from slpr_planner.evaluation import judged_route
 from slpr_planner.planners.base import (NoValidRouteFound, PlannerTimedOut, PlanningCancelled,
-                                        register_planner)
-from slpr_planner.planners.slpr import _check_ports
+                                        check_ports, register_planner)
 from slpr_planner.ports import port_control_points, route_curve
 from slpr_planner.rl.batched_env import segment_basis
 from slpr_planner.route import Route
@@ -147,7 +146,7 @@ class BsrrtPlanner:
     def create_plan(self, task, environment, *, cancel_checker=lambda: False,
                     progress=None) -> Route:
         started = time.perf_counter()
-        _check_ports(task, environment)
+        check_ports(task, environment)
         rng = np.random.default_rng(self.seed)
         start3, end3 = port_control_points(task)
         goal = end3[0]

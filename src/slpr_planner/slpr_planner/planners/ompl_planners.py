@@ -31,8 +31,7 @@ import numpy as np
 
 from slpr_planner.nurbs_fit import fit_route
 from slpr_planner.planners.base import (NoValidRouteFound, PlannerTimedOut, PlanningCancelled,
-                                        register_planner)
-from slpr_planner.planners.slpr import _check_ports
+                                        check_ports, register_planner)
 from slpr_planner.ports import port_control_points
 from slpr_planner.route import Route
 
@@ -73,7 +72,7 @@ class OmplPlanner:
         from ompl import util as ou
 
         started = time.perf_counter()
-        _check_ports(task, environment)
+        check_ports(task, environment)
         table = environment.table(task.diameter)
         layout = environment.layout
         start3, end3 = port_control_points(task)

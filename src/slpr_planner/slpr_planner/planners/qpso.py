@@ -36,8 +36,7 @@ import numpy as np
 from slpr_planner.evaluation import judged_route
 from slpr_planner.nurbs import basis_matrix, clamped_uniform_knots
 from slpr_planner.planners.base import (NoValidRouteFound, PlannerTimedOut, PlanningCancelled,
-                                        register_planner)
-from slpr_planner.planners.slpr import _check_ports
+                                        check_ports, register_planner)
 from slpr_planner.ports import port_control_points, route_curve
 from slpr_planner.route import Route
 
@@ -124,7 +123,7 @@ class QpsoPlanner:
     def create_plan(self, task, environment, *, cancel_checker=lambda: False,
                     progress=None) -> Route:
         started = time.perf_counter()
-        _check_ports(task, environment)
+        check_ports(task, environment)
         rng = np.random.default_rng(self.seed)
         layout = environment.layout
         fitness = RouteFitness(task, environment.table(task.diameter), self.control_points,

@@ -13,8 +13,7 @@ from __future__ import annotations
 import time
 
 from slpr_planner.planners.base import (NoValidRouteFound, PlanningCancelled, PlannerTimedOut,
-                                        register_planner)
-from slpr_planner.planners.slpr import _check_ports
+                                        check_ports, register_planner)
 from slpr_planner.route import Route
 
 
@@ -46,7 +45,7 @@ class SacPlanner:
         from slpr_planner.rl.sac import SAC, SACTrainer
 
         started = time.perf_counter()
-        _check_ports(task, environment)
+        check_ports(task, environment)
         torch.set_num_threads(self.sac_config.torch_threads)
         table = environment.table(task.diameter)
         routing_task = RoutingTask.from_spec(task)

@@ -12,11 +12,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-
-from slpr_planner.planners.base import (GoalOccupied, NoValidRouteFound, PlanningCancelled,
-                                        StartOccupied, register_planner)
-from slpr_planner.ports import port_control_points
+from slpr_planner.planners.base import (NoValidRouteFound, PlanningCancelled, check_ports,
+                                        register_planner)
 from slpr_planner.route import Route
 
 
@@ -58,7 +55,7 @@ class SlprPlanner:
         from slpr_planner.rl.agent import train_route
         from slpr_planner.rl.polish import polish_route
 
-        _check_ports(task, environment)
+        check_ports(task, environment)
         total = self.config.episodes if self.episodes is None else int(self.episodes)
 
         def report(p) -> None:
@@ -92,19 +89,6 @@ class SlprPlanner:
                                  self.config.env).route
         route.metrics.time_s = result.train_time_s + result.verify_time_s
         return route
-
-
-def _check_ports(task, environment) -> None:
-    """StartOccupied / GoalOccupied when a port stub (P_s-P_1, P_{t-2}-P_t) is in a repulsive zone:
-    every route contains both stubs, so no training can make it valid."""
-    table = environment.table(task.diameter)
-    start3, end3 = port_control_points(task)
-    t = np.linspace(0.0, 1.0, 9)[:, None]
-    for stub, error, name in ((start3, StartOccupied, "start"), (end3, GoalOccupied, "target")):
-        samples = stub[0] + t * (stub[2] - stub[0])
-        if table.violations(samples).any():
-            raise error(f"the {name} port of {task.id} or its tangent stub (two diameters long) "
-                        f"lies in a repulsive zone of the scene's rules")
 
 
 register_planner("slpr", SlprPlanner)
