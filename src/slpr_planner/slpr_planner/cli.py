@@ -7,6 +7,8 @@
   slpr evaluate --scene FILE ROUTE.json [--scenario ID] [--out FILE.json]
   slpr export ROUTE.json [--scene FILE] --format stl|glb|step|csv [--out FILE]
   slpr demo [--scene FILE] [--out DIR] [--tasks ID ...] [--episodes N] [--finetune-episodes N]
+  slpr bench --scene FILE [--methods M ...] [--tasks ID ...] [--scenarios [ID ...]] [--seeds N]
+             [--budget-s T] [--episodes N] [--finetune-episodes N] [--quick] --out DIR
 
 Fine-tuning after a design change (Section 5.4 of the paper): route with --save-model on the
 unchanged scene, then --scenario ID --from-model DIR --episodes 100 (--episodes 0 applies the old
@@ -203,6 +205,28 @@ def cmd_demo(args) -> int:
     return 0 if all(row.success for row in rows) else 1
 
 
+def cmd_bench(args) -> int:
+    from slpr_env_server.scene import load_scene
+    from slpr_planner.bench import plots, recording, report
+    from slpr_planner.bench.runner import BenchError, BenchSettings, run_bench
+
+    scene = load_scene(args.scene)
+    try:
+        settings = BenchSettings.resolve(
+            scene, methods=args.methods, tasks=args.tasks, scenarios=args.scenarios,
+            seeds=args.seeds, budget_s=args.budget_s, episodes=args.episodes,
+            finetune_episodes=args.finetune_episodes, quick=args.quick)
+    except BenchError as error:
+        raise CliError(str(error)) from None
+    result = run_bench(scene, settings, args.out)
+    recording.write_recordings(result, args.out)
+    path = report.write_report(result, args.out, plots.write_plots)
+    print(report.table3(result))
+    print(f"{len(result.rows)} runs in {result.wall_s / 60:.1f} min; report: {path}",
+          file=sys.stderr)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from slpr_planner.export import FORMATS
 
@@ -252,6 +276,24 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--finetune-episodes", type=int, default=100,
                       help="fine-tuning episodes after each scenario (default 100)")
     demo.set_defaults(run=cmd_demo)
+    bench = sub.add_parser("bench", help="run methods x tasks x seeds and the scenarios; write "
+                           "results.csv, report.md, PNG plots and a Rerun recording")
+    bench.add_argument("--scene", required=True, metavar="FILE", help="scene YAML file")
+    bench.add_argument("--methods", nargs="+", metavar="M", help="methods (default: all)")
+    bench.add_argument("--tasks", nargs="+", metavar="ID", help="task ids (default: all)")
+    bench.add_argument("--scenarios", nargs="*", metavar="ID", help="design-change scenarios "
+                       "(default: every one whose task is benchmarked; none when given empty)")
+    bench.add_argument("--seeds", type=int, metavar="N", help="seeds 0..N-1 per run (default 1)")
+    bench.add_argument("--budget-s", type=float, metavar="T", help="wall-clock budget (s) per "
+                       "run of the methods that take one (default 10; --quick 3)")
+    bench.add_argument("--episodes", type=int, metavar="N", help="slpr training episodes "
+                       "(default: its config's; --quick 300)")
+    bench.add_argument("--finetune-episodes", type=int, metavar="N",
+                       help="slpr fine-tuning episodes after a scenario (default 100)")
+    bench.add_argument("--quick", action="store_true", help="smoke check: 1 seed, 3 s budgets, "
+                       "300 slpr episodes (the default scene in under 10 min on 2 cores)")
+    bench.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    bench.set_defaults(run=cmd_bench)
     return parser
 
 
