@@ -120,3 +120,19 @@ def test_ray_range_caps_long_rays():
     rays = environment.table(19.0).rays(np.array([[375.0, 0.0, 200.0]]))
     assert rays.max() <= 30.0
     assert rays[0, 4] == 30.0  # along +theta nothing is within 30 mm
+
+
+def test_sample_equals_query_and_violations_together():
+    from pathlib import Path
+
+    from slpr_env_server.environment import EngineEnvironment
+    from slpr_env_server.scene import load_scene
+
+    scene = load_scene(Path(__file__).resolve().parents[1] / "configs" / "scenes" / "test-small.yaml")
+    table = EngineEnvironment.from_scene(scene).table(19.0)
+    rng = np.random.default_rng(3)
+    points = rng.uniform([-480, -480, -20], [480, 480, 420], size=(5000, 3))
+    potential, violated = table.sample(points)
+    assert np.array_equal(potential, table.query(points))
+    assert np.array_equal(violated, table.violations(points))
+    assert violated.any() and (~violated).any()

@@ -140,17 +140,20 @@ class PotentialTable:
 
     def cell_index(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(N,3) xyz -> (flat cell index (N,), raw (N,3) [i_z, i_rho, i_theta] before clamping) by Eq. 11."""
-        return self._flat_index(*_cylindrical(points))
+        indices = self._indices(*_cylindrical(points))
+        return self._flat(*indices), np.stack(indices, axis=-1)
 
-    def _flat_index(self, z, rho, theta):
-        n_z, n_rho, n_theta = self.shape
+    def _indices(self, z, rho, theta) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         s = self.cell_size
         iz = np.floor((z - self.z_min) / s).astype(np.int64)
         ir = np.floor((rho - self.rho_min) / s).astype(np.int64)
         it = np.floor(theta / self.theta_step).astype(np.int64)
-        raw = np.stack([iz, ir, it], axis=-1)
-        flat = (np.clip(iz, 0, n_z - 1) * n_rho + np.clip(ir, 0, n_rho - 1)) * n_theta + np.minimum(it, n_theta - 1)
-        return flat, raw
+        return iz, ir, it
+
+    def _flat(self, iz, ir, it) -> np.ndarray:
+        """Flat index of the (clamped) cell: points in the partial last cells use the last full one."""
+        n_z, n_rho, n_theta = self.shape
+        return (np.clip(iz, 0, n_z - 1) * n_rho + np.clip(ir, 0, n_rho - 1)) * n_theta + np.minimum(it, n_theta - 1)
 
     # ----- public queries ---------------------------------------------------------------------
     @property
@@ -169,7 +172,7 @@ class PotentialTable:
 
     def _lookup(self, points: np.ndarray):
         z, rho, theta = _cylindrical(points)
-        flat, _ = self._flat_index(z, rho, theta)
+        flat = self._flat(*self._indices(z, rho, theta))
         distances = BoundaryDistances(self.layout, z, rho)
         boundary_potential, boundary_repulsive = self.rules.boundary_field(distances)
         return flat, distances.inside, boundary_potential, boundary_repulsive
@@ -183,6 +186,13 @@ class PotentialTable:
         """(N,3) xyz mm -> (N,) bool: in any repulsive zone, or outside the layout space."""
         flat, inside, _, boundary_repulsive = self._lookup(points)
         return ~inside | boundary_repulsive | self._ec_repulsive[flat]
+
+    def sample(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(query(points), violations(points))`` from one lookup: what the RL step and the
+        evaluation need for every curve sample."""
+        flat, inside, boundary_potential, boundary_repulsive = self._lookup(points)
+        potential = np.where(inside, self._ec_potential[flat] + boundary_potential, self.outside_value)
+        return potential, ~inside | boundary_repulsive | self._ec_repulsive[flat]
 
     def rays(self, points: np.ndarray, step: float | None = None) -> np.ndarray:
         """(N,3) xyz mm -> (N,10) mm distance to the nearest impassable cell along ``ray_directions``.

@@ -42,12 +42,13 @@ def _assess(environment, task, curve, free_control_points, time_s, raw_length
             ) -> tuple[RouteMetrics, Clearance]:
     table = environment.table(task.diameter)
     samples = curve.sample_by_arc_length(SAMPLE_STEP_MM)
-    violations = int(np.count_nonzero(table.violations(samples)))
+    potentials, violated = table.sample(samples)
+    violations = int(np.count_nonzero(violated))
     clearance = min_clearance(environment, curve, task.diameter)
     free = max(len(curve.control_points) - PORT_POINTS, 0) if free_control_points is None \
         else free_control_points
     metrics = RouteMetrics(
-        length=curve.length(), mean_potential=float(np.mean(table.query(samples))),
+        length=curve.length(), mean_potential=float(np.mean(potentials)),
         violation_points=violations, control_points=int(free),
         min_bend_radius=curve.min_bend_radius(), min_clearance=clearance.min_clearance,
         time_s=float(time_s), raw_length=raw_length, table_verdict=violations == 0,

@@ -290,8 +290,7 @@ class BatchedRoutingEnv:
         self.arc_mm += added
 
         samples, sample_owner = self._resample(dense, cum, seg_len, start_arc, owner)
-        potentials = self.table.query(samples)
-        violated = self.table.violations(samples)
+        potentials, violated = self.table.sample(samples)
         self.violations += np.bincount(sample_owner, weights=violated, minlength=n_env).astype(np.int64)
 
         terms = np.empty((n_env, 5))
