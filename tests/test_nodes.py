@@ -337,3 +337,30 @@ def test_cancel_a_long_training_goal(tmp_path, env_server):
         assert not route.success and "cancel" in route.message.lower(), route.message
         assert feedback[-1].episode < 1_000_000
         assert planner.poll() is None
+
+
+def test_scenario_applied_by_parameter_at_run_time(env_server):
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+    from slpr_msgs.msg import ObstacleSet
+
+    with ros_node("user") as (node, executor):
+        graph = Graph(node, executor)
+        states: list[ObstacleSet] = []
+        node.create_subscription(ObstacleSet, "/slpr/obstacles", lambda m: states.append(m), LATCHED)
+        client = AsyncParameterClient(node, "env_server")
+        assert client.wait_for_services(timeout_sec=30.0)
+
+        def set_scenario(name: str):
+            future = client.set_parameters([Parameter("scenario", value=name)])
+            assert spin_until(executor, future.done, 20.0)
+            return future.result().results[0]
+
+        refused = set_scenario("no-such-scenario")
+        assert not refused.successful and "no scenario" in refused.reason
+        assert set_scenario("blocked").successful
+        assert graph.wait(lambda: any(e.accepted for e in graph.events), 20.0, env_server)
+        event = next(e for e in graph.events if e.accepted)
+        assert event.version == 1 and list(event.changed_ids) == ["wall"]
+        assert graph.wait(lambda: states and states[-1].version == 1, 20.0, env_server)
+        assert "wall" in {o.id for o in states[-1].obstacles}
