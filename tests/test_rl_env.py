@@ -65,7 +65,6 @@ def test_segments_equal_route_curve_and_closing_is_exact(world):
 
 
 def test_uniform_segment_basis_is_the_classic_matrix():
-    u = np.array([0.0, 0.5, 1.0])
     expected = np.array([[1, 4, 1, 0], [1, 23, 23, 1], [0, 1, 4, 1]]) / np.array([[6], [48], [6]])
     np.testing.assert_allclose(segment_basis(3, None, 3), expected, atol=1e-12)
     assert np.allclose(segment_basis(0, 0, 5).sum(axis=1), 1.0)  # partition of unity

@@ -11,9 +11,8 @@ from __future__ import annotations
 from collections import deque
 from pathlib import Path
 
-import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from slpr_msgs.msg import EnvironmentEvent, Obstacle, ObstacleSet, ObstacleUpdate, PotentialTable
@@ -21,6 +20,7 @@ from slpr_msgs.msg import EnvironmentEvent, Obstacle, ObstacleSet, ObstacleUpdat
 from slpr_env_server import messages
 from slpr_env_server.environment import EngineEnvironment
 from slpr_env_server.errors import SceneError
+from slpr_env_server.node_main import run_node
 from slpr_env_server.scene import load_scene
 
 DEFAULT_SCENE = str(Path(__file__).resolve().parents[3] / "configs" / "scenes" / "engine-default.yaml")
@@ -165,17 +165,4 @@ class EnvServer(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    rclpy.init(args=args)
-    try:
-        node = EnvServer()
-    except SceneError as error:
-        print(f"env_server: {error}", flush=True)
-        rclpy.try_shutdown()
-        raise SystemExit(2) from None
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
+    run_node("env_server", EnvServer, SingleThreadedExecutor, args)

@@ -237,7 +237,7 @@ class PotentialTable:
         # Diagonals and tangents: march the samples in index space, on the table padded with
         # impassable cells so no sample needs a bounds check.
         pad, padded = self._padded_impassable(n_steps * step)
-        n_zp, n_rp = n_z + 2 * pad, n_rho + 2 * pad
+        n_rp = n_rho + 2 * pad
         kk = (t / s)[None, None, :]
         h = 1.0 / math.sqrt(2.0)
         fzp = np.clip(fz, -1.0, n_z)[:, None, None] + pad  # a start outside is blocked anyway

@@ -19,7 +19,7 @@ from nav_msgs.msg import Path as PathMsg
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from slpr_msgs.action import RoutePipe
@@ -28,6 +28,7 @@ from visualization_msgs.msg import MarkerArray
 
 from slpr_env_server.environment import EngineEnvironment
 from slpr_env_server.errors import SceneError
+from slpr_env_server.node_main import run_node
 from slpr_env_server.node import DEFAULT_SCENE, TOPIC_OBSTACLES, TOPIC_UPDATES
 from slpr_env_server.scene import load_scene
 from slpr_planner import messages
@@ -247,20 +248,4 @@ class PlannerNode(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    rclpy.init(args=args)
-    try:
-        node = PlannerNode()
-    except SceneError as error:
-        print(f"planner: {error}", flush=True)
-        rclpy.try_shutdown()
-        raise SystemExit(2) from None
-    executor = MultiThreadedExecutor(num_threads=4)
-    executor.add_node(node)
-    try:
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown()
+    run_node("planner", PlannerNode, lambda: MultiThreadedExecutor(num_threads=4), args)

@@ -1,0 +1,34 @@
+"""The `main()` both SLPR nodes share: rclpy set-up, a clear exit on a bad scene, spin, shutdown."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import rclpy
+from rclpy.executors import Executor, ExternalShutdownException
+from rclpy.node import Node
+
+from slpr_env_server.errors import SceneError
+
+
+def run_node(name: str, make_node: Callable[[], Node], make_executor: Callable[[], Executor],
+             args: list[str] | None = None) -> None:
+    """Build the node (a SceneError exits with code 2 and the sentence), spin it until Ctrl-C or
+    an external shutdown, then tear everything down."""
+    rclpy.init(args=args)
+    try:
+        node = make_node()
+    except SceneError as error:
+        print(f"{name}: {error}", flush=True)
+        rclpy.try_shutdown()
+        raise SystemExit(2) from None
+    executor = make_executor()
+    executor.add_node(node)
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
