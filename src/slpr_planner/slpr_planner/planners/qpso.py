@@ -12,20 +12,38 @@ with p_i the particle's best, g the swarm's best, m the mean of all p_i (mean-be
 the contraction-expansion coefficient beta falling linearly from 1.0 to 0.5. Points are clipped to
 the layout space's bounding box, weights to `WEIGHT_RANGE`.
 
-Fitness (minimised), from the route evaluated at `CURVE_SAMPLES` parameter values at once for
-the whole swarm (one basis matrix, nurbs.basis_matrix):
+Each particle gets two figures, from the route evaluated at `CURVE_SAMPLES` parameter values at
+once for the whole swarm (one basis matrix, nurbs.basis_matrix):
 
-    length_mm + penalty_weight * violating_length_mm / 5 - potential_weight * mean_potential
+    violation_mm = length of the polyline pieces with an end in a repulsive zone
+                   + 5 mm x the judgement's 5 mm arc-length samples in one (table.violations)
+    objective_mm = length_mm - potential_weight * mean_potential
 
-length_mm is the sampled polyline length; violating_length_mm the summed length of polyline
-pieces with an end in a repulsive zone (table.violations), so the middle term counts repulsive
-5 mm samples; mean_potential is the length-weighted mean of table.query. Defaults:
-penalty_weight 50 mm per sample, potential_weight 10 mm.
+0 violation_mm means feasible. The dense samples (about 1 mm apart) grade the violation; the
+arc-length samples (RouteFitness.stations) are those evaluation.judged_route checks, so a
+feasible particle is one the judgement's table check accepts. length_mm is the sampled polyline
+length, mean_potential the length-weighted mean of table.query (potential_weight 10 mm by
+default: a small pull toward attractive surfaces).
+
+Constraint handling: Deb's feasibility rules (K. Deb, "An efficient constraint handling method
+for genetic algorithms", Comput. Methods Appl. Mech. Engrg. 186, 2000) decide the personal and
+global bests: a feasible particle beats an infeasible one, of two infeasible ones the smaller
+violation_mm wins, of two feasible ones the smaller objective_mm wins (equal violations also fall
+back to the objective). This replaces a penalty term, whose weight against length decides
+whether the swarm settles on a slightly invalid shortcut; under the rules the global best is the
+best feasible particle seen as soon as there is one, and stays feasible.
 
 Initialisation: one particle exactly on the straight line P_1 -> P_{t-2}, most along it with
 Gaussian noise of `noise` x the annulus thickness, `arc_particles` along the shorter arc at the
-layout space's mean radius (z linear) with the same noise. The best particle is judged by the
-shared evaluation; deviations from the paper: the fitness above (the paper does not give one).
+layout space's mean radius (z linear) with the same noise.
+
+Result: the shared evaluation (the table check and the exact mesh check) is the final gate. The
+feasible personal bests, best first (at most `CANDIDATES`), are judged at the end and the first
+that passes is returned. The table's cells are a pipe diameter wide, so a converged swarm can
+hug a zone's edge where it leaves an obstacle's corner uncovered and every candidate fails the
+exact check; hence every `judge_every` iterations a new feasible global best is judged too, and
+the best one that passed is returned when no final candidate does. Deviations from the paper:
+the figures, rules and judgements above (the paper gives no fitness).
 """
 from __future__ import annotations
 
@@ -33,28 +51,27 @@ import time
 
 import numpy as np
 
-from slpr_planner.evaluation import judged_route
+from slpr_planner.evaluation import SAMPLE_STEP_MM, judged_route
 from slpr_planner.nurbs import basis_matrix, clamped_uniform_knots
 from slpr_planner.planners.base import (NoValidRouteFound, PlannerTimedOut, PlanningCancelled,
                                         check_ports, register_planner)
 from slpr_planner.ports import port_control_points, route_curve
 from slpr_planner.route import Route
 
-CURVE_SAMPLES = 400
+CURVE_SAMPLES = 401   # odd: the stations halve the samples for a length estimate
 WEIGHT_RANGE = (0.2, 5.0)
-SAMPLE_STEP_MM = 5.0
+CANDIDATES = 5   # feasible personal bests judged at the end, best first
 
 
 class RouteFitness:
-    """Fitness of a whole swarm at once; see the module docstring for the formula."""
+    """Violation and objective of a whole swarm at once; see the module docstring."""
 
-    def __init__(self, task, table, control_points: int, penalty_weight: float,
-                 potential_weight: float) -> None:
+    def __init__(self, task, table, control_points: int, potential_weight: float) -> None:
         self.start3, self.end3 = port_control_points(task)
         n = control_points + 6
         self.basis = basis_matrix(clamped_uniform_knots(n), 3, np.linspace(0.0, 1.0, CURVE_SAMPLES))
         self.table = table
-        self.penalty_weight, self.potential_weight = penalty_weight, potential_weight
+        self.potential_weight = potential_weight
 
     def curves(self, points: np.ndarray, weights: np.ndarray) -> np.ndarray:
         """(S, CURVE_SAMPLES, 3) route samples for free points (S, k, 3) and weights (S, k)."""
@@ -62,21 +79,71 @@ class RouteFitness:
         full = np.concatenate([np.broadcast_to(self.start3, (s, 3, 3)), points,
                                np.broadcast_to(self.end3, (s, 3, 3))], axis=1)
         w = np.concatenate([np.ones((s, 3)), weights, np.ones((s, 3))], axis=1)
-        numerator = np.einsum("kn,snd->skd", self.basis, full * w[..., None])
+        numerator = self.basis @ (full * w[..., None])                   # (S, K, 3)
         return numerator / (w @ self.basis.T)[..., None]
 
-    def __call__(self, points: np.ndarray, weights: np.ndarray) -> np.ndarray:
-        """(S,) fitness in mm."""
+    def __call__(self, points: np.ndarray, weights: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """(violation_mm (S,), objective_mm (S,)) for free points (S, k, 3) and weights (S, k)."""
         samples = self.curves(points, weights)
         pieces = np.linalg.norm(np.diff(samples, axis=1), axis=2)          # (S, K-1)
         flat = samples.reshape(-1, 3)
         bad = self.table.violations(flat).reshape(samples.shape[:2])
         potential = self.table.query(flat).reshape(samples.shape[:2])
         length = pieces.sum(axis=1)
-        violating = (pieces * (bad[:, :-1] | bad[:, 1:])).sum(axis=1) / SAMPLE_STEP_MM
+        stations, real = self.stations(samples, pieces)
+        bad_stations = (self.table.violations(stations.reshape(-1, 3)).reshape(real.shape) &
+                        real).sum(axis=1)
+        violation = (pieces * (bad[:, :-1] | bad[:, 1:])).sum(axis=1) + \
+            SAMPLE_STEP_MM * bad_stations
         mean_potential = (pieces * (potential[:, :-1] + potential[:, 1:]) / 2).sum(axis=1) / \
             np.maximum(length, 1e-9)
-        return length + self.penalty_weight * violating - self.potential_weight * mean_potential
+        return violation, length - self.potential_weight * mean_potential
+
+    @staticmethod
+    def stations(samples: np.ndarray, pieces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The judgement's arc-length samples, (S, M, 3) mm, and which are real, bool (S, M).
+
+        Route r gets ceil(L_r / SAMPLE_STEP_MM) + 1 equally spaced stations along its sampled
+        polyline (samples (S, K, 3), pieces (S, K-1) mm), as NurbsCurve.sample_by_arc_length
+        places them on the curve; rows are padded to M with copies of the end point.
+        """
+        s, k = samples.shape[:2]
+        along = np.concatenate([np.zeros((s, 1)), np.cumsum(pieces, axis=1)], axis=1)  # (S, K)
+        length = along[:, -1]
+        # the count must be the curve's: Richardson-extrapolate the chord length (error ~ h^2)
+        coarse = np.linalg.norm(np.diff(samples[:, ::2], axis=1), axis=2).sum(axis=1)
+        curve_length = length + (length - coarse) / 3
+        count = np.maximum(np.ceil(curve_length / SAMPLE_STEP_MM - 1e-9), 1).astype(int)
+        j = np.arange(count.max() + 1)
+        real = j <= count[:, None]
+        target = np.minimum(j / count[:, None], 1.0) * length[:, None]                # (S, M)
+        # one search over all rows at once: row r is shifted by r x (more than any length)
+        shift = (length.max() + 1.0) * np.arange(s)[:, None]
+        flat_along = (along + shift).ravel()
+        flat_target = (target + shift).ravel()
+        first = k * np.repeat(np.arange(s), len(j))
+        index = np.clip(np.searchsorted(flat_along, flat_target, side="right") - 1, first,
+                        first + k - 2)
+        start = flat_along[index]
+        t = np.clip((flat_target - start) / np.maximum(flat_along[index + 1] - start, 1e-12),
+                    0.0, 1.0)
+        flat = samples.reshape(-1, 3)
+        before, after = np.take(flat, index, axis=0), np.take(flat, index + 1, axis=0)
+        points = before + t[:, None] * (after - before)
+        return points.reshape(s, len(j), 3), real
+
+
+def beats(violation: np.ndarray, objective: np.ndarray, other_violation: np.ndarray,
+          other_objective: np.ndarray) -> np.ndarray:
+    """Bool (S,): does each first particle beat its second under Deb's feasibility rules."""
+    return (violation < other_violation) | \
+        ((violation == other_violation) & (objective < other_objective))
+
+
+def ranking(violation: np.ndarray, objective: np.ndarray) -> np.ndarray:
+    """Indices (S,) from best to worst under Deb's feasibility rules."""
+    return np.lexsort((objective, violation))
 
 
 def initial_swarm(task, layout, swarm: int, control_points: int, arc_particles: int,
@@ -106,19 +173,19 @@ def initial_swarm(task, layout, swarm: int, control_points: int, arc_particles: 
 
 class QpsoPlanner:
     """Options: swarm (30), iterations (1000), control_points (10), budget_s (30 s wall clock),
-    penalty_weight (mm per repulsive 5 mm sample), potential_weight (mm), arc_particles,
-    noise (fraction of the annulus thickness), seed."""
+    potential_weight (mm), arc_particles, noise (fraction of the annulus thickness),
+    judge_every (iterations between judgements of a new feasible global best; 0: only at the
+    end), seed."""
 
     name = "qpso"
 
     def __init__(self, swarm: int = 30, iterations: int = 1000, control_points: int = 10,
-                 budget_s: float = 30.0, penalty_weight: float = 50.0,
-                 potential_weight: float = 10.0, arc_particles: int = 4, noise: float = 0.1,
-                 seed: int = 0) -> None:
+                 budget_s: float = 30.0, potential_weight: float = 10.0, arc_particles: int = 4,
+                 noise: float = 0.1, judge_every: int = 100, seed: int = 0) -> None:
         self.swarm, self.iterations, self.control_points = swarm, iterations, control_points
-        self.budget_s, self.penalty_weight, self.potential_weight = budget_s, penalty_weight, \
-            potential_weight
+        self.budget_s, self.potential_weight = budget_s, potential_weight
         self.arc_particles, self.noise, self.seed = arc_particles, noise, seed
+        self.judge_every = judge_every
 
     def create_plan(self, task, environment, *, cancel_checker=lambda: False,
                     progress=None) -> Route:
@@ -127,41 +194,69 @@ class QpsoPlanner:
         rng = np.random.default_rng(self.seed)
         layout = environment.layout
         fitness = RouteFitness(task, environment.table(task.diameter), self.control_points,
-                               self.penalty_weight, self.potential_weight)
+                               self.potential_weight)
         x, w = initial_swarm(task, layout, self.swarm, self.control_points, self.arc_particles,
                              self.noise, rng)
         lo = np.array([-layout.rho_max, -layout.rho_max, layout.z_min])
         hi = np.array([layout.rho_max, layout.rho_max, layout.z_max])
-        best_x, best_w, best_f = x.copy(), w.copy(), fitness(x, w)
+        best_x, best_w = x.copy(), w.copy()
+        best_v, best_f = fitness(x, w)
+
+        def judge(i: int) -> Route:
+            return judged_route(environment, task, route_curve(task, best_x[i], best_w[i]),
+                                self.name, free_control_points=self.control_points)
+
+        # the best route that passed the judgement so far, and the objective last judged: the
+        # table is only as fine as its cells, so the converged swarm can graze an obstacle
+        # that an earlier, looser global best clears
+        incumbent, incumbent_f, judged_f = None, np.inf, np.inf
         done = 0
         for done in range(1, self.iterations + 1):
             if cancel_checker():
                 raise PlanningCancelled(f"routing of {task.id} cancelled")
             if time.perf_counter() - started > self.budget_s:
                 break
-            g = int(np.argmin(best_f))
+            g = ranking(best_v, best_f)[0]
+            if self.judge_every and done % self.judge_every == 0 and best_v[g] == 0.0 \
+                    and best_f[g] < judged_f:
+                judged_f = best_f[g]
+                route = judge(g)
+                if route.success:
+                    incumbent, incumbent_f = route, best_f[g]
             beta = 1.0 - 0.5 * (done - 1) / max(self.iterations - 1, 1)
             x = self._move(x, best_x, best_x[g], beta, rng)
             w = self._move(w, best_w, best_w[g], beta, rng)
             x, w = np.clip(x, lo, hi), np.clip(w, *WEIGHT_RANGE)
-            f = fitness(x, w)
-            better = f < best_f
-            best_x[better], best_w[better], best_f[better] = x[better], w[better], f[better]
+            v, f = fitness(x, w)
+            better = beats(v, f, best_v, best_f)
+            best_x[better], best_w[better] = x[better], w[better]
+            best_v[better], best_f[better] = v[better], f[better]
             if progress is not None and done % 50 == 0:
-                progress(f"iteration {done}/{self.iterations}, best fitness "
-                         f"{best_f.min():.1f}", done / self.iterations)
-        g = int(np.argmin(best_f))
-        curve = route_curve(task, best_x[g], best_w[g])
-        route = judged_route(environment, task, curve, self.name,
-                             free_control_points=self.control_points,
-                             time_s=time.perf_counter() - started)
-        if route.success:
-            return route
+                g = ranking(best_v, best_f)[0]
+                progress(f"iteration {done}/{self.iterations}, best: objective "
+                         f"{best_f[g]:.1f} mm, violation {best_v[g]:.1f} mm",
+                         done / self.iterations)
+        order = ranking(best_v, best_f)
+        candidates = order[(best_v[order] == 0.0) & (best_f[order] < incumbent_f)][:CANDIDATES]
+        first = None
+        for i in candidates:
+            route = judge(i)
+            if route.success:
+                incumbent = route
+                break
+            first = first or route
+        if incumbent is not None:
+            incumbent.metrics.time_s = time.perf_counter() - started
+            return incumbent
+        if first is None:
+            first = judge(order[0])
+        what = (f"none of the {len(candidates)} best feasible particles passes the judgement, "
+                f"the best: {first.message}") if len(candidates) else \
+            f"no particle is feasible, the best: {first.message}"
         if done < self.iterations:
             raise PlannerTimedOut(f"the {self.budget_s:.0f} s budget ran out after {done} "
-                                  f"iterations; the best particle: {route.message}")
-        raise NoValidRouteFound(f"after {self.iterations} iterations the best particle is "
-                                f"not valid: {route.message}")
+                                  f"iterations; {what}")
+        raise NoValidRouteFound(f"after {self.iterations} iterations {what}")
 
     @staticmethod
     def _move(x: np.ndarray, best: np.ndarray, global_best: np.ndarray, beta: float,
