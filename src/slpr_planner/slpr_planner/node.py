@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import queue
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -39,6 +40,7 @@ TOPIC_ROUTES = "/slpr/routes"
 TOPIC_MARKERS = "/slpr/route_markers"
 ACTION_ROUTE = "/slpr/route_pipe"
 MM_PER_M = 1000.0
+FIRST_STATE_WAIT_S = 10.0
 
 
 def latched(depth: int) -> QoSProfile:
@@ -170,7 +172,22 @@ class PlannerNode(Node):
                 if isinstance(job, RouteJob):
                     job.done.set()
 
+    def _await_first_state(self, timeout_s: float = FIRST_STATE_WAIT_S) -> None:
+        """Plan on the env_server's environment, not the scene file's: wait for its first state."""
+        deadline = time.monotonic() + timeout_s
+        while not self.synced_once and time.monotonic() < deadline and rclpy.ok(context=self.context):
+            with self.state_lock:
+                arrived = self.latest_state is not None
+            if arrived:
+                self._sync()
+            else:
+                time.sleep(0.05)
+        if not self.synced_once:
+            self.get_logger().warning(f"no environment state from env_server after {timeout_s:.0f} s: "
+                                      "planning on the scene file's obstacles")
+
     def _route(self, job: RouteJob) -> None:
+        self._await_first_state()
         handle = job.goal_handle
 
         def feedback(progress) -> None:
