@@ -47,9 +47,12 @@ class EnvironmentChange:
 
 @dataclass
 class RerouteDecision:
+    """What to do with one remembered route after a change, and why (for the log)."""
+
     task_id: str
-    action: str  # "kept", "fine-tuned", "re-routed"
+    action: str  # "kept" or "fine-tuned"
     reason: str
+    still_valid: bool  # the current route passed the re-check (a fine-tune must then beat it)
 
 
 def _same_mesh(a: trimesh.Trimesh, b: trimesh.Trimesh) -> bool:
@@ -243,16 +246,16 @@ class RoutingService:
             task = self.tasks[task_id]
             rejudged = self._judge(task, route)
             if not rejudged.success:
-                decisions[task_id] = RerouteDecision(task_id, "fine-tuned", f"now invalid: {rejudged.message}")
+                decisions[task_id] = RerouteDecision(task_id, "fine-tuned", f"now invalid: {rejudged.message}", False)
                 continue
             self.routes[task_id] = rejudged  # same curve, figures for the new environment
             near = self._near(route, change.previous_meshes, task.diameter)
             if near:
                 decisions[task_id] = RerouteDecision(
                     task_id, "fine-tuned", f"could be shorter: {', '.join(near)} changed within "
-                                           f"{self.influence_mm:.0f} mm")
+                                           f"{self.influence_mm:.0f} mm", True)
             else:
-                decisions[task_id] = RerouteDecision(task_id, "kept", "still valid")
+                decisions[task_id] = RerouteDecision(task_id, "kept", "still valid", True)
         return decisions
 
     def reroute(self, decision: RerouteDecision, progress: Callable | None = None) -> Route:
@@ -261,8 +264,7 @@ class RoutingService:
         current = self.routes.get(decision.task_id)
         if decision.action == "kept":
             return current
-        still_valid = current if current is not None and current.success and "now invalid" not in decision.reason \
-            else None
+        still_valid = current if decision.still_valid else None
         self.routes.pop(decision.task_id, None)
         if self.has_model(task.id):
             route = self.route(task, episodes=self.finetune_episodes, from_model=self.task_dir(task.id),
