@@ -113,6 +113,7 @@ def invalid_updates() -> list[tuple[str, ObstacleUpdate]]:
         ("out of space", box_update(ObstacleUpdate.ADD, "far-away", (5.0, 5.0, 5.0), (0.02, 0.02, 0.02))),
         ("zero size", box_update(ObstacleUpdate.ADD, "flat", (0.36, 0.0, 0.1), (0.02, 0.0, 0.02))),
         ("unset operation", unset),
+        ("millimetres sent as metres", box_update(ObstacleUpdate.ADD, "huge", (0.36, 0.0, 0.1), (200.0, 100.0, 80.0))),
     ]
 
 

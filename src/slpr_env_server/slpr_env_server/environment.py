@@ -163,6 +163,12 @@ class EngineEnvironment:
             mesh = spec.to_mesh(self.scene.base_dir)
         except ValueError as error:
             raise SceneError(source, f"{spec.id!r}.{spec.kind}", str(error)) from None
+        extent = float(np.max(mesh.extents))
+        engine = max(2.0 * self.layout.rho_max, self.layout.z_max - self.layout.z_min)
+        if extent > 2.0 * engine:  # refused before sampling its surface, which would take forever
+            raise SceneError(source, f"{spec.id!r}.{spec.kind}",
+                             f"the obstacle is {extent:.0f} mm across, more than twice the engine ({engine:.0f} mm); "
+                             "scene files are in mm, ROS messages in m")
         obstacle = self._obstacle(spec, mesh)
         if not np.any(self.layout.boundary_clearance(obstacle.points) >= -TOUCH_TOLERANCE):
             raise SceneError(source, f"{spec.id!r}.{spec.kind}", "the obstacle lies entirely outside the layout space")

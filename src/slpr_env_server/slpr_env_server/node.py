@@ -121,6 +121,9 @@ class EnvServer(Node):
         except SceneError as error:
             self.get_logger().warning(f"rejected update of {obstacle.id!r}: {error}")
             return False, str(error)
+        except Exception as error:  # e.g. out of memory on absurd geometry: reject, stay up
+            self.get_logger().error(f"rejected update of {obstacle.id!r}: {type(error).__name__}: {error}")
+            return False, f"{TOPIC_UPDATES}: {obstacle.id!r}: could not be applied: {type(error).__name__}: {error}"
         self.get_logger().info(f"{operation} {obstacle.id!r}: version {env.version}")
         return True, ""
 

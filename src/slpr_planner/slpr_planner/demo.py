@@ -123,7 +123,7 @@ def run_demo(scene_path: Path, out_dir: Path, tasks: list[str] | None = None, ep
     if out_dir.exists():
         shutil.rmtree(out_dir)  # a re-run starts clean: fresh models, fresh recordings
     out_dir.mkdir(parents=True)
-    os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(101, 200)))
+    os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(1, 101)))
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     env_server = _start("env_server", {"scene": scene_path, "rrd": out_dir / "env_server.rrd"},
                         out_dir / "env_server.log")
@@ -170,12 +170,12 @@ def run_demo(scene_path: Path, out_dir: Path, tasks: list[str] | None = None, ep
                 child.wait(timeout=20)
             except subprocess.TimeoutExpired:
                 child.kill()
-    table = format_table(rows)
-    (out_dir / "results.md").write_text(table)
-    with (out_dir / "results.csv").open("w", newline="") as handle:
-        writer = csv.writer(handle)
-        writer.writerow(RouteRow.__dataclass_fields__)
-        writer.writerows([list(vars(r).values()) for r in rows])
-    log(f"results: {out_dir / 'results.md'}, {out_dir / 'results.csv'}")
+        # Whatever was measured is written, also when a wait failed.
+        (out_dir / "results.md").write_text(format_table(rows))
+        with (out_dir / "results.csv").open("w", newline="") as handle:
+            writer = csv.writer(handle)
+            writer.writerow(RouteRow.__dataclass_fields__)
+            writer.writerows([list(vars(r).values()) for r in rows])
+        log(f"results: {out_dir / 'results.md'}, {out_dir / 'results.csv'}")
     log(f"recording: {out_dir / 'planner.rrd'} (open with: rerun {out_dir / 'planner.rrd'})")
     return rows

@@ -41,6 +41,8 @@ TOPIC_MARKERS = "/slpr/route_markers"
 ACTION_ROUTE = "/slpr/route_pipe"
 MM_PER_M = 1000.0
 FIRST_STATE_WAIT_S = 10.0
+EXECUTOR_THREADS = 8
+MAX_GOALS_IN_FLIGHT = EXECUTOR_THREADS - 3  # the rest serve cancels, states and goal requests
 
 
 def latched(depth: int) -> QoSProfile:
@@ -58,6 +60,7 @@ class RouteJob:
     goal_handle: object
     done: threading.Event
     result: Route | None = None
+    version: int = 0  # the environment version the result was judged on
 
 
 class PlannerNode(Node):
@@ -93,10 +96,11 @@ class PlannerNode(Node):
         self.latest_state: ObstacleSet | None = None
         self.state_lock = threading.Lock()
         self.synced_once = False
+        self.goals_in_flight = 0
         group = ReentrantCallbackGroup()
         self.create_subscription(ObstacleSet, TOPIC_OBSTACLES, self._on_state, latched(1), callback_group=group)
         self.action = ActionServer(self, RoutePipe, ACTION_ROUTE, execute_callback=self._execute,
-                                   goal_callback=lambda goal: GoalResponse.ACCEPT,
+                                   goal_callback=self._on_goal,
                                    cancel_callback=lambda handle: CancelResponse.ACCEPT, callback_group=group)
         self.worker = threading.Thread(target=self._work, daemon=True)
         self.worker.start()
@@ -120,7 +124,24 @@ class PlannerNode(Node):
             self.latest_state = msg
         self.jobs.put("sync")
 
+    def _on_goal(self, goal) -> GoalResponse:
+        """Each goal in flight holds an executor thread until its plan is done: keep some free
+        for cancel requests, environment states and new goals."""
+        with self.state_lock:
+            if self.goals_in_flight >= MAX_GOALS_IN_FLIGHT:
+                self.get_logger().warning(f"goal for {goal.task.id!r} rejected: {MAX_GOALS_IN_FLIGHT} goals in flight")
+                return GoalResponse.REJECT
+            self.goals_in_flight += 1
+        return GoalResponse.ACCEPT
+
     def _execute(self, goal_handle) -> RoutePipe.Result:
+        try:
+            return self._execute_goal(goal_handle)
+        finally:
+            with self.state_lock:
+                self.goals_in_flight -= 1
+
+    def _execute_goal(self, goal_handle) -> RoutePipe.Result:
         goal = goal_handle.request
         try:
             task = messages.task_from_msg(goal.task)
@@ -128,7 +149,7 @@ class PlannerNode(Node):
             goal_handle.abort()
             return self._result(Route(task=goal.task.id, method=goal.method or self.service.method,
                                       scene=self.scene.name, diameter=max(goal.task.diameter * MM_PER_M, 0.0),
-                                      success=False, message=str(error)))
+                                      success=False, message=str(error)), self.service.version)
         job = RouteJob(task, goal.method or self.service.method, goal.episodes or None, goal_handle, threading.Event())
         self.jobs.put(job)
         while not job.done.wait(0.1):
@@ -144,11 +165,11 @@ class PlannerNode(Node):
             goal_handle.succeed()
         else:
             goal_handle.abort()
-        return self._result(route)
+        return self._result(route, job.version)
 
-    def _result(self, route: Route) -> RoutePipe.Result:
+    def _result(self, route: Route, version: int) -> RoutePipe.Result:
         stamp = self.get_clock().now().to_msg()
-        return RoutePipe.Result(route=messages.route_to_msg(route, self.service.version, self.frame_id, stamp))
+        return RoutePipe.Result(route=messages.route_to_msg(route, version, self.frame_id, stamp))
 
     # ----- worker side: plan --------------------------------------------------------------
     def _work(self) -> None:
@@ -199,7 +220,11 @@ class PlannerNode(Node):
         job.result = self.service.route(job.task, method=job.method, episodes=job.episodes,
                                         training_progress=feedback,
                                         cancel_checker=lambda: handle.is_cancel_requested)
-        self.publish(job.result)
+        job.version = self.service.version
+        remembered = self.service.routes.get(job.task.id)
+        # The latched topics keep the task's valid route when a goal for it failed or was cancelled;
+        # the failure itself goes back as the action's result.
+        self.publish(job.result if job.result.success or remembered is None else remembered)
 
     def _sync(self) -> None:
         with self.state_lock:
@@ -219,10 +244,15 @@ class PlannerNode(Node):
             self.synced_once = True
             if self.route_on_start:
                 self._route_start_tasks()
-            return
+            if not change:
+                return
         for decision in self.service.decide(change).values():
             self.get_logger().info(f"{decision.task_id}: {decision.action} ({decision.reason})")
-            route = self.service.reroute(decision)
+            try:
+                route = self.service.reroute(decision)
+            except Exception as error:  # one planner's crash must not skip the other routes
+                self.get_logger().error(f"{decision.task_id}: re-routing failed: {type(error).__name__}: {error}")
+                continue
             self.publish(route)
 
     def _route_start_tasks(self) -> None:
@@ -265,4 +295,4 @@ class PlannerNode(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    run_node("planner", PlannerNode, lambda: MultiThreadedExecutor(num_threads=4), args)
+    run_node("planner", PlannerNode, lambda: MultiThreadedExecutor(num_threads=EXECUTOR_THREADS), args)

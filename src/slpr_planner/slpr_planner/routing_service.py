@@ -84,6 +84,7 @@ class RoutingService:
         self.routes: dict[str, Route] = {}
         self.tasks: dict[str, TaskSpec] = {}
         self.restored: set[str] = set()
+        self.methods: dict[str, str] = {}  # the method each task was last planned with
 
     # ----- the environment mirror ---------------------------------------------------------
     def sync(self, obstacles: dict[str, tuple[trimesh.Trimesh, bool]], version: int,
@@ -154,6 +155,7 @@ class RoutingService:
         with self._without_own_pipe(task.id):
             route = run_planner(planner, task, self.environment, cancel_checker=cancel_checker, progress=progress)
         self.tasks[task.id] = task
+        self.methods[task.id] = method
         if route.success:
             self.routes[task.id] = route
             self._save(task, route)
@@ -240,8 +242,12 @@ class RoutingService:
                 if float(mesh_signed_distance(samples, mesh.vertices, mesh.faces).min()) < reach]
 
     def decide(self, change: EnvironmentChange) -> dict[str, RerouteDecision]:
-        """For each remembered route: keep it, or fine-tune it (and why)."""
+        """For each known task: keep its route, or fine-tune it (and why). A task whose last plan
+        failed is planned again: the change may have opened a way."""
         decisions = {}
+        for task_id in self.tasks:
+            if task_id not in self.routes:
+                decisions[task_id] = RerouteDecision(task_id, "fine-tuned", "its last plan failed", False)
         for task_id, route in self.routes.items():
             task = self.tasks[task_id]
             rejudged = self._judge(task, route)
@@ -265,12 +271,18 @@ class RoutingService:
         if decision.action == "kept":
             return current
         still_valid = current if decision.still_valid else None
+        method = self.methods.get(task.id, self.method)
         self.routes.pop(decision.task_id, None)
-        if self.has_model(task.id):
-            route = self.route(task, episodes=self.finetune_episodes, from_model=self.task_dir(task.id),
-                               progress=progress)
-        else:
-            route = self.route(task, progress=progress)
+        try:
+            if method == "slpr" and self.has_model(task.id):
+                route = self.route(task, method=method, episodes=self.finetune_episodes,
+                                   from_model=self.task_dir(task.id), progress=progress)
+            else:
+                route = self.route(task, method=method, progress=progress)
+        except Exception:
+            if still_valid is not None:  # a crash in a planner must not lose a valid route
+                self.routes[task.id] = still_valid
+            raise
         if still_valid is not None and (not route.success or route.metrics.length >= still_valid.metrics.length):
             self.routes[task.id] = still_valid
             self._save(task, still_valid)

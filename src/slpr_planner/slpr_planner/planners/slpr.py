@@ -70,7 +70,10 @@ class SlprPlanner:
         result = train_route(environment, task, self.config, self.seed, total, self.from_model,
                              report, cancel_checker)
         self.last_result = result
-        if self.save_model is not None:
+        if self.save_model is not None and not cancel_checker() and result.chosen is not None \
+                and result.chosen.success:
+            # Only a model that produced a valid route replaces what is there: a failed or
+            # cancelled fine-tune must not overwrite the model the next fine-tune starts from.
             result.checkpoint.save(self.save_model)
         if self.training_csv is not None:
             result.curve.to_csv(self.training_csv)
