@@ -85,6 +85,7 @@ class RoutingService:
         self.tasks: dict[str, TaskSpec] = {}
         self.restored: set[str] = set()
         self.methods: dict[str, str] = {}  # the method each task was last planned with
+        self.registered: dict[str, np.ndarray] = {}  # the centreline last registered per task
 
     # ----- the environment mirror ---------------------------------------------------------
     def sync(self, obstacles: dict[str, tuple[trimesh.Trimesh, bool]], version: int,
@@ -221,16 +222,18 @@ class RoutingService:
     def register_pipe(self, task_id: str) -> tuple[str, bool, np.ndarray, float] | None:
         """Make task_id's route an EC locally (later pipes keep clearance from it at once);
         (pipe id, whether it is new, centreline mm, diameter mm) for the env_server update, or
-        None when the registered pipe already is this route (nothing to tell anyone)."""
+        None when this planner already registered this very route (nothing to tell anyone)."""
         route = self.routes[task_id]
         pipe_id = PIPE_PREFIX + task_id
         centerline = route.curve.sample_by_arc_length(PIPE_SAMPLE_MM)
+        sent = self.registered.get(task_id)
+        if sent is not None and sent.shape == centerline.shape and np.allclose(sent, centerline, atol=MESH_MATCH_MM):
+            return None  # compare with what this planner sent, not with the mirror: two planners never ping-pong
+        self.registered[task_id] = centerline
         is_new = pipe_id not in self.environment.pipe_ids()
         if is_new:
             self.environment.add_pipe(pipe_id, centerline, route.diameter)
-        elif _same_pipe(self.environment.pipe(pipe_id), centerline, route.diameter):
-            return None
-        else:
+        elif not _same_pipe(self.environment.pipe(pipe_id), centerline, route.diameter):
             self.environment.modify_pipe(pipe_id, centerline, route.diameter)
         return pipe_id, is_new, centerline, route.diameter
 
