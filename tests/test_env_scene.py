@@ -113,3 +113,9 @@ def test_unreadable_files(tmp_path):
     path = _write(tmp_path, _set(["obstacles", 0], {"id": "x", "mesh": str(mesh)}))
     with pytest.raises(SceneError, match=r"obstacles\[0\].mesh: "):
         load_scene(path)
+
+
+def test_a_scenario_removing_an_obstacle_twice_is_refused_at_load(tmp_path):
+    path = _write(tmp_path, _set(["scenarios", 1, "remove"], ["post", "post"]))
+    with pytest.raises(SceneError, match=r"scenarios\[1\]\.remove\[1\]: no obstacle 'post' to remove"):
+        load_scene(path)

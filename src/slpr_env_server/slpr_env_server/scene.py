@@ -330,6 +330,7 @@ def _check_semantics(scene: Scene) -> None:
         for j, obstacle_id in enumerate(scenario.remove):
             if obstacle_id not in current:
                 raise SceneError(source, f"{key}.remove[{j}]", f"no obstacle {obstacle_id!r} to remove")
+            current.discard(obstacle_id)  # so removing it twice is an error here, not half-way through applying
 
 
 def _check_unique(ids: list[str], source: str, key: str) -> None:
