@@ -157,15 +157,6 @@ def table_to_msg(table: Table, version: int, frame_id: str, stamp) -> PotentialT
     return msg
 
 
-def table_data_from_msg(msg: PotentialTable) -> np.ndarray:
-    """The message's potentials as a float32 array of its (n_z, n_rho, n_theta) shape."""
-    shape = tuple(int(n) for n in msg.shape)
-    data = np.asarray(msg.data, dtype=np.float32)
-    if data.size != math.prod(shape):
-        raise ValueError(f"PotentialTable data has {data.size} values, shape {shape} needs {math.prod(shape)}")
-    return data.reshape(shape)
-
-
 def scenario_updates(scene, scenario_id: str, frame_id: str = "engine") -> list[ObstacleUpdate]:
     """A scene scenario as the ObstacleUpdate messages a user would publish (adds, modifies, removes)."""
     scenario = scene.scenario(scenario_id)

@@ -341,9 +341,6 @@ class PotentialTable:
         self._order.remove(component_id)
         self._recompute(old.cells)
 
-    def component_ids(self) -> list[str]:
-        return list(self._order)
-
     def _recompute(self, region: np.ndarray | None) -> None:
         """Re-sum the EC fields (in EC order) on ``region`` (sorted flat indices; None: everywhere)."""
         if region is None:

@@ -176,8 +176,7 @@ class BatchedRoutingEnv:
         self.num_envs = num_envs
         self.scales = scales or StateScales.for_scene(layout, table, config)
         self.tasks = list(tasks)
-        assign = np.arange(num_envs) % len(self.tasks)
-        self.task_index = assign
+        assign = np.arange(num_envs) % len(self.tasks)  # episode slot -> task, round robin
         self.start = np.stack([self.tasks[i].start for i in assign])  # (N, 3, 3)
         self.end = np.stack([self.tasks[i].end for i in assign])  # (N, 3, 3)
         self.goal = self.end[:, 0]  # P_{t-2}, (N, 3)
@@ -274,7 +273,7 @@ class BatchedRoutingEnv:
                     basis[n_env + 3 * sel + c] = segment_basis(int(s), int(end_key[sel[0]]),
                                                                cfg.dense_samples)
         dense = self._evaluate(basis, owner, j)  # (M, K, 3)
-        self.last_segments = (owner, j, dense)  # for inspection: which segment each row is
+        self.last_segments = (owner, j, dense)  # which segment each row is: tests compare with route_curve
         chord = np.linalg.norm(np.diff(dense, axis=1), axis=2)  # (M, K-1)
         cum = np.concatenate([np.zeros((owner.size, 1)), np.cumsum(chord, axis=1)], axis=1)
         seg_len = cum[:, -1]
