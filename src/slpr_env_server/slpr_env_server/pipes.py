@@ -10,6 +10,17 @@ from slpr_env_server.layout_space import to_cylindrical
 from slpr_env_server.octree import theta_span
 
 CENTERLINE_SPACING = 1.0  # mm between centreline samples: the distance errs high by at most half of it
+PIPE_PREFIX = "pipe:"  # the EC id of a task's routed pipe: pipe:<task id>
+
+
+def pipe_id(task_id: str) -> str:
+    """The EC id under which the environment holds task_id's routed pipe."""
+    return PIPE_PREFIX + task_id
+
+
+def task_of_pipe(component_id: str) -> str | None:
+    """The task id of a routed pipe's EC id, None for any other id."""
+    return component_id[len(PIPE_PREFIX):] if component_id.startswith(PIPE_PREFIX) else None
 
 
 class RoutedPipe(ExternalComponent):

@@ -5,7 +5,12 @@ six port points, knot vector of length n + degree + 1). A failed search has succ
 message saying why, and `curve`/`metrics` null when it produced no closed route.
 `metrics.min_bend_radius` is null for a route without any bend (a straight line).
 Extra metrics beyond the contract: `raw_length` (length before polishing, null if none),
-`table_verdict` (zero violation points) and `exact_verdict` (exact clearance >= 0).
+`table_verdict` (zero violation points), `exact_verdict` (every rule holds on the real geometry:
+`slpr_planner.validity`), `min_bend_radius_d` (the tightest bend in pipe diameters),
+`start_straight` / `target_straight` (mm of centreline on each port's axis), `closest_pipe` and
+`closest_pipe_clearance` (the nearest other routed pipe and the wall-to-wall gap, mm) and
+`failed_rules` (names of the rules the route breaks). `violations` lists each broken rule once:
+its name, where (arc length from the start port and the point, mm) and by how much (mm).
 """
 from __future__ import annotations
 
@@ -22,6 +27,39 @@ class RouteFileError(ValueError):
 
 
 @dataclass
+class RuleViolation:
+    """One rule a route breaks, at its worst place: arc length (mm from the start port), the
+    centreline point (mm), and the shortfall (mm: gap missing, bend radius missing, straight
+    missing)."""
+
+    rule: str
+    arc_length: float
+    point: tuple[float, float, float]
+    amount: float
+    detail: str = ""
+
+    def describe(self) -> str:
+        x, y, z = self.point
+        what = f"{self.rule} ({self.detail})" if self.detail else self.rule
+        return (f"{what} broken by {self.amount:.2f} mm at s = {self.arc_length:.1f} mm "
+                f"({x:.1f}, {y:.1f}, {z:.1f})")
+
+    def to_dict(self) -> dict:
+        return {"rule": self.rule, "arc_length": float(self.arc_length),
+                "point": [float(v) for v in self.point], "amount": float(self.amount),
+                "detail": self.detail}
+
+    @classmethod
+    def from_dict(cls, data: dict, where: str) -> "RuleViolation":
+        try:
+            return cls(str(data["rule"]), float(data["arc_length"]),
+                       tuple(float(v) for v in data["point"]), float(data["amount"]),
+                       str(data.get("detail", "")))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise RouteFileError(f"{where}: bad violation entry {data!r}: {exc}") from None
+
+
+@dataclass
 class RouteMetrics:
     """Figures every method is judged by (evaluation.evaluate_route)."""
 
@@ -35,6 +73,12 @@ class RouteMetrics:
     raw_length: float | None = None
     table_verdict: bool = False
     exact_verdict: bool = False
+    min_bend_radius_d: float | None = None   # min_bend_radius / diameter; None when straight
+    start_straight: float = 0.0              # mm on the start port's axis
+    target_straight: float = 0.0             # mm on the target port's axis
+    closest_pipe: str | None = None          # task id of the nearest other routed pipe
+    closest_pipe_clearance: float | None = None  # mm, wall to wall
+    failed_rules: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         out = asdict(self)
@@ -50,6 +94,7 @@ class RouteMetrics:
         if missing:
             raise RouteFileError(f"{where}: metrics is missing {sorted(missing)}")
         values = {k: v for k, v in data.items() if k in names}
+        values["failed_rules"] = list(values.get("failed_rules") or [])
         if values["min_bend_radius"] is None:
             values["min_bend_radius"] = math.inf
         try:
@@ -71,6 +116,7 @@ class Route:
     scenario: str | None = None
     curve: NurbsCurve | None = None
     metrics: RouteMetrics | None = None
+    violations: list[RuleViolation] = field(default_factory=list)
     extras: dict = field(default_factory=dict)  # in-memory only (e.g. the bend table)
 
     def to_dict(self) -> dict:
@@ -80,6 +126,7 @@ class Route:
             "diameter": float(self.diameter),
             "curve": None if self.curve is None else self.curve.to_dict(),
             "metrics": None if self.metrics is None else self.metrics.to_dict(),
+            "violations": [v.to_dict() for v in self.violations],
         }
 
     def to_json(self, path: str | Path | None = None) -> str:
@@ -111,12 +158,13 @@ class Route:
         elif data["success"]:
             raise RouteFileError(f"{where}: a successful route needs a curve")
         metrics = None
-        if data.get("metrics") is not None:
+        if data.get("metrics"):  # {} or null: a centreline made elsewhere, metrics still to compute
             metrics = RouteMetrics.from_dict(data["metrics"], where)
+        violations = [RuleViolation.from_dict(v, where) for v in data.get("violations") or []]
         return cls(task=str(data["task"]), method=str(data["method"]), scene=str(data["scene"]),
                    scenario=data.get("scenario"), success=bool(data["success"]),
                    message=str(data.get("message", "")), diameter=diameter, curve=curve,
-                   metrics=metrics)
+                   metrics=metrics, violations=violations)
 
     @classmethod
     def from_json(cls, path: str | Path) -> "Route":

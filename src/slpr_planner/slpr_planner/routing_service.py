@@ -20,13 +20,13 @@ import numpy as np
 import trimesh
 
 from slpr_env_server.environment import EngineEnvironment
+from slpr_env_server.pipes import PIPE_PREFIX
 from slpr_env_server.scene import ObstacleSpec, TaskSpec
 from slpr_planner.evaluation import judged_route
 from slpr_planner.exact_check import mesh_signed_distance
 from slpr_planner.planners import RoutingError, get_planner, run_planner
 from slpr_planner.route import Route, RouteFileError
 
-PIPE_PREFIX = "pipe:"  # id of a routed pipe registered as an EC: pipe:<task id>
 PIPE_SAMPLE_MM = 5.0
 ROUTE_FILE = "route.json"
 TASK_FILE = "task.json"
