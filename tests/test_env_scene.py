@@ -119,3 +119,45 @@ def test_a_scenario_removing_an_obstacle_twice_is_refused_at_load(tmp_path):
     path = _write(tmp_path, _set(["scenarios", 1, "remove"], ["post", "post"]))
     with pytest.raises(SceneError, match=r"scenarios\[1\]\.remove\[1\]: no obstacle 'post' to remove"):
         load_scene(path)
+
+
+def test_manufacturing_rules_default_and_are_overridden_by_scene_and_task(tmp_path):
+    from slpr_env_server.manufacturing import manufacturing_rules
+
+    scene = load_scene(SMALL)
+    rules = manufacturing_rules(scene.rules, scene.task("free-short"))
+    assert (rules.min_bend_radius_mm, rules.port_straight_mm, rules.bend_spacing_mm) == (38.0, 38.0, 19.0)
+
+    def edit(raw):
+        raw["rules"].append({"name": "die", "kind": "bend-radius", "diameters": 3.0})
+        raw["rules"].append({"name": "clamp", "kind": "port-straight", "diameters": 2.5})
+        raw["tasks"][1]["min_bend_radius_d"] = 4.0
+
+    scene = load_scene(_write(tmp_path, edit))
+    free = manufacturing_rules(scene.rules, scene.task("free-short"))
+    assert (free.min_bend_radius_mm, free.bend_radius_rule) == (57.0, "die")
+    assert (free.port_straight_mm, free.port_straight_rule) == (47.5, "clamp")
+    assert manufacturing_rules(scene.rules, scene.task("around-block")).min_bend_radius_mm == 76.0
+
+
+@pytest.mark.parametrize("rule, reason", [
+    ({"name": "r", "kind": "bend-radius"}, "takes diameters"),
+    ({"name": "r", "kind": "bend-radius", "diameters": 2.0, "gain": -1.0}, "takes only name, kind and diameters"),
+    ({"name": "r", "kind": "repulsive", "target": "obstacles", "gap": 5.0}, "takes a gain"),
+    ({"name": "r", "kind": "repulsive", "target": "obstacles", "gain": -1.0, "gap": 5.0, "diameters": 1.0},
+     "takes no diameters"),
+])
+def test_malformed_manufacturing_rules_are_refused(tmp_path, rule, reason):
+    with pytest.raises(SceneError, match=reason):
+        load_scene(_write(tmp_path, lambda raw: raw["rules"].append(rule)))
+
+
+def test_two_clashing_ports_are_refused_at_load_naming_both_tasks(tmp_path):
+    def edit(raw):
+        raw["tasks"].append({"id": "neighbour", "diameter": 19.0,
+                             "start": {"point": [0.0, 370.0, 40.0], "direction": [0.0, 0.0, 1.0]},  # 10 mm off
+                             "target": {"point": [300.0, 250.0, 340.0], "direction": [0.0, 0.0, -1.0]}})
+
+    with pytest.raises(SceneError, match=r"task 'neighbour' start port clashes with task 'around-block' start port.*"
+                                         r"10\.0 mm apart.*need 24\.0 mm"):
+        load_scene(_write(tmp_path, edit))

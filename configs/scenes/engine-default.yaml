@@ -94,7 +94,7 @@ tasks:
     point: [496.86, 180.84, 1000]
     direction: [0.939693, 0.34202, 0.0]
   target:
-    point: [379.0, 318.02, 1300]
+    point: [432.47, 229.95, 1300]
     direction: *id002
 - id: pipe-5
   diameter: 19.0

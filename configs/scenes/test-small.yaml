@@ -40,7 +40,7 @@ tasks:
     target: {point: [0.0, 360.0, 360.0], direction: [0.0, 0.0, -1.0]}
   - id: walled-in
     diameter: 19.0
-    start: {point: [360.0, 0.0, 60.0], direction: [0.0, 0.0, 1.0]}
+    start: {point: [254.56, -254.56, 60.0], direction: [0.0, 0.0, 1.0]}
     target: {point: [-330.0, 0.0, 200.0], direction: [-1.0, 0.0, 0.0]}
 scenarios:
   - id: blocked

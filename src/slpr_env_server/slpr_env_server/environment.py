@@ -7,6 +7,7 @@ import trimesh
 
 from slpr_env_server.components import ExternalComponent
 from slpr_env_server.errors import SceneError
+from slpr_env_server.manufacturing import ManufacturingRules, manufacturing_rules
 from slpr_env_server.obstacles import DEFAULT_MAX_DEPTH, DEFAULT_SAMPLE_SPACING, Obstacle
 from slpr_env_server.pipes import RoutedPipe
 from slpr_env_server.potential_table import DEFAULT_RAY_RANGE, PotentialTable
@@ -67,6 +68,13 @@ class EngineEnvironment:
 
     def obstacle_meshes(self) -> dict[str, trimesh.Trimesh]:
         return {c.id: c.mesh for c in self._components.values() if c.kind == "obstacle"}
+
+    def manufacturing(self, task) -> ManufacturingRules:
+        """The scene's manufacturing rules (bend radius, port straights, bend spacing) for task, in mm."""
+        return manufacturing_rules(self.scene.rules, task)
+
+    def pipes(self) -> list[RoutedPipe]:
+        return [c for c in self._components.values() if c.kind == "pipe"]
 
     def components(self) -> list[ExternalComponent]:
         return list(self._components.values())

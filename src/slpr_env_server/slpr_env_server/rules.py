@@ -119,7 +119,7 @@ class RuleSet:
     """All rules of a scene, evaluated for one pipe diameter."""
 
     def __init__(self, specs: list[RuleSpec], layout: LayoutSpace, diameter: float):
-        self.rules = [Rule(spec) for spec in specs]
+        self.rules = [Rule(spec) for spec in specs if spec.is_field]  # manufacturing rules are no fields
         self.layout = layout
         self.diameter = float(diameter)
         self.boundary_rules = [r for r in self.rules if r.on_boundary]

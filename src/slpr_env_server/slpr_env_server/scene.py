@@ -138,28 +138,52 @@ class ObstacleSpec(_Strict):
         return mesh
 
 
+FIELD_KINDS = ("repulsive", "attractive")
+MANUFACTURING_KINDS = ("bend-radius", "port-straight", "bend-spacing")
+
+
 class RuleSpec(_Strict):
-    """One potential field of the unified rule framework (Eq. 7-10)."""
+    """One rule of the unified rule framework.
+
+    Field rules (repulsive / attractive, Eq. 7-10) are potential fields over a target.
+    Manufacturing rules constrain the pipe's own shape, in pipe diameters (``diameters``):
+    ``bend-radius`` the smallest centreline bend radius, ``port-straight`` the straight length on
+    each port's axis, ``bend-spacing`` the straight between two bends of a bent pipe. A scene
+    that does not declare one gets its default (``manufacturing.DEFAULT_DIAMETERS``).
+    """
 
     name: str
-    target: str
-    kind: Literal["repulsive", "attractive"]
-    gain: float
+    kind: Literal["repulsive", "attractive", "bend-radius", "port-straight", "bend-spacing"]
+    target: str | None = None
+    gain: float | None = None
     gap: float | None = None
     d_min: float | None = None
     d_max: float | None = None
+    diameters: float | None = None
 
     @model_validator(mode="after")
     def _consistent(self) -> RuleSpec:
-        if not TARGET_PATTERN.match(self.target):
+        if self.kind in MANUFACTURING_KINDS:
+            if self.diameters is None or not self.diameters >= 0.0:
+                raise ValueError(f"a {self.kind} rule takes diameters (a multiple of the pipe diameter, >= 0)")
+            if any(v is not None for v in (self.target, self.gain, self.gap, self.d_min, self.d_max)):
+                raise ValueError(f"a {self.kind} rule takes only name, kind and diameters")
+            return self
+        if self.diameters is not None:
+            raise ValueError(f"a {self.kind} rule takes no diameters")
+        if self.target is None or not TARGET_PATTERN.match(self.target):
             raise ValueError(
                 f"target must be obstacles, obstacle:<id>, attractive, casing, nacelle, layout or pipes, got {self.target!r}"
             )
+        if self.gain is None:
+            raise ValueError(f"a {self.kind} rule takes a gain")
         if self.kind == "repulsive":
             if self.gap is None or self.d_min is not None or self.d_max is not None:
                 raise ValueError("a repulsive rule takes gap (mm) and no d_min/d_max")
             if self.gain >= 0.0:
                 raise ValueError(f"a repulsive gain must be negative, got {self.gain}")
+            if self.gap < 0.0:
+                raise ValueError(f"a repulsive gap must not be negative, got {self.gap}")
         else:
             if self.d_min is None or self.d_max is None or self.gap is not None:
                 raise ValueError("an attractive rule takes d_min and d_max (mm) and no gap")
@@ -168,6 +192,10 @@ class RuleSpec(_Strict):
             if self.gain <= 0.0:
                 raise ValueError(f"an attractive gain must be positive, got {self.gain}")
         return self
+
+    @property
+    def is_field(self) -> bool:
+        return self.kind in FIELD_KINDS
 
     @property
     def reach(self) -> float:
@@ -188,10 +216,13 @@ class PortSpec(_Strict):
 
 
 class TaskSpec(_Strict):
+    """A pipe to route; ``min_bend_radius_d`` overrides the scene's bend-radius rule (diameters)."""
+
     id: str
     diameter: Positive
     start: PortSpec
     target: PortSpec
+    min_bend_radius_d: Positive | None = None
 
 
 class ScenarioSpec(_Strict):
@@ -304,13 +335,15 @@ def _check_semantics(scene: Scene) -> None:
 
     ids = set(scene._meshes)
     for i, rule in enumerate(scene.rules):
-        if rule.target.startswith("obstacle:") and rule.target.split(":", 1)[1] not in ids:
+        if rule.target is not None and rule.target.startswith("obstacle:") and rule.target.split(":", 1)[1] not in ids:
             raise SceneError(source, f"rules[{i}].target", f"no obstacle {rule.target.split(':', 1)[1]!r}")
 
     for i, task in enumerate(scene.tasks):
         for end in ("start", "target"):
             port: PortSpec = getattr(task, end)
             _check_port(port, task.diameter, layout, scene._meshes, source, f"tasks[{i}].{end}")
+
+    _check_port_clashes(scene, source)
 
     task_ids = {t.id for t in scene.tasks}
     for i, scenario in enumerate(scene.scenarios):
@@ -331,6 +364,46 @@ def _check_semantics(scene: Scene) -> None:
             if obstacle_id not in current:
                 raise SceneError(source, f"{key}.remove[{j}]", f"no obstacle {obstacle_id!r} to remove")
             current.discard(obstacle_id)  # so removing it twice is an error here, not half-way through applying
+
+
+def _port_straights(scene: Scene) -> list[tuple[int, str, str, np.ndarray, float]]:
+    """(task index, task id, end, axis samples (K, 3) mm every <= 0.5 mm, diameter) of every port's
+    straight: the fixed part of every route of that task."""
+    from slpr_env_server.manufacturing import manufacturing_rules
+
+    out = []
+    for i, task in enumerate(scene.tasks):
+        length = manufacturing_rules(scene.rules, task).port_straight_mm
+        t = np.linspace(0.0, max(length, 0.0), max(int(np.ceil(length / 0.5)), 1) + 1)[:, None]
+        for end in ("start", "target"):
+            port: PortSpec = getattr(task, end)
+            axis = np.asarray(port.point) + t * np.asarray(port.direction)
+            out.append((i, task.id, end, axis, task.diameter))
+    return out
+
+
+def _check_port_clashes(scene: Scene, source: str) -> None:
+    """Two tasks whose port straights come closer than their radii plus the pipes gap can never
+    both be routed: refuse the scene, naming both tasks."""
+    from scipy.spatial import cKDTree
+
+    gap = max((r.gap for r in scene.rules if r.kind == "repulsive" and r.target == "pipes"), default=0.0)
+    straights = _port_straights(scene)
+    trees = [cKDTree(axis) for *_, axis, _ in straights]
+    for a in range(len(straights)):
+        for b in range(a + 1, len(straights)):
+            ia, id_a, end_a, axis_a, d_a = straights[a]
+            ib, id_b, end_b, axis_b, d_b = straights[b]
+            if ia == ib:
+                continue
+            needed = 0.5 * (d_a + d_b) + gap
+            distance = float(trees[b].query(axis_a, distance_upper_bound=needed)[0].min())
+            if distance < needed:
+                raise SceneError(
+                    source, f"tasks[{ib}].{end_b}.point",
+                    f"task {id_b!r} {end_b} port clashes with task {id_a!r} {end_a} port: their straights are "
+                    f"{distance:.1f} mm apart (axis to axis), the pipes need {needed:.1f} mm "
+                    f"(half of each diameter plus the {gap:g} mm pipes gap)")
 
 
 def _check_unique(ids: list[str], source: str, key: str) -> None:
