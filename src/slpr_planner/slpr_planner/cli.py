@@ -9,6 +9,8 @@
   slpr demo [--scene FILE] [--out DIR] [--tasks ID ...] [--episodes N] [--finetune-episodes N]
   slpr bench --scene FILE [--methods M ...] [--tasks ID ...] [--scenarios [ID ...]] [--seeds N]
              [--budget-s T] [--episodes N] [--finetune-episodes N] [--quick] --out DIR
+  slpr layout --scene FILE --out DIR [--method M] [--seed N] [--scenario ID] [--rrd FILE.rrd]
+              [--order ID ...] [--max-rounds N] [--param KEY=VALUE ...]
 
 Fine-tuning after a design change (Section 5.4 of the paper): route with --save-model on the
 unchanged scene, then --scenario ID --from-model DIR --episodes 100 (--episodes 0 applies the old
@@ -227,6 +229,66 @@ def cmd_bench(args) -> int:
     return 0
 
 
+def cmd_layout(args) -> int:
+    """Route every task as one layout; DIR/<task>.json per route, DIR/layout.json, a table."""
+    from slpr_planner.layout import DEFAULT_MAX_ROUNDS, LayoutError, PlannerRouter, route_layout
+
+    scene, environment = _load_environment(args.scene, args.scenario)
+    options = _config(args.param)
+    if args.seed is not None:
+        options["seed"] = args.seed
+
+    def progress(step) -> None:
+        if step.route is not None:
+            verdict = "valid" if step.route.success else f"FAILED: {step.route.message}"
+            print(f"[{step.index}/{step.total}] {step.task} ({step.stage}): {verdict}",
+                  file=sys.stderr)
+
+    try:
+        result = route_layout(environment, PlannerRouter(args.method, options, args.scenario),
+                              order=args.order, progress=progress,
+                              max_rounds=DEFAULT_MAX_ROUNDS if args.max_rounds is None
+                              else args.max_rounds)
+    except LayoutError as error:
+        raise CliError(str(error)) from None
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for task_id, route in result.routes.items():
+        route.to_json(out / f"{task_id}.json")
+    (out / "layout.json").write_text(json.dumps(result.to_dict(), indent=2, allow_nan=False)
+                                     + "\n")
+    print(f"{'task':<12} {'D mm':>5} {'verdict':<8} {'length mm':>9} {'bend/D':>6} "
+          f"{'closest pipe (mm)':<24} {'time s':>6}")
+    for v in result.verdicts:
+        route = result.routes[v.task]
+        bend = route.metrics.min_bend_radius_d if route.metrics else None
+        closest = "-" if v.closest_pipe is None else \
+            f"{v.closest_pipe} {v.closest_pipe_clearance:.1f}"
+        print(f"{v.task:<12} {route.diameter:>5.1f} {'valid' if v.success else 'FAILED':<8} "
+              f"{'-' if v.length is None else f'{v.length:.1f}':>9} "
+              f"{'-' if bend is None else f'{bend:.2f}':>6} {closest:<24} {v.time_s:>6.1f}"
+              + ("" if v.success else f"  {', '.join(v.failed_rules) or v.message}"))
+    pair = result.closest_pair
+    if pair is not None:
+        print(f"closest pipes: {pair.first} and {pair.second}, {pair.clearance:.1f} mm wall to "
+              f"wall (pipes gap {result.pipe_gap:.1f} mm)")
+    for conflict in result.conflicts:
+        print(f"conflict: {conflict.task}: {conflict.message}")
+    print(f"{sum(v.success for v in result.verdicts)}/{len(result.verdicts)} valid, "
+          f"{result.rounds} rip-up rounds, {result.wall_s:.1f} s; written to {out}")
+    if args.rrd:
+        from slpr_env_server.recording import log_scene, open_recording
+        from slpr_planner.recording import log_route
+
+        rec = open_recording("slpr", args.rrd)
+        _, bare = _load_environment(args.scene, args.scenario)  # potentials without the pipes
+        log_scene(rec, bare)
+        for route in result.routes.values():
+            log_route(rec, route, bare)
+        rec.flush()
+    return 0 if result.success else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     from slpr_planner.export import FORMATS
 
@@ -294,6 +356,22 @@ def build_parser() -> argparse.ArgumentParser:
                        "300 slpr episodes (the default scene in under 10 min on 2 cores)")
     bench.add_argument("--out", required=True, metavar="DIR", help="output folder")
     bench.set_defaults(run=cmd_bench)
+    layout = sub.add_parser("layout", help="route every task of a scene as one layout (each "
+                            "routed pipe an obstacle for the next); write DIR/<task>.json and "
+                            "DIR/layout.json")
+    layout.add_argument("--scene", required=True, metavar="FILE", help="scene YAML file")
+    layout.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    layout.add_argument("--method", default="bent", help="routing method (default: bent)")
+    layout.add_argument("--seed", type=int, help="random seed for stochastic methods")
+    layout.add_argument("--scenario", help="design-change scenario id to apply first")
+    layout.add_argument("--rrd", help="Rerun recording of the scene and every route")
+    layout.add_argument("--order", nargs="+", metavar="ID", help="route these tasks first, in "
+                        "this order (default: larger diameter, then longer port distance first)")
+    layout.add_argument("--max-rounds", type=int, metavar="N",
+                        help="rip-up and re-route rounds for tasks left without a route (default 3)")
+    layout.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
+                        help="method setting, e.g. budget_s=2 (repeatable)")
+    layout.set_defaults(run=cmd_layout)
     return parser
 
 

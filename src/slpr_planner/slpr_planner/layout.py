@@ -1,0 +1,426 @@
+"""Route every task of a scene as one layout: each routed pipe is an obstacle for the pipes after it.
+
+Plain Python (no ROS), millimetres. The environment is the one place that holds the layout: each
+successful route is registered there as the pipe EC `pipe:<task id>` (rule target `pipes`), so
+every later route keeps the `pipes` rule's gap from it, and a task's own pipe is lifted while that
+task is planned or judged. Validity is the shared judgement of every method (`route.success`, from
+`evaluation.judged_route`); this module only decides the order, registers pipes and rips them up.
+
+Routing order (`default_order`): larger diameter first, then longer port-to-port distance first.
+A larger pipe needs a larger bend radius (2 D) and more room, so it has the fewest ways through the
+annulus and small, flexible pipes fit around it more easily than the other way round. A long pipe
+crosses much of the annulus: once the space is fragmented by other pipes its detours add up and it
+is the likeliest to be cut off, whereas a short pipe between nearby ports finds a local detour. An
+explicit order puts the listed tasks first, in that order, and the rest after them in the default
+order.
+
+Rip-up and re-route: a task that finds no valid route is planned once more on the environment with
+every other pipe lifted (its *probe*). No valid probe: obstacles alone block it, and no rip-up can
+help. Otherwise its blockers are the registered pipes the probe comes within the pipes gap plus one
+table cell of (the table that guides the planners is exact only at cell centres); they are removed,
+the task is routed, then the blockers are re-routed around it in layout order. A pipe that still
+fails is retried in the next round, up to `max_rounds`; what still fails is reported as a
+`Conflict` naming the pipes that block it.
+
+After a design change, `recheck_layout` judges every route again on the new environment, in order,
+and re-routes the invalid ones (rip-up as above). A pipe that moved may leave room for the pipes
+that ran next to it: each pipe within `NEIGHBOUR_REACH_MM` of a moved pipe's old centreline is
+planned again once, and its new route is kept only when it is valid and shorter.
+"""
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field
+from itertools import combinations
+from typing import Protocol
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from slpr_env_server.environment import EngineEnvironment
+from slpr_env_server.pipes import pipe_id
+from slpr_env_server.scene import TaskSpec
+from slpr_planner.evaluation import judged_route
+from slpr_planner.planners import get_planner, run_planner
+from slpr_planner.route import Route
+
+CENTRELINE_STEP_MM = 5.0  # registered centreline spacing: chord error 0.08 mm on a 38 mm bend
+CLEARANCE_STEP_MM = 1.0  # centreline samples for pipe-to-pipe clearances (errs high by < 1 mm)
+DEFAULT_MAX_ROUNDS = 3
+NEIGHBOUR_REACH_MM = 50.0  # a pipe this close (wall to wall) to a moved pipe may get shorter
+SHORTER_BY_MM = 1.0  # a neighbour's new route must be at least this much shorter to replace it
+
+
+class LayoutError(ValueError):
+    """A layout request that cannot be honoured (an unknown or repeated task id in the order)."""
+
+
+class Router(Protocol):
+    """Routes one task on the environment as it is now (registered pipes included)."""
+
+    method: str
+
+    def __call__(self, task: TaskSpec, environment: EngineEnvironment) -> Route: ...
+
+
+@dataclass
+class PlannerRouter:
+    """A Router over the planner registry: a fresh `get_planner(method, **options)` per route."""
+
+    method: str = "bent"
+    options: dict = field(default_factory=dict)
+    scenario: str | None = None
+
+    def __call__(self, task: TaskSpec, environment: EngineEnvironment) -> Route:
+        planner = get_planner(self.method, **self.options)
+        return run_planner(planner, task, environment, scenario=self.scenario)
+
+
+@dataclass
+class LayoutProgress:
+    """One routing step: task `index` of `total` (its place in the order, 1-based).
+    stage: layout, probe (planned with the other pipes lifted), rip-up, re-route, recheck or
+    shorter; route is None when the step starts and the result when it ends."""
+
+    index: int
+    total: int
+    task: str
+    stage: str
+    route: Route | None = None
+
+
+ProgressCallback = Callable[[LayoutProgress], None]
+
+
+@dataclass
+class PipePair:
+    """Two routed pipes (task ids) and their wall-to-wall clearance (mm)."""
+
+    first: str
+    second: str
+    clearance: float
+
+
+@dataclass
+class Conflict:
+    """A task left without a valid route; blocking: task ids of the pipes its probe clashes with
+    (empty: obstacles alone block it)."""
+
+    task: str
+    blocking: list[str]
+    message: str
+
+
+@dataclass
+class TaskVerdict:
+    """A task's outcome in the layout. time_s: wall time of all its planning (probes included);
+    closest pipe: the nearest other routed pipe on the final centrelines, wall to wall (mm)."""
+
+    task: str
+    success: bool
+    message: str
+    failed_rules: list[str]
+    length: float | None
+    attempts: int
+    time_s: float
+    closest_pipe: str | None = None
+    closest_pipe_clearance: float | None = None
+
+
+@dataclass
+class LayoutResult:
+    """A routed layout. routes and verdicts follow `order`; pipe_gap is the scene's `pipes` gap
+    (mm); rounds: rip-up rounds used; wall_s: total wall time (s)."""
+
+    scene: str
+    method: str
+    order: list[str]
+    routes: dict[str, Route]
+    verdicts: list[TaskVerdict]
+    closest_pair: PipePair | None
+    pipe_gap: float
+    rounds: int
+    conflicts: list[Conflict]
+    wall_s: float
+
+    @property
+    def success(self) -> bool:
+        """Every route valid, and no two centrelines measurably closer than the pipes gap."""
+        gap_held = self.closest_pair is None or self.closest_pair.clearance >= self.pipe_gap
+        return gap_held and all(v.success for v in self.verdicts)
+
+    def to_dict(self) -> dict:
+        """layout.json: everything but the routes (each goes to its own route JSON)."""
+        return {"scene": self.scene, "method": self.method, "success": self.success,
+                "order": self.order, "verdicts": [asdict(v) for v in self.verdicts],
+                "closest_pair": None if self.closest_pair is None else asdict(self.closest_pair),
+                "pipe_gap": self.pipe_gap, "rounds": self.rounds,
+                "conflicts": [asdict(c) for c in self.conflicts], "wall_s": self.wall_s}
+
+
+def default_order(tasks: Sequence[TaskSpec]) -> list[str]:
+    """Task ids, larger diameter first, then longer port-to-port distance (ties: scene order)."""
+    def key(task: TaskSpec) -> tuple[float, float]:
+        distance = np.linalg.norm(np.subtract(task.target.point, task.start.point))
+        return -task.diameter, -float(distance)
+
+    return [task.id for task in sorted(tasks, key=key)]
+
+
+def routing_order(tasks: Sequence[TaskSpec], order: Sequence[str] | None = None) -> list[str]:
+    """The listed task ids first, in the given order, then the others in the default order."""
+    known = {task.id for task in tasks}
+    listed = list(order or [])
+    for task_id in listed:
+        if task_id not in known:
+            raise LayoutError(f"no task {task_id!r} to order; known: {', '.join(sorted(known))}")
+    if len(set(listed)) != len(listed):
+        raise LayoutError(f"the order names a task twice: {', '.join(listed)}")
+    return listed + [t for t in default_order(tasks) if t not in listed]
+
+
+def pipe_gap(environment: EngineEnvironment) -> float:
+    """The gap (mm) the scene's repulsive `pipes` rules ask between pipe walls (0 without one)."""
+    gaps = [rule.gap for rule in environment.scene.rules
+            if rule.target == "pipes" and rule.kind == "repulsive"]
+    return max(gaps, default=0.0)
+
+
+def closest_pairs(routes: dict[str, Route]) -> dict[tuple[str, str], float]:
+    """Wall-to-wall clearance (mm) of every pair of routed pipes, from 1 mm centreline samples."""
+    samples = {task: route.curve.sample_by_arc_length(CLEARANCE_STEP_MM)
+               for task, route in routes.items() if route.success and route.curve is not None}
+    trees = {task: cKDTree(points) for task, points in samples.items()}
+    clearances = {}
+    for a, b in combinations(samples, 2):
+        axis_distance, _ = trees[b].query(samples[a])
+        clearances[(a, b)] = float(axis_distance.min()
+                                   - 0.5 * (routes[a].diameter + routes[b].diameter))
+    return clearances
+
+
+def route_layout(environment: EngineEnvironment, router: Router, *,
+                 tasks: Sequence[TaskSpec] | None = None, order: Sequence[str] | None = None,
+                 max_rounds: int = DEFAULT_MAX_ROUNDS,
+                 progress: ProgressCallback | None = None) -> LayoutResult:
+    """Route tasks (default: all of the scene's) as one layout and register each valid route as
+    a pipe in environment. Pipes of these tasks already registered are replaced."""
+    started = time.perf_counter()
+    tasks = list(environment.scene.tasks if tasks is None else tasks)
+    layout = _Layout(environment, router, tasks, routing_order(tasks, order), progress)
+    for task_id in layout.order:  # a fresh layout: no stale pipe of these tasks in the way
+        layout.register(task_id, None)
+    failed = [task_id for task_id in layout.order if not layout.route(task_id, "layout")]
+    rounds = layout.rip_up(failed, max_rounds)
+    return layout.result(rounds, time.perf_counter() - started)
+
+
+def recheck_layout(environment: EngineEnvironment, router: Router, routes: dict[str, Route], *,
+                   tasks: Sequence[TaskSpec] | None = None, order: Sequence[str] | None = None,
+                   max_rounds: int = DEFAULT_MAX_ROUNDS,
+                   progress: ProgressCallback | None = None) -> LayoutResult:
+    """After an environment change: judge each route (task id -> Route, as route_layout left
+    them, their pipes registered) again, re-route the invalid and unrouted tasks in order with
+    rip-up, then give the pipes next to a moved pipe one chance to get shorter."""
+    started = time.perf_counter()
+    tasks = list(environment.scene.tasks if tasks is None else tasks)
+    layout = _Layout(environment, router, tasks, routing_order(tasks, order), progress)
+    layout.routes = {task_id: route for task_id, route in routes.items() if task_id in layout.tasks}
+    failed = []
+    for task_id in layout.order:
+        if not layout.recheck(task_id) and not layout.route(task_id, "recheck"):
+            failed.append(task_id)
+    rounds = layout.rip_up(failed, max_rounds)
+    layout.shorten_neighbours()
+    return layout.result(rounds, time.perf_counter() - started)
+
+
+class _Layout:
+    """The working state of one layout run: routes, attempts and time per task, probes."""
+
+    def __init__(self, environment: EngineEnvironment, router: Router, tasks: list[TaskSpec],
+                 order: list[str], progress: ProgressCallback | None) -> None:
+        self.environment, self.router, self.order = environment, router, order
+        self.tasks = {task.id: task for task in tasks}
+        self.progress = progress or (lambda step: None)
+        self.routes: dict[str, Route] = {}
+        self.attempts = dict.fromkeys(order, 0)
+        self.time_s = dict.fromkeys(order, 0.0)
+        self.probes: dict[str, Route] = {}  # planned with every pipe lifted: valid for the whole run
+        self.moved: dict[str, np.ndarray] = {}  # first centreline (mm) of each pipe moved or removed
+        self.gap = pipe_gap(environment)
+
+    # ----- steps ------------------------------------------------------------------------------
+    def route(self, task_id: str, stage: str) -> bool:
+        """Plan task_id with its own pipe lifted; register the route when valid, else drop its pipe."""
+        route = self._plan(task_id, stage, [pipe_id(task_id)])
+        self.routes[task_id] = route
+        self.register(task_id, route if route.success else None)
+        return route.success
+
+    def recheck(self, task_id: str) -> bool:
+        """Judge task_id's route on the environment as it is now and register it when it holds;
+        False when it must be re-routed (its pipe is then dropped)."""
+        route = self.routes.get(task_id)
+        if route is None or not route.success or route.curve is None:
+            return False
+        with _lifted(self.environment, [pipe_id(task_id)]):
+            judged = judged_route(self.environment, self.tasks[task_id], route.curve, route.method,
+                                  scenario=route.scenario,
+                                  free_control_points=route.metrics.control_points,
+                                  time_s=route.metrics.time_s,
+                                  raw_length=route.metrics.raw_length)
+        judged.extras = route.extras
+        self.routes[task_id] = judged
+        self.register(task_id, judged if judged.success else None)
+        return judged.success
+
+    def rip_up(self, failed: list[str], max_rounds: int) -> int:
+        """Rip up and re-route for the failed tasks, at most max_rounds rounds; the rounds that
+        ripped up a pipe."""
+        rounds = 0
+        pending = failed
+        while pending and rounds < max_rounds:
+            still: set[str] = set()
+            ripped = False
+            for task_id in pending:
+                if self.routes[task_id].success:  # routed again as some other task's blocker
+                    continue
+                blockers = self._blockers(task_id)
+                if not blockers:  # no probe route, or nothing left to rip up: retrying cannot help
+                    continue
+                ripped = True
+                for blocker in blockers:
+                    self.register(blocker, None)
+                if not self.route(task_id, "rip-up"):
+                    still.add(task_id)
+                for blocker in blockers:
+                    if not self.route(blocker, "re-route"):
+                        still.add(blocker)
+            if not ripped:
+                break
+            rounds += 1
+            pending = [task_id for task_id in self.order if task_id in still]
+        return rounds
+
+    def shorten_neighbours(self) -> None:
+        """Plan once more each valid pipe that has not moved and runs within NEIGHBOUR_REACH_MM
+        of a moved pipe's old centreline; keep the new route only when it is valid and at least
+        SHORTER_BY_MM shorter."""
+        moved = dict(self.moved)
+        for task_id in self.order:
+            route = self.routes.get(task_id)
+            if task_id in moved or route is None or not route.success:
+                continue
+            points = route.curve.sample_by_arc_length(CLEARANCE_STEP_MM)
+            diameter = self.tasks[task_id].diameter
+            if not any(cKDTree(old).query(points)[0].min()
+                       - 0.5 * (diameter + self.tasks[other].diameter) < NEIGHBOUR_REACH_MM
+                       for other, old in moved.items()):
+                continue
+            candidate = self._plan(task_id, "shorter", [pipe_id(task_id)])
+            if candidate.success and candidate.metrics.length < route.metrics.length - SHORTER_BY_MM:
+                self.routes[task_id] = candidate
+                self.register(task_id, candidate)
+
+    def result(self, rounds: int, wall_s: float) -> LayoutResult:
+        routed = {t: self.routes[t] for t in self.order if t in self.routes}
+        pairs = closest_pairs(routed)
+        verdicts = [self._verdict(task_id, pairs) for task_id in self.order]
+        conflicts = [self._conflict(v.task) for v in verdicts if not v.success]
+        closest = None
+        if pairs:
+            (first, second), clearance = min(pairs.items(), key=lambda item: item[1])
+            closest = PipePair(first, second, clearance)
+        return LayoutResult(scene=self.environment.scene.name, method=self.router.method,
+                            order=self.order, routes=routed, verdicts=verdicts,
+                            closest_pair=closest, pipe_gap=self.gap, rounds=rounds,
+                            conflicts=conflicts, wall_s=wall_s)
+
+    # ----- helpers ----------------------------------------------------------------------------
+    def _plan(self, task_id: str, stage: str, lifted: list[str]) -> Route:
+        index, total = self.order.index(task_id) + 1, len(self.order)
+        self.progress(LayoutProgress(index, total, task_id, stage))
+        started = time.perf_counter()
+        with _lifted(self.environment, lifted):
+            route = self.router(self.tasks[task_id], self.environment)
+        self.attempts[task_id] += 1
+        self.time_s[task_id] += time.perf_counter() - started
+        self.progress(LayoutProgress(index, total, task_id, stage, route))
+        return route
+
+    def register(self, task_id: str, route: Route | None) -> None:
+        """Make the environment hold task_id's pipe along route (None: hold none); a pipe that
+        changes is remembered in `moved` with its first centreline."""
+        key = pipe_id(task_id)
+        old = self.environment.pipe(key) if key in self.environment.pipe_ids() else None
+        centreline = None if route is None else route.curve.sample_by_arc_length(CENTRELINE_STEP_MM)
+        if old is not None and centreline is not None and old.centerline.shape == centreline.shape \
+                and np.allclose(old.centerline, centreline):
+            return
+        if old is not None:
+            self.moved.setdefault(task_id, old.samples)
+        diameter = self.tasks[task_id].diameter
+        if centreline is None:
+            if old is not None:
+                self.environment.remove_pipe(key)
+        elif old is None:
+            self.environment.add_pipe(key, centreline, diameter)
+        else:
+            self.environment.modify_pipe(key, centreline, diameter)
+
+    def _blockers(self, task_id: str) -> list[str]:
+        """Task ids of the registered pipes the task's probe route comes within the pipes gap
+        plus one table cell of, in layout order ([] when it has no valid probe)."""
+        if task_id not in self.probes:
+            self.probes[task_id] = self._plan(task_id, "probe", self.environment.pipe_ids())
+        probe = self.probes[task_id]
+        if not probe.success:
+            return []
+        diameter = self.tasks[task_id].diameter
+        reach = self.gap + self.environment.table(diameter).cell_size
+        points = probe.curve.sample_by_arc_length(CLEARANCE_STEP_MM)
+        held = set(self.environment.pipe_ids())
+        return [other for other in self.order if other != task_id and pipe_id(other) in held
+                and self.environment.pipe(pipe_id(other)).distance(points).min() - diameter / 2
+                < reach]
+
+    def _conflict(self, task_id: str) -> Conflict:
+        blocking = self._blockers(task_id)
+        probe = self.probes[task_id]
+        if not probe.success:
+            message = f"no valid route even without the other pipes: {probe.message}"
+        elif blocking:
+            message = f"blocked by the pipes of {', '.join(blocking)}"
+        else:
+            message = f"a route exists without the other pipes but none was found with them: " \
+                      f"{self.routes[task_id].message}"
+        return Conflict(task_id, blocking, message)
+
+    def _verdict(self, task_id: str, pairs: dict[tuple[str, str], float]) -> TaskVerdict:
+        route = self.routes[task_id]
+        metrics = route.metrics
+        mine = {(b if a == task_id else a): c for (a, b), c in pairs.items() if task_id in (a, b)}
+        closest = min(mine, key=mine.get) if mine else None
+        return TaskVerdict(task=task_id, success=route.success, message=route.message,
+                           failed_rules=list(metrics.failed_rules) if metrics else [],
+                           length=metrics.length if metrics and route.success else None,
+                           attempts=self.attempts[task_id], time_s=self.time_s[task_id],
+                           closest_pipe=closest,
+                           closest_pipe_clearance=None if closest is None else mine[closest])
+
+
+@contextmanager
+def _lifted(environment: EngineEnvironment, pipe_ids: list[str]) -> Iterator[None]:
+    """Take the given registered pipes out of the environment for a while (absent ids: no-op)."""
+    held = set(environment.pipe_ids())
+    pipes = [environment.pipe(key) for key in pipe_ids if key in held]
+    for pipe in pipes:
+        environment.remove_pipe(pipe.id)
+    try:
+        yield
+    finally:
+        for pipe in pipes:
+            environment.add_pipe(pipe.id, pipe.centerline, pipe.diameter)

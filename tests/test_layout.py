@@ -1,0 +1,181 @@
+"""Layout routing: every pipe an obstacle for the next, the routing order, rip-up and re-route,
+conflicts named, re-checking after a change, and `slpr layout` (configs/scenes/test-layout.yaml)."""
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from slpr_env_server.environment import EngineEnvironment
+from slpr_env_server.pipes import pipe_id
+from slpr_env_server.scene import ObstacleSpec, load_scene
+from slpr_planner.cli import main
+from slpr_planner.layout import (Conflict, LayoutError, PlannerRouter, default_order,
+                                 recheck_layout, route_layout, routing_order)
+from slpr_planner.ports import route_curve
+
+PIPE_GAP_MM = 5.0  # the scene's pipe-spacing rule
+
+
+@pytest.fixture(scope="module")
+def scene(repo):
+    return load_scene(repo / "configs" / "scenes" / "test-layout.yaml")
+
+
+@pytest.fixture(scope="module")
+def small_scene(repo):
+    return load_scene(repo / "configs" / "scenes" / "test-small.yaml")
+
+
+def wall_gap(first, second) -> float:
+    """Wall-to-wall distance (mm) of two routes, measured here on 0.5 mm centreline samples."""
+    a, b = first.curve.sample_by_arc_length(0.5), second.curve.sample_by_arc_length(0.5)
+    return float(cKDTree(b).query(a)[0].min() - 0.5 * (first.diameter + second.diameter))
+
+
+def tasks_of(scene, *ids):
+    return [scene.task(task_id) for task_id in ids]
+
+
+def test_the_second_pipe_goes_around_the_first(scene):
+    environment = EngineEnvironment.from_scene(scene)
+    axial, crossing = tasks_of(scene, "axial", "crossing")
+    straight = route_curve(crossing).sample_by_arc_length(0.5)
+    on_axial = route_curve(axial).sample_by_arc_length(0.5)
+    assert cKDTree(on_axial).query(straight)[0].min() < 19.0  # its straight line cuts the first
+    result = route_layout(environment, PlannerRouter("bent"), tasks=[axial, crossing])
+    assert result.order == ["axial", "crossing"] and result.success
+    first, second = result.routes["axial"], result.routes["crossing"]
+    assert first.success and second.success
+    assert second.metrics.length > 350.5  # not its straight port-to-port line
+    assert wall_gap(first, second) >= PIPE_GAP_MM
+    assert result.closest_pair.clearance == pytest.approx(wall_gap(first, second), abs=1.0)
+    assert sorted(environment.pipe_ids()) == [pipe_id("axial"), pipe_id("crossing")]
+
+
+def test_an_ompl_layout_is_a_success_only_when_the_gap_holds(scene):
+    """The layout's verdict measures the pipes gap on the final centrelines itself, so a pair
+    closer than the gap fails the layout even where each route's own judgement passed it."""
+    environment = EngineEnvironment.from_scene(scene)
+    result = route_layout(environment, PlannerRouter("ompl-bitstar", {"budget_s": 1.0, "seed": 1}),
+                          tasks=tasks_of(scene, "axial", "crossing"))
+    routes = result.routes
+    gap_held = wall_gap(routes["axial"], routes["crossing"]) >= PIPE_GAP_MM
+    assert all(route.success for route in routes.values()), [v.message for v in result.verdicts]
+    assert result.success == gap_held
+
+
+def test_default_order_is_larger_diameter_then_longer_distance(repo):
+    default = load_scene(repo / "configs" / "scenes" / "engine-default.yaml")
+    order = default_order(default.tasks)
+    diameters = [default.task(t).diameter for t in order]
+    assert diameters == sorted(diameters, reverse=True) and diameters[0] > diameters[-1]
+    for a, b in zip(order, order[1:]):
+        ta, tb = default.task(a), default.task(b)
+        if ta.diameter == tb.diameter:
+            da = np.linalg.norm(np.subtract(ta.target.point, ta.start.point))
+            db = np.linalg.norm(np.subtract(tb.target.point, tb.start.point))
+            assert da >= db
+
+
+def test_an_explicit_order_goes_first_and_decides_who_goes_around(scene):
+    assert routing_order(scene.tasks, ["short-stub"]) == ["short-stub", "axial", "crossing"]
+    with pytest.raises(LayoutError, match="nope"):
+        routing_order(scene.tasks, ["nope"])
+    with pytest.raises(LayoutError, match="twice"):
+        routing_order(scene.tasks, ["axial", "axial"])
+    environment = EngineEnvironment.from_scene(scene)
+    result = route_layout(environment, PlannerRouter("bent"),
+                          tasks=tasks_of(scene, "axial", "crossing"), order=["crossing"])
+    assert result.order == ["crossing", "axial"] and result.success
+    assert result.routes["crossing"].metrics.length == pytest.approx(350.0, abs=0.5)
+    assert result.routes["axial"].metrics.length > 360.5  # now the first one goes around
+    assert wall_gap(result.routes["axial"], result.routes["crossing"]) >= PIPE_GAP_MM
+
+
+def test_a_blocking_pipe_is_ripped_up_and_routed_around_the_blocked_one(scene):
+    tasks = tasks_of(scene, "axial", "short-stub")
+    steps = []
+    result = route_layout(EngineEnvironment.from_scene(scene), PlannerRouter("bent"),
+                          tasks=tasks, progress=steps.append)
+    assert result.success and result.rounds == 1 and not result.conflicts
+    assert [(s.task, s.stage) for s in steps if s.route is not None] == [
+        ("axial", "layout"), ("short-stub", "layout"), ("short-stub", "probe"),
+        ("short-stub", "rip-up"), ("axial", "re-route")]
+    assert all(s.total == 2 for s in steps)
+    assert result.routes["short-stub"].metrics.length == pytest.approx(140.0, abs=0.5)
+    assert wall_gap(result.routes["axial"], result.routes["short-stub"]) >= PIPE_GAP_MM
+
+    without = route_layout(EngineEnvironment.from_scene(scene), PlannerRouter("bent"),
+                           tasks=tasks, max_rounds=0)
+    assert not without.success and without.rounds == 0
+    assert [(c.task, c.blocking) for c in without.conflicts] == [("short-stub", ["axial"])]
+    assert "axial" in without.conflicts[0].message
+
+
+def test_pipes_that_cannot_both_exist_are_named_after_the_bounded_rounds(scene):
+    """Two straight pipes that cross: each rip-up only swaps which one fails."""
+    result = route_layout(EngineEnvironment.from_scene(scene), PlannerRouter("straight"),
+                          tasks=tasks_of(scene, "axial", "crossing"), max_rounds=3)
+    assert not result.success and result.rounds == 3
+    (conflict,) = result.conflicts
+    assert {conflict.task, *conflict.blocking} == {"axial", "crossing"}
+    assert len(conflict.blocking) == 1
+
+
+def test_a_task_with_no_route_even_alone_is_a_conflict_without_pipes(small_scene):
+    environment = EngineEnvironment.from_scene(small_scene)
+    result = route_layout(environment, PlannerRouter("bent"))
+    assert not result.success and result.rounds == 0  # no pipe to rip up
+    verdicts = {v.task: v for v in result.verdicts}
+    assert not verdicts["walled-in"].success
+    assert verdicts["free-short"].success and verdicts["around-block"].success
+    assert result.conflicts == [Conflict("walled-in", [], result.conflicts[0].message)]
+    assert "even without the other pipes" in result.conflicts[0].message
+    assert pipe_id("walled-in") not in environment.pipe_ids()
+
+
+def test_a_pipe_invalid_after_a_change_is_rerouted_around_its_neighbour(scene):
+    environment = EngineEnvironment.from_scene(scene)
+    tasks = tasks_of(scene, "axial", "crossing")
+    router = PlannerRouter("bent")
+    before = route_layout(environment, router, tasks=tasks)
+    assert before.success
+    environment.add_obstacle(ObstacleSpec.model_validate(
+        {"id": "lug", "box": {"center": [375.0, 0.0, 130.0], "size": [20.0, 40.0, 20.0]}}))
+    after = recheck_layout(environment, router, before.routes, tasks=tasks)
+    axial, crossing = after.routes["axial"], after.routes["crossing"]
+    assert after.success and axial.success and crossing.success
+    assert axial.metrics.length > before.routes["axial"].metrics.length + 1.0  # around the lug
+    assert wall_gap(axial, crossing) >= PIPE_GAP_MM
+    # axial moved off crossing's straight line, so crossing was freed to get shorter
+    assert crossing.metrics.length < before.routes["crossing"].metrics.length - 1.0
+    centreline = environment.pipe(pipe_id("crossing")).centerline
+    assert np.allclose(centreline[[0, -1]], crossing.curve.sample_by_arc_length(5.0)[[0, -1]])
+
+
+def test_cli_writes_every_route_and_the_layout(repo, tmp_path, capsys):
+    out, rrd = tmp_path / "layout", tmp_path / "layout.rrd"
+    code = main(["layout", "--scene", str(repo / "configs/scenes/test-layout.yaml"),
+                 "--out", str(out), "--rrd", str(rrd)])
+    assert code == 0
+    layout = json.loads((out / "layout.json").read_text())
+    assert layout["order"] == ["axial", "crossing", "short-stub"] and layout["success"]
+    assert [v["task"] for v in layout["verdicts"]] == layout["order"]
+    assert layout["closest_pair"]["clearance"] >= PIPE_GAP_MM and layout["rounds"] == 1
+    for task in layout["order"]:
+        route = json.loads((out / f"{task}.json").read_text())
+        assert route["task"] == task and route["success"] and route["curve"] is not None
+    assert rrd.stat().st_size > 0
+    assert "closest pipes:" in capsys.readouterr().out
+
+
+def test_cli_exits_1_on_a_conflict_and_2_on_a_bad_order(repo, tmp_path, capsys):
+    scene = str(repo / "configs/scenes/test-small.yaml")
+    assert main(["layout", "--scene", scene, "--out", str(tmp_path / "a")]) == 1
+    layout = json.loads((tmp_path / "a" / "layout.json").read_text())
+    assert [c["task"] for c in layout["conflicts"]] == ["walled-in"] and not layout["success"]
+    assert not json.loads((tmp_path / "a" / "walled-in.json").read_text())["success"]
+    assert main(["layout", "--scene", scene, "--out", str(tmp_path / "b"),
+                 "--order", "nope"]) == 2
+    assert "no task 'nope'" in capsys.readouterr().err
