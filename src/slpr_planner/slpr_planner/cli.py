@@ -180,7 +180,7 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_export(args) -> int:
-    from slpr_planner.export import export_route
+    from slpr_planner.export import SUFFIXES, export_route
     from slpr_planner.route import Route
 
     route = Route.from_json(args.route)
@@ -189,8 +189,10 @@ def cmd_export(args) -> int:
     if args.scene:
         from slpr_env_server.scene import load_scene
         load_scene(args.scene).task(route.task)
-    out = args.out or str(Path(args.route).with_suffix(f".{args.format}"))
-    export_route(route.curve, route.diameter, args.format, out)
+    suffix = SUFFIXES.get(args.format, f".{args.format}")
+    out = args.out or str(Path(args.route).with_suffix(suffix))
+    export_route(route.curve, route.diameter, args.format, out, method=route.method,
+                 task=route.task)
     print(out)
     return 0
 
@@ -321,11 +323,16 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--scenario", help="design-change scenario id to apply first")
     evaluate.add_argument("--out", help="write the re-evaluated route JSON here")
     evaluate.set_defaults(run=cmd_evaluate)
-    export = sub.add_parser("export", help="export a route as a CAD file")
+    export = sub.add_parser("export", help="export a route as a CAD file or a bending program")
     export.add_argument("route", help="route JSON file")
     export.add_argument("--scene", help="scene YAML file (checks the route's task exists)")
-    export.add_argument("--format", required=True, choices=FORMATS)
-    export.add_argument("--out", help="output file (default: ROUTE with the format's suffix)")
+    export.add_argument("--format", required=True, choices=FORMATS,
+                        help="stl|glb|step: the pipe solid; csv: the control points; bending: "
+                        "the bender's program, an LRA table (bend, length, rotation, angle, "
+                        "radius) for a bent route, curvature and torsion every 1 mm of arc "
+                        "length for a free-form one")
+    export.add_argument("--out", help="output file (default: ROUTE with the format's suffix, "
+                        ".bending.csv for bending)")
     export.set_defaults(run=cmd_export)
     demo = sub.add_parser("demo", help="run the ROS service on a scene, publish its scenarios, "
                           "print the results table")

@@ -1,9 +1,12 @@
-"""CAD exports of a route: swept pipe solid (STL / GLB / STEP) and control points (CSV).
+"""Exports of a route: swept pipe solid (STL / GLB / STEP), control points (CSV) and the
+bending-machine program (bending CSV).
 
 STL/GLB: a watertight triangle tube (a circle of the pipe diameter swept along the arc-length
 samples with rotation-minimizing frames, capped at both ends). STEP: the exact NURBS centreline
 (Geom_BSplineCurve with weights) and the solid swept along it (BRepOffsetAPI_MakePipe), written
-by OCCT with its console chatter silenced.
+by OCCT with its console chatter silenced. Bending: what the shop programs the bender from -
+for a bent pipe (method `bent`) the LRA table of a rotary-draw bender, for a free-form centreline
+curvature and torsion every 1 mm of arc length for a 6-axis free-bending machine.
 """
 from __future__ import annotations
 
@@ -14,11 +17,17 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from slpr_planner.bent_pipe import BendGeometryError, bend_points_from_curve, bend_table
 from slpr_planner.nurbs import NurbsCurve
 
-FORMATS = ("stl", "glb", "step", "csv")
+FORMATS = ("stl", "glb", "step", "csv", "bending")
+SUFFIXES = {"bending": ".bending.csv"}  # default file suffix where it is not ".<format>"
 TUBE_SIDES = 64      # polygon sides: area within 0.16 % of the circle
 TUBE_STEP_MM = 2.0   # axial sample spacing of the triangle tube
+BENDING_STEP_MM = 1.0  # arc-length spacing of the free-bending program
+# below this curvature (radius 100 km) a section is straight: torsion is undefined there and
+# written as 0, the radius left empty
+STRAIGHT_KAPPA_PER_MM = 1e-8
 
 
 class ExportError(ValueError):
@@ -79,6 +88,73 @@ def write_csv(curve: NurbsCurve, path: Path) -> None:
     """Control points with weights: header x,y,z,w, mm."""
     data = np.column_stack([curve.control_points, curve.weights])
     np.savetxt(path, data, delimiter=",", header="x,y,z,w", comments="", fmt="%.9g")
+
+
+def curvature_torsion(curve: NurbsCurve, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Curvature and torsion (1/mm, each (K,)) at parameters u, from the exact rational
+    derivatives; torsion is 0 where the curve is straight (C' x C'' ~ 0)."""
+    d1, d2, d3 = (curve.derivative(u, order) for order in (1, 2, 3))
+    cross = np.cross(d1, d2)
+    cross_sq = np.einsum("ij,ij->i", cross, cross)
+    kappa = np.sqrt(cross_sq) / np.linalg.norm(d1, axis=1) ** 3
+    straight = kappa < STRAIGHT_KAPPA_PER_MM
+    tau = np.einsum("ij,ij->i", cross, d3) / np.where(straight, 1.0, cross_sq)
+    return np.where(straight, 0.0, kappa), np.where(straight, 0.0, tau)
+
+
+def _radius_text(radius_mm: float) -> str:
+    return "none (straight)" if np.isinf(radius_mm) else f"{radius_mm:.3f} mm"
+
+
+def write_free_bending(curve: NurbsCurve, diameter: float, task: str, path: Path) -> None:
+    """s_mm, kappa_per_mm, tau_per_mm, radius_mm at every whole mm of arc length and the end.
+
+    Whole-mm stations (0, 1, ..., then the exact length) rather than L / ceil(L) spacing, so the
+    machine's feed positions are round numbers; radius is 1/kappa, empty where straight.
+    """
+    total = curve.length()
+    s = np.append(np.arange(0.0, total - 1e-6, BENDING_STEP_MM), total)
+    kappa, tau = curvature_torsion(curve, curve.arc_length_parameters(s))
+    lines = [
+        "# slpr bending program: free-form centreline, curvature and torsion along arc length "
+        "(6-axis free bending)",
+        f"# task {task}, diameter {diameter:.3f} mm, length {total:.3f} mm, "
+        f"minimum bend radius {_radius_text(curve.min_bend_radius())}",
+        "s_mm,kappa_per_mm,tau_per_mm,radius_mm"]
+    lines += [f"{si:.3f},{ki:.9g},{ti:.9g},{'' if ki == 0 else f'{1 / ki:.3f}'}"
+              for si, ki, ti in zip(s, kappa, tau)]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def _bent_pipe_points(curve: NurbsCurve) -> tuple[np.ndarray, float | None]:
+    """(bend points (M, 3), die radius mm or None) of a bent route; a straight tube has no
+    arcs to recover the radius from, and needs none."""
+    try:
+        return bend_points_from_curve(curve)
+    except BendGeometryError as exc:
+        if np.isinf(curve.min_bend_radius()):
+            return curve.control_points[[0, -1]], None
+        raise ExportError(f"the route's method is 'bent' but its curve is not a bent pipe "
+                          f"({exc})") from exc
+
+
+def write_lra(curve: NurbsCurve, diameter: float, task: str, path: Path) -> None:
+    """The LRA table of a rotary-draw bender: per bend the straight length fed before it, the
+    rotation of its plane and its angle, then an `end` row with the last straight length."""
+    vertices, radius = _bent_pipe_points(curve)
+    bends, last_mm = ([], curve.length()) if radius is None else bend_table(vertices, radius)
+    die = "none (straight tube)" if radius is None else f"{radius:.3f} mm"
+    lines = [
+        "# slpr bending program: bent pipe, LRA table (rotary-draw bending); length = straight "
+        "feed before the bend, rotation = right-hand about the feed direction from the previous "
+        "bend plane",
+        f"# task {task}, diameter {diameter:.3f} mm, bend-die radius {die}, "
+        f"developed length {curve.length():.3f} mm",
+        "bend,length_mm,rotation_deg,angle_deg,radius_mm"]
+    lines += [f"{i},{b.feed_mm:.3f},{b.rotation_deg:.3f},{b.angle_deg:.3f},{radius:.3f}"
+              for i, b in enumerate(bends, start=1)]
+    lines.append(f"end,{last_mm:.3f},,,")
+    path.write_text("\n".join(lines) + "\n")
 
 
 @contextlib.contextmanager
@@ -156,8 +232,13 @@ def write_step(curve: NurbsCurve, diameter: float, path: Path) -> None:
         raise ExportError(f"{path}: OCCT could not write the STEP file")
 
 
-def export_route(curve: NurbsCurve, diameter: float, file_format: str, path: str | Path) -> Path:
-    """Write the route in one of FORMATS to path; returns the path."""
+def export_route(curve: NurbsCurve, diameter: float, file_format: str, path: str | Path, *,
+                 method: str | None = None, task: str = "unnamed") -> Path:
+    """Write the route in one of FORMATS to path; returns the path.
+
+    method (the route's) picks the bending program: LRA for `bent`, else curvature/torsion;
+    task names the route in the bending file's header.
+    """
     path = Path(path)
     if file_format in ("stl", "glb"):
         write_mesh(curve, diameter, path, file_format)
@@ -165,6 +246,10 @@ def export_route(curve: NurbsCurve, diameter: float, file_format: str, path: str
         write_step(curve, diameter, path)
     elif file_format == "csv":
         write_csv(curve, path)
+    elif file_format == "bending" and method == "bent":
+        write_lra(curve, diameter, task, path)
+    elif file_format == "bending":
+        write_free_bending(curve, diameter, task, path)
     else:
         raise ExportError(f"unknown export format '{file_format}'; use one of {', '.join(FORMATS)}")
     return path
