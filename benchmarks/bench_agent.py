@@ -30,7 +30,7 @@ from slpr_planner.planners import get_planner, run_planner
 from slpr_planner.rl.agent import train_route
 from slpr_planner.rl.batched_env import STATE_SIZE, BatchedRoutingEnv, RoutingTask
 from slpr_planner.rl.config import load_config
-from slpr_planner.rl.polish import polish_route
+from slpr_planner.polish import polish_route
 from slpr_planner.rl.ppo import PPO, Trainer
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -13,7 +13,7 @@ env:
   arrival_mm: 100.0       # d_max (Table 1)
   sample_mm: 5.0          # Delta l (Table 1)
   dense_samples: 64       # parameter samples per segment for the arc-length estimate
-reward:                   # mu_1..mu_5 of Eq. 22
+reward:                   # mu_1..mu_6 of Eq. 22 (mu_6: bend, beyond the paper)
   progress: 0.01          # Table 1
   length: 0.002           # Table 1
   violation: 0.5          # Table 1: 0.05. Measured trap: PPO converged to a route straight through
@@ -21,6 +21,8 @@ reward:                   # mu_1..mu_5 of Eq. 22
                           # crossing it; 0.5-1.0 gave clean routes.
   potential: 1.0          # Table 1
   arrival: 10.0           # Table 1
+  bend: 0.05              # beyond the paper: R6, minus the bend excess past the bend-radius rule
+                          # (mm of arc x excess ratio), so the policy learns bendable routes
 ppo:
   num_envs: 32            # parallel episodes (paper: not given; 16-64 all learn, 32 is fastest here)
   rollout_steps: 16       # steps per episode slot per update: 512 samples per update
@@ -43,6 +45,7 @@ polish:                   # beyond the paper: shorten the chosen route, exact ch
   enabled: true
   max_evaluations: 3000
   violation_penalty_mm: 1000.0
+  bend_penalty: 200.0     # mm of length per mm of bend excess: the bend-radius rule as a penalty (gate: validity)
   drop_points: true       # then drop free control points while the route stays valid (exact
                           # check) and within drop_tolerance of its length: fewer bends to make
                           # (manufacturability). Measured on pipe-1: 11 -> 2 points, 3% shorter.

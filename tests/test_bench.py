@@ -46,7 +46,7 @@ def test_results_have_a_row_per_run_with_every_column(bench):
     scenario = sorted(r["method"] for r in rows if r["scenario"] == SCENARIO)
     assert scenario == ["slpr-fine-tuned", "slpr-old-policy", "slpr-retrained"]
     straight = main_rows["straight"]  # the straight line runs through the block
-    assert straight["success"] == "False" and "violate" in straight["message"]
+    assert straight["success"] == "False" and "clearance (obstacle block)" in straight["message"]
     assert main_rows["bent"]["success"] == "True"
     assert main_rows["ompl-bitstar"]["budget"] == "1 s"
     assert main_rows["slpr"]["budget"] == "150 episodes"

@@ -142,19 +142,30 @@ def test_bent_method_on_the_small_scene(small_environment, task_id):
         assert route.extras["bend_table"] == [] and route.metrics.length == pytest.approx(300.0)
 
 
-@pytest.mark.parametrize("task_id", ["pipe-7", "pipe-9"])
+@pytest.mark.parametrize("task_id", ["pipe-9", "pipe-13"])
 def test_bent_method_joins_short_legs_on_the_default_scene(default_environment, task_id):
-    # pipe-7: the start stub's first bend folded back; pipe-9: an 11 mm jog between two nearly
-    # parallel legs; both now fit bends of the default 2 D radius (merged onto the port ray or
-    # passing next to an obstacle, as judged)
+    # pipe-9: an 11 mm jog between two nearly parallel legs fits bends of the default 2 D radius
+    # (merged onto the port ray or passing next to an obstacle, as judged) with the 2 D port
+    # straights and 1 D between bends of the manufacturing rules
     task = default_environment.scene.task(task_id)
     route = run_planner(get_planner("bent"), task, default_environment)
     _assert_bent_and_port_tangent(route, task, 2 * task.diameter)
+    rules = default_environment.manufacturing(task)
+    assert min(route.metrics.start_straight, route.metrics.target_straight) >= rules.port_straight_mm
+    assert all(b.feed_mm >= rules.bend_spacing_mm - 1e-6 for b in route.extras["bend_table"][1:])
+
+
+def test_a_bent_pipe_that_cannot_meet_the_rules_fails_naming_them(default_environment):
+    # pipe-7 leaves the ECU straight up and must fold back beside it: no 2 D die with 2 D port
+    # straights fits (it did at 1.5 D before the bend-radius rule)
+    route = run_planner(get_planner("bent"), default_environment.scene.task("pipe-7"), default_environment)
+    assert not route.success and "bend-radius" in route.message and "port-straight" in route.message
 
 
 def test_smaller_dies_are_tried_down_to_the_minimum_radius(small_environment):
-    assert get_planner("bent").radii(19.0) == pytest.approx([38.0, 34.53, 31.37, 28.5], abs=0.01)
-    assert get_planner("bent", bend_radius=60.0, min_bend_radius=60.0).radii(19.0) == [60.0]
+    assert get_planner("bent").radii(19.0, 28.5) == pytest.approx([38.0, 34.53, 31.37, 28.5], abs=0.01)
+    assert get_planner("bent").radii(19.0, 38.0) == [38.0]  # never below the bend-radius rule
+    assert get_planner("bent", bend_radius=60.0, min_bend_radius=60.0).radii(19.0, 38.0) == [60.0]
     task = small_environment.scene.task("around-block")
     route = run_planner(get_planner("bent", bend_radius=200.0), task, small_environment)
     assert route.success and route.extras["bend_radius_mm"] < 200.0
@@ -162,7 +173,7 @@ def test_smaller_dies_are_tried_down_to_the_minimum_radius(small_environment):
     only = run_planner(get_planner("bent", bend_radius=200.0, min_bend_radius=200.0), task,
                        small_environment)
     assert not only.success and only.curve is None
-    assert only.message.startswith("NoValidRouteFound: no bent pipe of bend radius 200.0 mm")
+    assert only.message.startswith("NoValidRouteFound: no bent pipe meets the rules bend-radius (radius 200.0 mm)")
     with pytest.raises(PlannerConfigError, match="bend_radius must be > 0 mm"):
         get_planner("bent", bend_radius=0.0)
 

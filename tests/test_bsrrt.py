@@ -5,8 +5,8 @@ from slpr_env_server.environment import EngineEnvironment
 from slpr_env_server.scene import load_scene
 
 from slpr_planner.planners import get_planner, run_planner
-from slpr_planner.planners.bsrrt import BsrrtPlanner, SegmentOracle, Tree
-from slpr_planner.ports import port_control_points, route_curve
+from slpr_planner.planners.bsrrt import ROOT, BsrrtPlanner, SegmentOracle, Tree, start_key
+from slpr_planner.ports import PORT_POINTS, STUB_POINTS, port_control_points, route_curve
 
 
 @pytest.fixture(scope="module")
@@ -19,14 +19,16 @@ def test_node_costs_are_the_lengths_of_the_open_spline_segments(environment):
     start3, end3 = port_control_points(task)
     tree = Tree(start3, 10)
     oracle = SegmentOracle(environment.table(task.diameter))
-    free = start3[2] + np.array([[20.0, 0, 40], [60, 10, 90], [40, -20, 150], [0, 0, 200]])
-    node = 2
+    free = start3[-1] + np.array([[20.0, 0, 40], [60, 10, 90], [40, -20, 150], [0, 0, 200]])
+    node = ROOT
     for depth, q in enumerate(free, start=1):
         controls = np.vstack([tree.last_points(node, 3), q])[None]
-        length, _ = oracle.evaluate(controls, np.array([min(depth - 1, 3)]))
+        length, _ = oracle.evaluate(controls, np.array([start_key(depth)]))
         node = tree.add(q, node, float(length[0]))
     closed = route_curve(task, free)
-    open_length = closed.length(0.0, len(free) / (len(free) + 3))
+    spans = len(free) + PORT_POINTS - 3  # the tree's costs start after the fixed start straight
+    first = STUB_POINTS - 3
+    open_length = closed.length(first / spans, (first + len(free)) / spans)
     assert tree.cost[node] == pytest.approx(open_length, rel=1e-3)
     np.testing.assert_allclose(tree.branch(node), free)
 

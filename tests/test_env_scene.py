@@ -125,8 +125,10 @@ def test_manufacturing_rules_default_and_are_overridden_by_scene_and_task(tmp_pa
     from slpr_env_server.manufacturing import manufacturing_rules
 
     scene = load_scene(SMALL)
-    rules = manufacturing_rules(scene.rules, scene.task("free-short"))
-    assert (rules.min_bend_radius_mm, rules.port_straight_mm, rules.bend_spacing_mm) == (38.0, 38.0, 19.0)
+    rules = manufacturing_rules(scene.rules, scene.task("free-short"))  # declares only bend-radius 0.5 D
+    assert (rules.min_bend_radius_mm, rules.port_straight_mm, rules.bend_spacing_mm) == (9.5, 38.0, 19.0)
+    default = manufacturing_rules([r for r in scene.rules if r.is_field], scene.task("free-short"))
+    assert (default.min_bend_radius_mm, default.bend_radius_rule) == (38.0, "bend-radius")
 
     def edit(raw):
         raw["rules"].append({"name": "die", "kind": "bend-radius", "diameters": 3.0})

@@ -6,7 +6,8 @@ import pytest
 from slpr_env_server.environment import EngineEnvironment
 from slpr_env_server.scene import load_scene
 
-from slpr_planner.evaluation import evaluate_route, judged_route, port_mismatch
+from slpr_planner.evaluation import evaluate_route, judged_route
+from slpr_planner.validity import check_route
 from slpr_planner.nurbs import NurbsCurve
 from slpr_planner.ports import route_curve
 from slpr_planner.route import Route, RouteFileError
@@ -84,18 +85,19 @@ def test_violations_are_counted_and_make_the_route_fail(environment):
     # the block spans z 260..340: the pipe hits it for z in 250.5..349.5 (about 20 samples);
     # the 40 mm table cells quantize that zone to whole cells (at most one more cell each side)
     assert 20 <= route.metrics.violation_points <= 20 + 2 * CELL / 5
-    assert "violate layout rules" in route.message and "obstacle block" in route.message
+    assert "clearance (obstacle block)" in route.message and "clearance" in route.metrics.failed_rules
 
 
 def test_a_curve_that_misses_a_port_is_not_a_success(environment):
     task = environment.scene.task("clear")
     shifted = route_curve(task)
     off = NurbsCurve(3, shifted.knots, shifted.control_points + [0.0, 5.0, 0.0], shifted.weights)
-    assert "does not reach the start port" in port_mismatch(task, off)
+    ports = [v for v in check_route(environment, task, off).violations if v.rule == "ports"]
+    assert "does not reach the start port" in ports[0].detail
     crooked = route_curve(task, [[-480.0, 60.0, 250.0]])
-    assert port_mismatch(task, crooked) == ""
+    assert "ports" not in check_route(environment, task, crooked).failed_rules
     bent_in = NurbsCurve(1, [0, 0, 1, 1], [[-480.0, 0, 100.0], [-440.0, 0, 400.0]], [1, 1])
-    assert "not tangent" in port_mismatch(task, bent_in) or "target" in port_mismatch(task, bent_in)
+    assert "ports" in check_route(environment, task, bent_in).failed_rules
     assert not judged_route(environment, task, off, "x").success
 
 

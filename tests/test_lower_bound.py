@@ -47,7 +47,7 @@ def test_free_line_gives_the_straight_distance(environment):
 
 def test_obstacle_on_the_line_raises_the_bound(environment):
     task = environment.scene.task("around-block")
-    assert length_lower_bound(environment, task) > _straight(task) + 3.0
+    assert length_lower_bound(environment, task) > _straight(task) + 0.5  # the block is 80 mm wide
 
 
 @pytest.mark.parametrize("method, options", [("straight", {}),

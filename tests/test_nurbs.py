@@ -6,7 +6,7 @@ import pytest
 from geomdl import NURBS
 
 from slpr_planner.nurbs import NurbsCurve, OpenRoute, basis_matrix, clamped_uniform_knots
-from slpr_planner.ports import port_control_points, route_curve
+from slpr_planner.ports import STUB_POINTS, port_control_points, route_curve
 
 TASK = SimpleNamespace(
     id="t", diameter=19.0,
@@ -21,12 +21,23 @@ def curve() -> NurbsCurve:
     return route_curve(TASK, FREE, FREE_W)
 
 
-def test_port_points_lie_one_and_two_diameters_along_the_port_directions():
-    start3, end3 = port_control_points(TASK)
-    np.testing.assert_allclose(start3[1] - start3[0], [19.0, 0, 0])
-    np.testing.assert_allclose(start3[2] - start3[0], [38.0, 0, 0])
-    np.testing.assert_allclose(end3[2], TASK.target.point)
-    np.testing.assert_allclose(end3[0] - end3[2], [0, 38.0, 0])
+def test_port_stubs_give_an_exact_straight_on_each_port_axis(curve):
+    start, end = port_control_points(TASK)
+    assert start.shape == end.shape == (STUB_POINTS, 3)
+    np.testing.assert_allclose(start[0], TASK.start.point)
+    np.testing.assert_allclose(end[-1], TASK.target.point)
+    # every stub point on the port axis, evenly spaced
+    np.testing.assert_allclose(np.cross(start - start[0], TASK.start.direction), 0.0, atol=1e-12)
+    np.testing.assert_allclose(np.diff(np.linalg.norm(start - start[0], axis=1), 2), 0.0, atol=1e-9)
+    # the centreline stays on the axis for exactly two diameters (38 mm), then leaves it
+    s = np.linspace(0.0, 60.0, 601)
+    points = curve.evaluate(curve.arc_length_parameters(s))
+    off_axis = np.linalg.norm(np.cross(points - start[0], TASK.start.direction), axis=1)
+    assert off_axis[s <= 38.0].max() < 1e-9
+    assert off_axis[s >= 40.0].min() > 1e-4
+    np.testing.assert_allclose(curve.curvature(curve.arc_length_parameters(s[s <= 37.9])), 0.0, atol=1e-9)
+    longer, _ = port_control_points(TASK, straight_mm=60.0)
+    assert np.linalg.norm(longer[-1] - longer[0]) > np.linalg.norm(start[-1] - start[0])
 
 
 def test_route_is_tangent_to_both_ports_with_zero_end_curvature(curve):
@@ -102,7 +113,7 @@ def test_min_bend_radius_is_inverse_max_curvature(curve):
     kappa = curve.curvature(np.linspace(0, 1, 20001)).max()
     assert curve.min_bend_radius() == pytest.approx(1 / kappa, rel=1e-3)
     straight = route_curve(TASK)
-    assert straight.length() > 0 and len(straight.control_points) == 6
+    assert straight.length() > 0 and len(straight.control_points) == 2 * STUB_POINTS
 
 
 def test_basis_matrix_evaluates_batches_of_curves(curve):
@@ -121,23 +132,24 @@ def test_appending_moves_no_earlier_segment_and_reports_the_new_one():
     start3, end3 = port_control_points(TASK)
     route = OpenRoute(start3)
     route.append(FREE[0], FREE_W[0])
-    u = np.linspace(0.0, 1.0, 41)
+    first_span = STUB_POINTS - 3  # the stub's own spans come first
+    u = np.linspace(0.0, first_span + 1.0, 41)
     first = route.curve().evaluate(u)
-    assert route.last_segment() == (0.0, 1.0)
+    assert route.last_segment() == (first_span, first_span + 1.0)
     route.append(FREE[1], FREE_W[1])
     second = route.curve()
     np.testing.assert_allclose(second.evaluate(u), first, atol=1e-12)
-    assert route.last_segment() == (1.0, 2.0)
-    assert route.last_segment_length() == pytest.approx(second.length(1.0, 2.0))
+    assert route.last_segment() == (first_span + 1.0, first_span + 2.0)
+    assert route.last_segment_length() == pytest.approx(second.length(first_span + 1.0, first_span + 2.0))
     route.append(FREE[2], FREE_W[2])
     open_curve = route.curve()
     closed = route.close(end3)
     n_open = len(route)
     # closing keeps every open segment (closed knots are the open ones scaled to [0, 1])
-    spans = n_open + 3 - 3
+    spans = n_open + STUB_POINTS - 3
     u_open = np.linspace(0.0, n_open - 3, 61)
     np.testing.assert_allclose(closed.evaluate(u_open / spans), open_curve.evaluate(u_open), atol=1e-9)
-    a, b = OpenRoute.closing_interval(n_open)
+    a, b = OpenRoute.closing_interval(n_open, STUB_POINTS)
     assert (a, b) == ((n_open - 3) / spans, 1.0)
     # the closed curve is exactly the port-tangent route over the same points
     np.testing.assert_allclose(closed.evaluate(u), route_curve(TASK, FREE, FREE_W).evaluate(u))

@@ -21,10 +21,10 @@ def setup():
 
 
 def _detour(task) -> np.ndarray:
-    """A polyline from P_1 to P_{t-2} around the block (theta = 90 deg, |x| <= 60 mm) by +x."""
+    """A polyline from P_1 to P_{t-2} around the block (theta = 90 deg, |x| <= 40 mm) by +x."""
     start3, end3 = port_control_points(task)
-    p1, goal = start3[2], end3[0]
-    return np.array([p1, [110.0, 350.0, 130.0], [110.0, 350.0, 270.0], goal])
+    p1, goal = start3[-1], end3[0]
+    return np.array([p1, [90.0, 350.0, 130.0], [90.0, 350.0, 270.0], goal])
 
 
 def test_fit_of_a_detour_is_valid_and_keeps_few_control_points(setup):

@@ -8,7 +8,7 @@ import pytest
 
 from slpr_env_server.environment import EngineEnvironment
 from slpr_env_server.scene import load_scene
-from slpr_planner.ports import port_control_points, route_curve
+from slpr_planner.ports import STUB_POINTS as S, port_control_points, route_curve
 from slpr_planner.rl.batched_env import (BatchedRoutingEnv, RoutingTask, segment_basis,
                                          segment_parameters)
 from slpr_planner.rl.config import EnvConfig
@@ -50,8 +50,8 @@ def test_segments_equal_route_curve_and_closing_is_exact(world):
             segments[owner].append((j, dense))
         for e in np.flatnonzero(result.terminated):
             n = env.count[e]
-            curve = route_curve(task, env.points[e, 3:n - 3], env.weights[e, 3:n - 3])
-            assert len(segments[e]) == n - 3  # every segment of the closed route, once
+            curve = route_curve(task, env.points[e, S:n - S], env.weights[e, S:n - S])
+            assert len(segments[e]) == n - 3 - (S - 3)  # every segment once, but the fixed start straight
             for j, dense in segments[e]:
                 u = segment_parameters(j, n, dense.shape[0]) / (n - 3)
                 np.testing.assert_allclose(dense, curve.evaluate(u), atol=1e-6)
@@ -81,9 +81,9 @@ def test_arrival_closes_route_and_gives_r5(world):
     assert result.terminated[0] and not result.truncated[0]
     assert result.terms[0, 4] == 1.0
     n = env.count[0]
-    np.testing.assert_array_equal(env.points[0, n - 3:n], end3)
-    np.testing.assert_array_equal(env.weights[0, n - 3:n], 1.0)
-    assert np.linalg.norm(env.points[0, n - 4] - end3[0]) <= 100.0
+    np.testing.assert_array_equal(env.points[0, n - S:n], end3)
+    np.testing.assert_array_equal(env.weights[0, n - S:n], 1.0)
+    assert np.linalg.norm(env.points[0, n - S - 1] - end3[0]) <= 100.0
     assert result.ends.arrived[0] and result.ends.violations[0] == 0
     assert len(result.ends.routes) == 1
 
@@ -104,9 +104,9 @@ def test_state_layout_at_reset(world):
     start3, end3 = port_control_points(task)
     scale = env.scales.position_mm
     assert obs.shape == (3, 16) and scale == world[1].layout.rho_max
-    np.testing.assert_allclose(obs[:, :3], np.broadcast_to(start3[2] / scale, (3, 3)))
-    np.testing.assert_allclose(obs[:, 3:6], np.broadcast_to((end3[0] - start3[2]) / scale, (3, 3)))
-    rays = env.table.rays(start3[2:3])[0] / env.table.ray_range
+    np.testing.assert_allclose(obs[:, :3], np.broadcast_to(start3[-1] / scale, (3, 3)))
+    np.testing.assert_allclose(obs[:, 3:6], np.broadcast_to((end3[0] - start3[-1]) / scale, (3, 3)))
+    rays = env.table.rays(start3[-1:])[0] / env.table.ray_range
     np.testing.assert_allclose(obs[:, 6:], np.broadcast_to(rays, (3, 10)))
 
 
@@ -128,7 +128,7 @@ def test_violations_match_the_evaluation_samples(world):
         if result.terminated[0]:
             break
     n = env.count[0]
-    curve = route_curve(task, env.points[0, 3:n - 3], env.weights[0, 3:n - 3])
+    curve = route_curve(task, env.points[0, S:n - S], env.weights[0, S:n - S])
     samples = curve.sample_by_arc_length(5.0)
     table_count = int(np.count_nonzero(env.table.violations(samples)))
     assert table_count > 10

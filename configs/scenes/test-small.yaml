@@ -9,7 +9,7 @@ layout:
   nacelle: [450.0]
 obstacles:
   - id: block
-    box: {center: [0.0, 360.0, 200.0], size: [120.0, 100.0, 80.0]}   # across task around-block (theta = 90 deg)
+    box: {center: [0.0, 360.0, 200.0], size: [80.0, 100.0, 60.0]}   # across task around-block (theta = 90 deg), room to bend round at 2 D
   - id: post
     cylinder: {center: [0.0, -350.0, 200.0], axis: [0.0, -1.0, 0.0], radius: 25.0, height: 120.0}
     attractive: true
@@ -29,6 +29,9 @@ rules:
   - {name: pipe-spacing, target: pipes, kind: repulsive, gain: -1.0, gap: 5.0}
   - {name: hug-casing, target: casing, kind: attractive, gain: 0.2, d_min: 0.0, d_max: 80.0}
   - {name: hug-accessories, target: attractive, kind: attractive, gain: 0.2, d_min: 0.0, d_max: 50.0}
+  # A tight annulus: the planner tests route round the block at half a diameter (tests/test_validity.py
+  # and the engine scenes hold the 2 D default).
+  - {name: bend-radius, kind: bend-radius, diameters: 0.5}
 tasks:
   - id: free-short
     diameter: 19.0

@@ -1,79 +1,58 @@
 """The one judgement every method's route gets, so comparisons between methods are fair.
 
-Table figures come from the potential table at Δl = 5 mm arc-length samples; the exact verdict
-from `exact_check` (1 mm samples against the true meshes). A route succeeds when it closes at
-both ports (position and tangent), has zero violation points and the exact check finds no
-interference (clearance >= 0; the rule gaps are the table's business).
+Validity is `validity.check_route`'s alone: every rule measured on the real geometry (gaps to
+obstacle meshes, boundaries and other pipes; bend radius; port straights). The table figures
+(mean potential and violation points of the Δl = 5 mm arc-length samples) are reported beside
+it, as the guide the learning methods optimise, but never decide success.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-from slpr_planner.exact_check import Clearance, min_clearance
 from slpr_planner.nurbs import NurbsCurve
 from slpr_planner.ports import PORT_POINTS
 from slpr_planner.route import Route, RouteMetrics
+from slpr_planner.validity import Verdict, check_route
 
 SAMPLE_STEP_MM = 5.0
-PORT_TOLERANCE_MM = 1e-3
-PORT_TOLERANCE_DEG = 0.1
-
-
-def port_mismatch(task, curve: NurbsCurve) -> str:
-    """Empty when the curve starts/ends at the ports along their directions, else why not."""
-    u0, u1 = curve.domain
-    ends = curve.evaluate([u0, u1])
-    tangents = curve.derivative([u0, u1])
-    tangents /= np.maximum(np.linalg.norm(tangents, axis=1, keepdims=True), 1e-300)
-    expected = [(task.start, np.asarray(task.start.direction, float), "start"),
-                (task.target, -np.asarray(task.target.direction, float), "target")]
-    for (port, direction, name), end, tangent in zip(expected, ends, tangents):
-        gap = np.linalg.norm(end - np.asarray(port.point, float))
-        if gap > PORT_TOLERANCE_MM:
-            return f"route does not reach the {name} port ({gap:.3f} mm away)"
-        angle = np.degrees(np.arccos(np.clip(tangent @ (direction / np.linalg.norm(direction)),
-                                             -1.0, 1.0)))
-        if angle > PORT_TOLERANCE_DEG:
-            return f"route is not tangent to the {name} port direction ({angle:.2f} deg off)"
-    return ""
 
 
 def _assess(environment, task, curve, free_control_points, time_s, raw_length
-            ) -> tuple[RouteMetrics, Clearance]:
+            ) -> tuple[RouteMetrics, Verdict]:
     table = environment.table(task.diameter)
-    samples = curve.sample_by_arc_length(SAMPLE_STEP_MM)
-    potentials, violated = table.sample(samples)
+    potentials, violated = table.sample(curve.sample_by_arc_length(SAMPLE_STEP_MM))
     violations = int(np.count_nonzero(violated))
-    clearance = min_clearance(environment, curve, task.diameter)
+    verdict = check_route(environment, task, curve)
     free = max(len(curve.control_points) - PORT_POINTS, 0) if free_control_points is None \
         else free_control_points
+    radius = verdict.min_bend_radius
     metrics = RouteMetrics(
         length=curve.length(), mean_potential=float(np.mean(potentials)),
         violation_points=violations, control_points=int(free),
-        min_bend_radius=curve.min_bend_radius(), min_clearance=clearance.min_clearance,
+        min_bend_radius=radius, min_clearance=verdict.min_clearance,
         time_s=float(time_s), raw_length=raw_length, table_verdict=violations == 0,
-        exact_verdict=clearance.min_clearance >= 0.0)
-    return metrics, clearance
+        exact_verdict=verdict.valid,
+        min_bend_radius_d=None if math.isinf(radius) else radius / task.diameter,
+        start_straight=verdict.start_straight, target_straight=verdict.target_straight,
+        closest_pipe=verdict.closest_pipe, closest_pipe_clearance=verdict.closest_pipe_clearance,
+        failed_rules=verdict.failed_rules)
+    return metrics, verdict
 
 
 def evaluate_route(environment, task, curve: NurbsCurve, *, free_control_points: int | None = None,
                    time_s: float = 0.0, raw_length: float | None = None) -> RouteMetrics:
-    """Metrics of a centreline for a task (free control points default: all but the six ports)."""
+    """Metrics of a centreline for a task (free control points default: all but the port stubs)."""
     return _assess(environment, task, curve, free_control_points, time_s, raw_length)[0]
 
 
 def judged_route(environment, task, curve: NurbsCurve, method: str, *,
                  scenario: str | None = None, free_control_points: int | None = None,
                  time_s: float = 0.0, raw_length: float | None = None) -> Route:
-    """The route JSON record for a centreline: metrics, success and a message saying why not."""
-    metrics, clearance = _assess(environment, task, curve, free_control_points, time_s,
-                                 raw_length)
-    problems = [port_mismatch(task, curve)]
-    if metrics.violation_points:
-        problems.append(f"{metrics.violation_points} sample points violate layout rules")
-    if not metrics.exact_verdict:
-        problems.append(clearance.describe())
-    message = "; ".join(p for p in problems if p)
+    """The route JSON record for a centreline: metrics, success (valid by `check_route`) and,
+    when not, every broken rule with where and by how much."""
+    metrics, verdict = _assess(environment, task, curve, free_control_points, time_s, raw_length)
     return Route(task=task.id, method=method, scene=environment.scene.name, scenario=scenario,
-                 diameter=task.diameter, success=not message, message=message, curve=curve,
-                 metrics=metrics)
+                 diameter=task.diameter, success=verdict.valid, message=verdict.describe(),
+                 curve=curve, metrics=metrics, violations=verdict.violations)

@@ -210,7 +210,7 @@ class OpenRoute:
     P_s, tangent to P_0 - P_s) and uniform, unclamped at the open end. Appending a control point
     adds one knot at the end and nothing else, so the new span [n - p - 1, n - p] is the only
     part of the curve that changes: earlier segments stay exactly where they were (the reward
-    of earlier steps stays valid). `close(end3)` appends P_{t-2}, P_{t-1}, P_t and sets the last
+    of earlier steps stays valid). `close(end)` appends the end stub (ports.py) and sets the last
     p knots to n - p (clamping the end at P_t): this keeps every open segment and adds the three
     closing spans. The closed curve's knots are rescaled to [0, 1] (the same curve).
     """
@@ -246,18 +246,19 @@ class OpenRoute:
         """Arc length in mm of the segment the last append added (R2 of the reward)."""
         return self.curve().length(*self.last_segment())
 
-    def close(self, end3: np.ndarray, end_weights=None) -> NurbsCurve:
-        """The closed, end-clamped route over [P_s, P_0, P_1, appended..., P_{t-2}, P_{t-1}, P_t]."""
-        points = np.vstack([np.array(self.points), np.asarray(end3, dtype=float)])
-        weights = np.concatenate([self.weights, np.ones(3) if end_weights is None else end_weights])
+    def close(self, end: np.ndarray, end_weights=None) -> NurbsCurve:
+        """The closed, end-clamped route over [start stub, appended..., end stub]."""
+        end = np.asarray(end, dtype=float)
+        points = np.vstack([np.array(self.points), end])
+        weights = np.concatenate([self.weights, np.ones(len(end)) if end_weights is None else end_weights])
         return NurbsCurve(self.degree, clamped_uniform_knots(len(points), self.degree),
                           points, weights)
 
     @staticmethod
-    def closing_interval(n_open: int, degree: int = 3) -> tuple[float, float]:
+    def closing_interval(n_open: int, n_end: int, degree: int = 3) -> tuple[float, float]:
         """Parameter interval on [0, 1] of the closed curve that the closing adds.
 
-        n_open is the number of control points before `close`; the closed curve has n_open + 3.
+        n_open is the number of control points before `close`, n_end the end stub's.
         """
-        spans = n_open + 3 - degree
+        spans = n_open + n_end - degree
         return max(n_open - degree, 0) / spans, 1.0

@@ -2,7 +2,7 @@
 
 Sampling planners (OMPL, any method that returns a piecewise-linear path from P_1 to P_{t-2})
 need their path turned into the route every method is judged by: the clamped cubic over
-[P_s, P_0, P_1, free..., P_{t-2}, P_{t-1}, P_t] of ``ports.route_curve``. The fit has three steps:
+[start stub, free..., end stub] of ``ports.route_curve``. The fit has three steps:
 
 1. Control points = the polyline's interior vertices (weights 1): the curve follows the path but
    cuts its corners.
@@ -12,6 +12,8 @@ need their path turned into the route every method is judged by: the clamped cub
    into free space where it cut a corner into a repulsive zone.
 3. Reduce: greedily drop the control point whose removal gives the shortest still-valid route,
    until no removal keeps it valid ("as few control points as keep it valid").
+4. Shape: when every gap holds but a bend is tighter than the bend-radius rule, the shared
+   polish (``slpr_planner.polish``) bends it open under the validity gate.
 
 Validity while fitting is the judgement's: the table's verdict on the 5 mm samples, then, for
 table-clean curves, the exact mesh check (the table's cells are a pipe diameter wide, so a clean
@@ -26,9 +28,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from slpr_planner.evaluation import SAMPLE_STEP_MM, judged_route
-from slpr_planner.exact_check import min_clearance
-from slpr_planner.ports import port_control_points, route_curve
+from slpr_planner.ports import stub_entry, route_curve
+from slpr_planner.polish import polish_route
+from slpr_planner.rl.config import PolishConfig
 from slpr_planner.route import Route
+from slpr_planner.validity import check_route
 
 
 @dataclass
@@ -40,28 +44,31 @@ class FitResult:
     fitted_from: int
 
 
-def table_valid(table, task, free_points: np.ndarray) -> bool:
+def table_valid(table, task, free_points: np.ndarray, straight_mm: float | None = None) -> bool:
     """Zero table violations on the 5 mm samples of the route over free_points (k, 3)."""
-    curve = route_curve(task, free_points)
+    curve = route_curve(task, free_points, straight_mm=straight_mm)
     return not table.violations(curve.sample_by_arc_length(SAMPLE_STEP_MM)).any()
 
 
 def route_faults(environment, task, free_points: np.ndarray) -> np.ndarray:
-    """Where the route over free_points (k, 3) fails the judgement, (F, 3) mm: its table
-    violation samples, else the exact check's worst axis sample if the pipe wall cuts a
-    surface; empty (0, 3) when the route is valid. The exact check runs only on table-clean
-    routes (it is the expensive one)."""
-    curve = route_curve(task, free_points)
+    """Where the route over free_points (k, 3) breaks a gap, (F, 3) mm: its table violation
+    samples, else the worst point of each gap rule `check_route` finds broken; empty (0, 3)
+    when every gap holds. The exact check runs only on table-clean routes (it is the expensive
+    one). The bend and straight rules are not faults to repair here: refining the polygon only
+    sharpens its bends (the shaping polish meets them)."""
+    curve = route_curve(task, free_points, straight_mm=environment.manufacturing(task).port_straight_mm)
     samples = curve.sample_by_arc_length(SAMPLE_STEP_MM)
     bad = environment.table(task.diameter).violations(samples)
     if bad.any():
         return samples[bad]
-    clearance = min_clearance(environment, curve, task.diameter)
-    return clearance.location[None] if clearance.min_clearance < 0.0 else np.zeros((0, 3))
+    rules = environment.manufacturing(task)
+    shape_rules = {rules.bend_radius_rule, rules.port_straight_rule, "ports"}
+    faults = [v.point for v in check_route(environment, task, curve).violations if v.rule not in shape_rules]
+    return np.array(faults, float).reshape(-1, 3)
 
 
-def _route_length(task, free_points: np.ndarray) -> float:
-    return route_curve(task, free_points).length()
+def _route_length(task, free_points: np.ndarray, straight_mm: float | None) -> float:
+    return route_curve(task, free_points, straight_mm=straight_mm).length()
 
 
 def _nearest_legs(polygon: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -75,14 +82,14 @@ def _nearest_legs(polygon: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 def repair(environment, task, free_points: np.ndarray, max_rounds: int = 8) -> np.ndarray | None:
     """Insert leg midpoints where the route fails (``route_faults``); None if still invalid."""
-    start3, end3 = port_control_points(task)
+    entry, exit_ = stub_entry(task, environment.manufacturing(task).port_straight_mm)
     free = np.asarray(free_points, float).reshape(-1, 3)
     for _ in range(max_rounds):
         faults = route_faults(environment, task, free)
         if not len(faults):
             return free
         # Polygon from P_1 to P_{t-2}: the planner's path; legs 0..k between them.
-        polygon = np.vstack([start3[2:], free, end3[:1]])
+        polygon = np.vstack([entry, free, exit_])
         legs = np.unique(_nearest_legs(polygon, faults))
         midpoints = 0.5 * (polygon[legs] + polygon[legs + 1])
         # Leg i lies between polygon[i] and polygon[i+1] = free[i]: insert at free index i.
@@ -90,13 +97,14 @@ def repair(environment, task, free_points: np.ndarray, max_rounds: int = 8) -> n
     return None
 
 
-def reduce(task, free_points: np.ndarray, valid: Callable[[np.ndarray], bool]) -> list[np.ndarray]:
+def reduce(task, free_points: np.ndarray, valid: Callable[[np.ndarray], bool],
+           straight_mm: float | None = None) -> list[np.ndarray]:
     """Greedy removal: the sequence of ever smaller valid control sets, first = free_points."""
     history = [free_points]
     free = free_points
     while len(free):
         options = [np.delete(free, i, axis=0) for i in range(len(free))]
-        lengths = np.array([_route_length(task, f) for f in options])
+        lengths = np.array([_route_length(task, f, straight_mm) for f in options])
         chosen = None
         for i in np.argsort(lengths):  # shortest first: the first valid one is the best removal
             if valid(options[i]):
@@ -119,7 +127,12 @@ def fit_route(environment, task, polyline: np.ndarray, method: str) -> FitResult
     free = repair(environment, task, polyline[1:-1])
     if free is None:
         return None
-    free = reduce(task, free, lambda f: not len(route_faults(environment, task, f)))[-1]
-    route = judged_route(environment, task, route_curve(task, free), method,
+    straight = environment.manufacturing(task).port_straight_mm
+    free = reduce(task, free, lambda f: not len(route_faults(environment, task, f)), straight)[-1]
+    route = judged_route(environment, task, route_curve(task, free, straight_mm=straight), method,
                          free_control_points=len(free))
+    if not route.success:  # every gap holds: shape it for the bend rule (and shorten it)
+        polished = polish_route(environment, task, free, config=PolishConfig(drop_points=False),
+                                method=method)
+        route, free = polished.route, polished.free_points
     return FitResult(route, free, len(polyline)) if route.success else None

@@ -15,7 +15,6 @@ from typing import Protocol
 
 import numpy as np
 
-from slpr_planner.ports import port_control_points
 from slpr_planner.route import Route
 
 CancelChecker = Callable[[], bool]
@@ -94,19 +93,20 @@ def get_planner(name: str, **config) -> Planner:
 
 
 def check_ports(task, environment) -> None:
-    """StartOccupied / GoalOccupied when a port stub (P_s-P_1, P_{t-2}-P_t) is in a repulsive zone.
+    """StartOccupied / GoalOccupied when a port's straight (the port-straight rule) is in a repulsive zone.
 
     Every route of every method contains both stubs, so no search can make such a task valid;
     planners call this first to fail fast with the reason instead of searching in vain.
     """
     table = environment.table(task.diameter)
-    start3, end3 = port_control_points(task)
-    t = np.linspace(0.0, 1.0, 9)[:, None]
-    for stub, error, name in ((start3, StartOccupied, "start"), (end3, GoalOccupied, "target")):
-        samples = stub[0] + t * (stub[2] - stub[0])
+    straight = environment.manufacturing(task).port_straight_mm
+    t = np.linspace(0.0, straight, max(int(np.ceil(straight / 5.0)), 1) + 1)[:, None]
+    for port, error, name in ((task.start, StartOccupied, "start"), (task.target, GoalOccupied, "target")):
+        direction = np.asarray(port.direction, float)
+        samples = np.asarray(port.point, float) + t * direction / np.linalg.norm(direction)
         if table.violations(samples).any():
-            raise error(f"the {name} port of {task.id} or its tangent stub (two diameters long) "
-                        f"lies in a repulsive zone of the scene's rules")
+            raise error(f"the {name} port of {task.id} or its straight ({straight:.0f} mm along the "
+                        f"port axis) lies in a repulsive zone of the scene's rules")
 
 
 def run_planner(planner: Planner, task, environment, *, scenario: str | None = None,

@@ -7,11 +7,12 @@
 2. String pulling: from each kept vertex jump to the furthest path vertex in line of sight
    (segment samples free of violations and of near-obstacle cells).
 3. Bend points [P_s, P_1, kept..., P_{t-2}, P_t], made bendable (`make_bendable`): a port
-   stub is lengthened along its port ray when its bend needs more straight than two
-   diameters, two bends too close together are merged where their outer legs meet.
+   stub is lengthened along its port ray until the straight before its bend meets the
+   `port-straight` rule, two bends closer than the `bend-spacing` rule's straight are merged
+   where their outer legs meet.
 4. The bent pipe (bent_pipe.bent_curve) is judged by the common evaluation. When step 3 fails
    or the pipe is judged invalid, step 3 is redone letting new legs pass next to obstacles,
-   then with smaller bend radii down to `MIN_RADIUS_D` diameters (`BentPlanner`).
+   then with smaller bend radii down to the `bend-radius` rule's (`BentPlanner`).
 """
 from __future__ import annotations
 
@@ -33,7 +34,6 @@ PORT_FREEDOM_CELLS = 2.5  # cells around P_1 / P_{t-2} where near-obstacle cells
 LEG_STRETCH = (1.0, 1.25, 1.5, 2.0, 2.5, 3.0, 4.0, 6.0)  # stub lengths tried, x current
 PREFERRED_RADIUS_D = 2.0  # default die radius, x pipe diameter
 RADIUS_RATIO = 0.875  # each smaller die tried is at least this fraction of the previous one
-MIN_RADIUS_D = 1.5  # default smallest die radius, x pipe diameter (see BentPlanner)
 
 
 class CellGraph:
@@ -167,8 +167,10 @@ def _on_port_ray(vertices: np.ndarray, meet: np.ndarray, at_start: bool) -> list
     return ([meet] if (meet - port) @ stub > 0 else []) + stretched
 
 
-def _stretch_stub(vertices: np.ndarray, at_start: bool, radius: float) -> np.ndarray | None:
-    """Lengthen the start (or target) stub along its port ray until its bend fits (or None)."""
+def _stretch_stub(vertices: np.ndarray, at_start: bool, radius: float, straight: float
+                  ) -> np.ndarray | None:
+    """Lengthen the start (or target) stub along its port ray until the straight before its
+    bend is at least straight mm (or None)."""
     work = vertices if at_start else vertices[::-1]
     port, stub_end = work[0], work[1]
     direction = (stub_end - port) / np.linalg.norm(stub_end - port)
@@ -176,7 +178,7 @@ def _stretch_stub(vertices: np.ndarray, at_start: bool, radius: float) -> np.nda
     for factor in LEG_STRETCH[1:]:
         trial = work.copy()
         trial[1] = port + factor * length * direction
-        if feed_lengths(trial[:3], radius)[0] >= 0:
+        if feed_lengths(trial[:3], radius)[0] >= straight:
             return trial if at_start else trial[::-1]
     return None
 
@@ -196,9 +198,20 @@ def _square_turn(vertices: np.ndarray, at_start: bool) -> np.ndarray:
     return out if at_start else out[::-1]
 
 
+def spare_lengths(vertices: np.ndarray, radius: float, straight: float, spacing: float
+                  ) -> np.ndarray:
+    """Straight left on each leg beyond what the rules ask, (M - 1,) mm: the port legs need
+    straight mm before their bend, inner legs spacing mm between two bends."""
+    required = np.full(len(vertices) - 1, spacing)
+    required[[0, -1]] = straight
+    return feed_lengths(vertices, radius) - required
+
+
 def make_bendable(vertices: np.ndarray, radius: float, graph: CellGraph,
-                  keep_off_near: bool = True) -> np.ndarray:
-    """Bend points whose legs are all long enough for bends of radius (mm).
+                  keep_off_near: bool = True, straight: float = 0.0, spacing: float = 0.0
+                  ) -> np.ndarray:
+    """Bend points whose legs are all long enough for bends of radius (mm), with at least
+    straight mm on the port legs and spacing mm between bends.
 
     A too-short port stub is lengthened along its port ray, or, when its bend folds back too
     far for that, the path turns square off the ray (`_square_turn`); a too-short inner leg is
@@ -214,13 +227,13 @@ def make_bendable(vertices: np.ndarray, radius: float, graph: CellGraph,
     squared: set[bool] = set()
     for _ in range(4 * len(vertices) + 4):
         vertices = simplify_vertices(vertices)
-        feeds = feed_lengths(vertices, radius)
+        feeds = spare_lengths(vertices, radius, straight, spacing)
         k = int(np.argmin(feeds))
         if feeds[k] >= 0:
             return vertices
         if k in (0, len(feeds) - 1):
             at_start = k == 0
-            stretched = _stretch_stub(vertices, at_start, radius)
+            stretched = _stretch_stub(vertices, at_start, radius, straight)
             if stretched is None and at_start not in squared:
                 squared.add(at_start)
                 stretched = _square_turn(vertices, at_start)
@@ -237,7 +250,7 @@ def make_bendable(vertices: np.ndarray, radius: float, graph: CellGraph,
             merged = np.vstack([vertices[:k], point, vertices[k + 2:]])
             new_legs = np.linalg.norm(np.diff(merged[k - 1:k + 2], axis=0), axis=1)
             improves = new_legs.min() > 1e-9 and \
-                feed_lengths(merged, radius)[k - 1:k + 1].min() > feeds[k]
+                spare_lengths(merged, radius, straight, spacing)[k - 1:k + 1].min() > feeds[k]
             if improves and clear(vertices[k - 1], point) and clear(point, vertices[k + 2]):
                 vertices = merged
                 break
@@ -251,9 +264,9 @@ class BentPlanner:
     """Constant-curvature pipe; bend radii in mm.
 
     bend_radius is the die radius tried first (default 2 x diameter). When no pipe of that
-    radius fits, smaller dies down to min_bend_radius are tried (default 1.5 x diameter, a
-    common minimum centreline radius for bent tube; pass min_bend_radius=bend_radius to allow
-    only one die). At each radius the bend points first keep a cell off obstacles, then may
+    radius fits, smaller dies down to min_bend_radius are tried (default: the scene's
+    `bend-radius` rule, so a die the rule forbids is never tried; pass
+    min_bend_radius=bend_radius to allow only one die). At each radius the bend points first keep a cell off obstacles, then may
     pass next to them (the judgement of the finished pipe decides). The radius used is in
     extras["bend_radius_mm"] and the route's min_bend_radius.
     """
@@ -269,38 +282,41 @@ class BentPlanner:
         self.bend_radius = bend_radius
         self.min_bend_radius = min_bend_radius
 
-    def radii(self, diameter: float) -> list[float]:
-        """Die radii to try (mm): the preferred one, then geometric steps of at most
-        `RADIUS_RATIO` down to the smallest (2 D, 1.81 D, 1.65 D, 1.5 D by default)."""
-        preferred = self.bend_radius or PREFERRED_RADIUS_D * diameter
-        smallest = min(self.min_bend_radius or MIN_RADIUS_D * diameter, preferred)
+    def radii(self, diameter: float, rule_radius: float) -> list[float]:
+        """Die radii to try (mm): the preferred one (default the larger of 2 D and the rule's),
+        then geometric steps of at most `RADIUS_RATIO` down to the smallest (default the rule's
+        `bend-radius`)."""
+        preferred = self.bend_radius or max(PREFERRED_RADIUS_D * diameter, rule_radius)
+        smallest = min(self.min_bend_radius or rule_radius, preferred)
         steps = int(np.ceil(np.log(smallest / preferred) / np.log(RADIUS_RATIO) - 1e-9))
         return [float(r) for r in np.geomspace(preferred, smallest, steps + 1)]
 
     def create_plan(self, task, environment, *, cancel_checker=lambda: False,
                     progress=None) -> Route:
         check_ports(task, environment)
-        start3, end3 = port_control_points(task)
+        rules = environment.manufacturing(task)
+        start_stub, end_stub = port_control_points(task, rules.port_straight_mm)
+        entry, exit_ = start_stub[-1], end_stub[0]
         table = environment.table(task.diameter)
         if progress:
             progress("building the cell graph", 0.0)
-        graph = CellGraph(table, [start3[2], end3[0]])
+        graph = CellGraph(table, [entry, exit_])
         if cancel_checker():
             raise PlanningCancelled("cancelled before the shortest-path search")
         if progress:
             progress("shortest path on free cells", 0.4)
-        path = graph.shortest_path(start3[2], end3[0])
-        inner = string_pull(graph, np.vstack([start3[2], path, end3[0]]))[1:-1]
+        path = graph.shortest_path(entry, exit_)
+        inner = string_pull(graph, np.vstack([entry, path, exit_]))[1:-1]
         if len(inner) == 0:
-            inner = ((start3[2] + end3[0]) / 2)[None]
-        polyline = np.vstack([start3[0], start3[2], inner, end3[0], end3[2]])
-        return self._bend(polyline, graph, task, environment, cancel_checker, progress)
+            inner = ((entry + exit_) / 2)[None]
+        polyline = np.vstack([start_stub[0], entry, inner, exit_, end_stub[-1]])
+        return self._bend(polyline, graph, task, environment, rules, cancel_checker, progress)
 
-    def _bend(self, polyline: np.ndarray, graph: CellGraph, task, environment, cancel_checker,
-              progress) -> Route:
+    def _bend(self, polyline: np.ndarray, graph: CellGraph, task, environment, rules,
+              cancel_checker, progress) -> Route:
         """The first valid bent pipe along polyline (M, 3) over the radii and visibility modes;
         else the judged pipe of the preferred radius, or NoValidRouteFound if none could bend."""
-        radii = self.radii(task.diameter)
+        radii = self.radii(task.diameter, rules.min_bend_radius_mm)
         first_judged, failures = None, {}  # radius -> why its last try failed
         for radius in radii:
             for keep_off_near in (True, False):
@@ -309,7 +325,8 @@ class BentPlanner:
                 if progress:
                     progress(f"fitting bends of radius {radius:.1f} mm", 0.7)
                 try:
-                    vertices = make_bendable(polyline, radius, graph, keep_off_near)
+                    vertices = make_bendable(polyline, radius, graph, keep_off_near,
+                                             rules.port_straight_mm, rules.bend_spacing_mm)
                     curve = bent_curve(vertices, radius)
                 except BendGeometryError as exc:
                     failures[radius] = str(exc)
@@ -327,7 +344,10 @@ class BentPlanner:
         ends = dict.fromkeys([radii[0], radii[-1]])  # the preferred and the smallest radius
         why = "; ".join(f"at {r:.1f} mm: {failures[r]}" for r in ends)
         if first_judged is None:
-            raise NoValidRouteFound(f"no bent pipe of bend radius {tried} fits the path ({why})")
+            raise NoValidRouteFound(
+                f"no bent pipe meets the rules {rules.bend_radius_rule} (radius {tried}), "
+                f"{rules.port_straight_rule} ({rules.port_straight_mm:.0f} mm) and "
+                f"{rules.bend_spacing_rule} ({rules.bend_spacing_mm:.0f} mm) along the path ({why})")
         first_judged.message = f"no bent pipe of bend radius {tried} is valid ({why})"
         return first_judged
 

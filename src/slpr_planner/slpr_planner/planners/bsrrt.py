@@ -32,13 +32,13 @@ import numpy as np
 from slpr_planner.evaluation import judged_route
 from slpr_planner.planners.base import (NoValidRouteFound, PlannerTimedOut, PlanningCancelled,
                                         check_ports, register_planner)
-from slpr_planner.ports import port_control_points, route_curve
+from slpr_planner.ports import STUB_POINTS, port_control_points, route_curve
 from slpr_planner.rl.batched_env import segment_basis
 from slpr_planner.route import Route
 
 SEGMENT_SAMPLES = 32
 MAX_STEP_MM = 120.0  # with SEGMENT_SAMPLES, keeps validity samples <= ~4 mm apart
-ROOT = 2             # node 0 is P_s, node 1 is P_0, node 2 is P_1
+ROOT = STUB_POINTS - 1  # nodes 0..ROOT are the start stub (ports.py); the root is its last point
 
 
 class SegmentOracle:
@@ -64,18 +64,18 @@ class SegmentOracle:
 
 
 class Tree:
-    """Control-point tree with P_s, P_0 above the root P_1 (indices 0, 1, 2)."""
+    """Control-point tree with the start stub's points chained above the root (indices 0..ROOT)."""
 
-    def __init__(self, start3: np.ndarray, capacity: int) -> None:
-        self.points = np.zeros((capacity + 3, 3))
-        self.points[:3] = start3
-        self.parent = np.full(capacity + 3, -1, dtype=np.int64)
-        self.parent[1], self.parent[2] = 0, 1
-        self.depth = np.zeros(capacity + 3, dtype=np.int64)  # free points on the branch
-        self.cost = np.zeros(capacity + 3)
-        self.segment = np.zeros(capacity + 3)
-        self.children: list[list[int]] = [[], [2], []]
-        self.size = 3
+    def __init__(self, start_stub: np.ndarray, capacity: int) -> None:
+        self.points = np.zeros((capacity + STUB_POINTS, 3))
+        self.points[:STUB_POINTS] = start_stub
+        self.parent = np.full(capacity + STUB_POINTS, -1, dtype=np.int64)
+        self.parent[1:STUB_POINTS] = np.arange(STUB_POINTS - 1)
+        self.depth = np.zeros(capacity + STUB_POINTS, dtype=np.int64)  # free points on the branch
+        self.cost = np.zeros(capacity + STUB_POINTS)
+        self.segment = np.zeros(capacity + STUB_POINTS)
+        self.children: list[list[int]] = [[i + 1] for i in range(STUB_POINTS - 1)] + [[]]
+        self.size = STUB_POINTS
 
     def add(self, point, parent: int, segment: float) -> int:
         i = self.size
@@ -125,8 +125,9 @@ class Tree:
 
 
 def start_key(depth) -> np.ndarray:
-    """segment_basis start key of the segment a node at depth m (>= 1) adds."""
-    return np.minimum(np.asarray(depth) - 1, 3)
+    """segment_basis start key of the segment whose last control point is at depth m (>= 1):
+    that segment starts at control point m + STUB_POINTS - 4."""
+    return np.minimum(np.asarray(depth) + STUB_POINTS - 4, 3)
 
 
 class BsrrtPlanner:
@@ -148,13 +149,14 @@ class BsrrtPlanner:
         started = time.perf_counter()
         check_ports(task, environment)
         rng = np.random.default_rng(self.seed)
-        start3, end3 = port_control_points(task)
-        goal = end3[0]
+        straight = environment.manufacturing(task).port_straight_mm
+        start_stub, end_stub = port_control_points(task, straight)
+        goal = end_stub[0]
         oracle = SegmentOracle(environment.table(task.diameter))
-        distance = float(np.linalg.norm(goal - start3[2]))
+        distance = float(np.linalg.norm(goal - start_stub[-1]))
         step = self.step_mm or float(np.clip(distance / 6, 2 * task.diameter, MAX_STEP_MM))
-        sampler = FocusSampler(environment.layout, start3[2], goal, distance / 4 + 2 * step)
-        tree = Tree(start3, self.iterations)
+        sampler = FocusSampler(environment.layout, start_stub[-1], goal, distance / 4 + 2 * step)
+        tree = Tree(start_stub, self.iterations)
         closings: dict[int, float] = {}
         shortest = float(np.linalg.norm(np.asarray(task.target.point, float) -
                                         np.asarray(task.start.point, float)))
@@ -162,17 +164,18 @@ class BsrrtPlanner:
         def try_close(nodes: list[int]) -> None:
             controls, keys, ends, owners = [], [], [], []
             for node in nodes:
-                chain = np.vstack([tree.last_points(node, 3), end3])
+                chain = np.vstack([tree.last_points(node, 3), end_stub])
                 m = int(tree.depth[node])
-                for k in range(3):
+                for k in range(STUB_POINTS):  # one closing segment per end stub point
                     controls.append(chain[k:k + 4])
-                    keys.append(min(m + k, 3))
-                    ends.append(2 - k)
+                    keys.append(int(start_key(m + k + 1)))
+                    ends.append(STUB_POINTS - 1 - k)
                     owners.append(node)
-            lengths, valid = oracle.evaluate(np.array(controls), np.array(keys), ends)
+            lengths, valid = oracle.evaluate(np.array(controls), np.array(keys), np.minimum(ends, 3))
+            n = STUB_POINTS
             for i, node in enumerate(nodes):
-                if valid[3 * i:3 * i + 3].all():
-                    closings[node] = float(lengths[3 * i:3 * i + 3].sum())
+                if valid[n * i:n * i + n].all():
+                    closings[node] = float(lengths[n * i:n * i + n].sum())
 
         try_close([ROOT])
         done = 0
@@ -197,7 +200,7 @@ class BsrrtPlanner:
                 try_close([node])
             if progress is not None and done % 100 == 0:
                 best = min((tree.cost[n] + c for n, c in closings.items()), default=np.inf)
-                progress(f"iteration {done}, {tree.size - 3} nodes, best {best:.0f} mm",
+                progress(f"iteration {done}, {tree.size - STUB_POINTS} nodes, best {best:.0f} mm",
                          min(done / self.iterations,
                              (time.perf_counter() - started) / self.budget_s))
         return self._best_route(task, environment, tree, closings, started, timed_out, done)
@@ -256,7 +259,7 @@ class BsrrtPlanner:
                     path.append(int(tree.parent[path[-1]]))
                 chain = np.vstack([head, tree.points[path[::-1]]])
                 controls.append(chain[-4:])
-                keys.append(min(int(tree.depth[new]) + len(path) - 1, 3))
+                keys.append(int(start_key(int(tree.depth[new]) + len(path))))
             lengths, valid = oracle.evaluate(np.array(controls), np.array(keys))
             if not valid.all():
                 continue
@@ -273,9 +276,10 @@ class BsrrtPlanner:
     def _best_route(self, task, environment, tree, closings, started, timed_out, done
                     ) -> Route:
         ranked = sorted(closings, key=lambda n: tree.cost[n] + closings[n])
+        straight = environment.manufacturing(task).port_straight_mm
         message = ""
         for node in ranked[:5]:
-            route = judged_route(environment, task, route_curve(task, tree.branch(node)),
+            route = judged_route(environment, task, route_curve(task, tree.branch(node), straight_mm=straight),
                                  self.name, time_s=time.perf_counter() - started)
             if route.success:
                 return route
@@ -283,9 +287,9 @@ class BsrrtPlanner:
         tail = f"; the best closed route: {message}" if message else ""
         if timed_out:
             raise PlannerTimedOut(f"the {self.budget_s:.0f} s budget ran out after {done} "
-                                  f"iterations ({tree.size - 3} nodes) without a valid "
+                                  f"iterations ({tree.size - STUB_POINTS} nodes) without a valid "
                                   f"route{tail}")
-        raise NoValidRouteFound(f"{done} iterations ({tree.size - 3} nodes) found no valid "
+        raise NoValidRouteFound(f"{done} iterations ({tree.size - STUB_POINTS} nodes) found no valid "
                                 f"route{tail}")
 
 

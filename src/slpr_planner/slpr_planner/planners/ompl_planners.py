@@ -32,7 +32,7 @@ import numpy as np
 from slpr_planner.nurbs_fit import fit_route
 from slpr_planner.planners.base import (NoValidRouteFound, PlannerTimedOut, PlanningCancelled,
                                         check_ports, register_planner)
-from slpr_planner.ports import port_control_points
+from slpr_planner.ports import stub_entry
 from slpr_planner.route import Route
 
 _AXES = np.vstack([np.zeros(3), np.eye(3), -np.eye(3)])  # centre + six axis offsets
@@ -75,8 +75,7 @@ class OmplPlanner:
         check_ports(task, environment)
         table = environment.table(task.diameter)
         layout = environment.layout
-        start3, end3 = port_control_points(task)
-        start, goal = start3[2], end3[0]
+        start, goal = stub_entry(task, environment.manufacturing(task).port_straight_mm)
 
         margin = table.cell_size / 4 if self.margin_mm is None else float(self.margin_mm)
         validity = _Validity(table, margin)

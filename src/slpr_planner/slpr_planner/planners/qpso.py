@@ -55,7 +55,9 @@ from slpr_planner.evaluation import SAMPLE_STEP_MM, judged_route
 from slpr_planner.nurbs import basis_matrix, clamped_uniform_knots
 from slpr_planner.planners.base import (NoValidRouteFound, PlannerTimedOut, PlanningCancelled,
                                         check_ports, register_planner)
-from slpr_planner.ports import port_control_points, route_curve
+from slpr_planner.ports import PORT_POINTS, STUB_POINTS, port_control_points, route_curve, stub_entry
+from slpr_planner.polish import polish_route
+from slpr_planner.rl.config import PolishConfig
 from slpr_planner.route import Route
 
 CURVE_SAMPLES = 401   # odd: the stations halve the samples for a length estimate
@@ -66,9 +68,10 @@ CANDIDATES = 5   # feasible personal bests judged at the end, best first
 class RouteFitness:
     """Violation and objective of a whole swarm at once; see the module docstring."""
 
-    def __init__(self, task, table, control_points: int, potential_weight: float) -> None:
-        self.start3, self.end3 = port_control_points(task)
-        n = control_points + 6
+    def __init__(self, task, table, control_points: int, potential_weight: float,
+                 straight_mm: float | None = None) -> None:
+        self.start3, self.end3 = port_control_points(task, straight_mm)
+        n = control_points + PORT_POINTS
         self.basis = basis_matrix(clamped_uniform_knots(n), 3, np.linspace(0.0, 1.0, CURVE_SAMPLES))
         self.table = table
         self.potential_weight = potential_weight
@@ -76,9 +79,9 @@ class RouteFitness:
     def curves(self, points: np.ndarray, weights: np.ndarray) -> np.ndarray:
         """(S, CURVE_SAMPLES, 3) route samples for free points (S, k, 3) and weights (S, k)."""
         s = len(points)
-        full = np.concatenate([np.broadcast_to(self.start3, (s, 3, 3)), points,
-                               np.broadcast_to(self.end3, (s, 3, 3))], axis=1)
-        w = np.concatenate([np.ones((s, 3)), weights, np.ones((s, 3))], axis=1)
+        full = np.concatenate([np.broadcast_to(self.start3, (s, STUB_POINTS, 3)), points,
+                               np.broadcast_to(self.end3, (s, STUB_POINTS, 3))], axis=1)
+        w = np.concatenate([np.ones((s, STUB_POINTS)), weights, np.ones((s, STUB_POINTS))], axis=1)
         numerator = self.basis @ (full * w[..., None])                   # (S, K, 3)
         return numerator / (w @ self.basis.T)[..., None]
 
@@ -147,10 +150,9 @@ def ranking(violation: np.ndarray, objective: np.ndarray) -> np.ndarray:
 
 
 def initial_swarm(task, layout, swarm: int, control_points: int, arc_particles: int,
-                  noise: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+                  noise: float, rng: np.random.Generator, straight_mm: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Points (S, k, 3) along the straight line and the shorter arc, and weights (S, k)."""
-    start3, end3 = port_control_points(task)
-    a, b = start3[2], end3[0]
+    a, b = stub_entry(task, straight_mm)
     f = np.arange(1, control_points + 1) / (control_points + 1)
     line = a + f[:, None] * (b - a)
     za, zb = a[2], b[2]
@@ -193,17 +195,18 @@ class QpsoPlanner:
         check_ports(task, environment)
         rng = np.random.default_rng(self.seed)
         layout = environment.layout
+        straight = environment.manufacturing(task).port_straight_mm
         fitness = RouteFitness(task, environment.table(task.diameter), self.control_points,
-                               self.potential_weight)
+                               self.potential_weight, straight)
         x, w = initial_swarm(task, layout, self.swarm, self.control_points, self.arc_particles,
-                             self.noise, rng)
+                             self.noise, rng, straight)
         lo = np.array([-layout.rho_max, -layout.rho_max, layout.z_min])
         hi = np.array([layout.rho_max, layout.rho_max, layout.z_max])
         best_x, best_w = x.copy(), w.copy()
         best_v, best_f = fitness(x, w)
 
         def judge(i: int) -> Route:
-            return judged_route(environment, task, route_curve(task, best_x[i], best_w[i]),
+            return judged_route(environment, task, route_curve(task, best_x[i], best_w[i], straight_mm=straight),
                                 self.name, free_control_points=self.control_points)
 
         # the best route that passed the judgement so far, and the objective last judged: the
@@ -245,6 +248,11 @@ class QpsoPlanner:
                 incumbent = route
                 break
             first = first or route
+        if incumbent is None and candidates.size:  # shape the best feasible particle to the rules
+            i = candidates[0]
+            shaped = polish_route(environment, task, best_x[i], best_w[i],
+                                  config=PolishConfig(drop_points=False), method=self.name).route
+            incumbent = shaped if shaped.success else None
         if incumbent is not None:
             incumbent.metrics.time_s = time.perf_counter() - started
             return incumbent

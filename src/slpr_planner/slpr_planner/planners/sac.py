@@ -48,7 +48,7 @@ class SacPlanner:
         check_ports(task, environment)
         torch.set_num_threads(self.sac_config.torch_threads)
         table = environment.table(task.diameter)
-        routing_task = RoutingTask.from_spec(task)
+        routing_task = RoutingTask.for_environment(environment, task)
         env = BatchedRoutingEnv(table, environment.layout, [routing_task],
                                 self.sac_config.num_envs, self.config.env, self.config.reward)
         sac = SAC(STATE_SIZE, ACTION_SIZE, self.sac_config, self.seed)

@@ -3,7 +3,7 @@ Pipe Routing in Aeroengine with Dynamic Design Environment", Sections 3.2 and 4.
 
 PPO trains a routing policy for the task on the potential table (``slpr_planner.rl.agent``), the
 better of the best clean training route and the final policy's route is polished for length
-(``rl.polish``, beyond the paper) and judged by the shared evaluation. Deviations from the paper
+(``slpr_planner.polish``, beyond the paper) and judged by the shared evaluation. Deviations from the paper
 (reward weight mu_3, step limit, best-route tracking, polishing) are documented in
 configs/slpr.yaml and ``rl.config``. Fine-tuning on a design change: ``from_model`` (a directory
 written with ``save_model``) plus a small ``episodes``; ``episodes=0`` applies the old policy.
@@ -53,7 +53,7 @@ class SlprPlanner:
     def create_plan(self, task, environment, *, cancel_checker=lambda: False,
                     progress=None) -> Route:
         from slpr_planner.rl.agent import train_route
-        from slpr_planner.rl.polish import polish_route
+        from slpr_planner.polish import polish_route
 
         check_ports(task, environment)
         total = self.config.episodes if self.episodes is None else int(self.episodes)

@@ -19,7 +19,7 @@ class StraightPlanner:
 
     def create_plan(self, task, environment, *, cancel_checker=lambda: False,
                     progress=None) -> Route:
-        route = judged_route(environment, task, route_curve(task), self.name)
+        route = judged_route(environment, task, route_curve(task, straight_mm=environment.manufacturing(task).port_straight_mm), self.name)
         if not route.success:
             route.message = f"the straight port-tangent route is not valid: {route.message}"
         return route

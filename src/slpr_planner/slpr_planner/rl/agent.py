@@ -277,7 +277,7 @@ def train_route(
     if isinstance(init_from, (str, Path)):
         init_from = Checkpoint.load(init_from)
     table = environment.table(task.diameter)
-    routing_task = RoutingTask.from_spec(task)
+    routing_task = RoutingTask.for_environment(environment, task)
     scales = init_from.scales if init_from is not None else None
     env = BatchedRoutingEnv(table, environment.layout, [routing_task], config.ppo.num_envs,
                             config.env, config.reward, scales)
@@ -331,7 +331,8 @@ def policy_route(ppo, table, layout, routing_task: RoutingTask, config: AgentCon
 
 
 def _judge(environment, task, free_points, free_weights, method: str = "slpr") -> Route:
-    return judged_route(environment, task, route_curve(task, free_points, free_weights), method,
+    return judged_route(environment, task, route_curve(task, free_points, free_weights,
+                                                    straight_mm=environment.manufacturing(task).port_straight_mm), method,
                         free_control_points=len(free_points))
 
 

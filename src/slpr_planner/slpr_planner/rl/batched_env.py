@@ -1,6 +1,6 @@
 """The routing MDP of Section 4.4 over N episodes at once, in numpy: the hot path of SLPR training.
 
-Curve: the cubic NURBS over [P_s, P_0, P_1, free..., (P_{t-2}, P_{t-1}, P_t)] with a start-clamped
+Curve: the cubic NURBS over [start stub, free..., (end stub)] (ports.py) with a start-clamped
 uniform knot vector, U_i = clip(i - 3, 0, m) (m = n - 3 once the end is clamped, unbounded while the
 route is open), the same curve as ``slpr_planner.nurbs.OpenRoute`` / ``ports.route_curve`` with the
 parameter scaled by m. Because the knots only grow at the end, appending a control point never
@@ -17,8 +17,9 @@ so a finished episode has sampled the whole route every Delta l from P_s, as the
 
 State (Eq. 15), 16 floats: [P_a / scale, (P_{t-2} - P_a) / scale, D / ray_range] with P_a the last
 control point, scale = the layout space's outer (nacelle) radius so coordinates are in [-1, 1], and
-D the 10 ray distances of the potential table. The task is P_{t-2} (not P_t as in Eq. 15) because
-arrival (Eq. 21) is judged against P_{t-2}. Each episode carries its own task, so one policy can be
+D the 10 ray distances of the potential table. The task is P_{t-2}, the end stub's first point (not
+P_t as in Eq. 15), because arrival (Eq. 21) is judged against it. The start stub's straight span
+is fixed: it counts in the arc length from the start but is never sampled (``check_ports`` vets it). Each episode carries its own task, so one policy can be
 trained across the tasks of an engine (goal-conditioned by construction).
 
 Action (Eq. 16), 4 floats clipped to [-1, 1]: step = action[:3] * max_step_mm, weight = w_min *
@@ -31,33 +32,41 @@ from functools import lru_cache
 
 import numpy as np
 
+from slpr_planner.ports import STRAIGHT_PER_SPACING, STUB_POINTS, port_control_points
 from slpr_planner.rl import rewards
 from slpr_planner.rl.config import EnvConfig, RewardWeights
 
 STATE_SIZE = 16
 ACTION_SIZE = 4
-_PORT_POINTS = 3  # P_s, P_0, P_1 at the start; P_{t-2}, P_{t-1}, P_t at the end
 
 
 @dataclass(frozen=True)
 class RoutingTask:
     """One routing task as the environment needs it: the port control points (mm).
 
-    start: (3, 3) [P_s, P_0, P_1]; end: (3, 3) [P_{t-2}, P_{t-1}, P_t].
+    start: (STUB_POINTS, 3) start stub from P_s; end: (STUB_POINTS, 3) end stub ending at P_t.
     """
 
     task_id: str
     diameter: float
     start: np.ndarray
     end: np.ndarray
+    min_bend_radius_mm: float = 0.0  # the bend-radius rule (R6); 0: no bend term
 
     @classmethod
-    def from_spec(cls, task) -> "RoutingTask":
-        """From a scene TaskSpec, with the port points of ``slpr_planner.ports``."""
-        from slpr_planner.ports import port_control_points
+    def from_spec(cls, task, straight_mm: float | None = None,
+                  min_bend_radius_mm: float | None = None) -> "RoutingTask":
+        """From a scene TaskSpec, with the port stubs of ``slpr_planner.ports`` (default: the
+        2 D rule defaults, `EngineEnvironment.manufacturing(task)` gives the scene's)."""
+        start, end = port_control_points(task, straight_mm)
+        radius = 2.0 * float(task.diameter) if min_bend_radius_mm is None else float(min_bend_radius_mm)
+        return cls(task.id, float(task.diameter), np.asarray(start, float), np.asarray(end, float), radius)
 
-        start, end = port_control_points(task)
-        return cls(task.id, float(task.diameter), np.asarray(start, float), np.asarray(end, float))
+    @classmethod
+    def for_environment(cls, environment, task) -> "RoutingTask":
+        """The task under its scene's manufacturing rules."""
+        rules = environment.manufacturing(task)
+        return cls.from_spec(task, rules.port_straight_mm, rules.min_bend_radius_mm)
 
 
 @dataclass(frozen=True)
@@ -101,7 +110,7 @@ class EpisodeEnds:
 @dataclass
 class StepResult:
     """obs: (N, 16) state after the step (the final state for episodes that ended);
-    reward: (N,); terms: (N, 5) R1..R5 unweighted; terminated, truncated: (N,) bool; ends."""
+    reward: (N,); terms: (N, 6) R1..R6 unweighted; terminated, truncated: (N,) bool; ends."""
 
     obs: np.ndarray
     reward: np.ndarray
@@ -180,10 +189,13 @@ class BatchedRoutingEnv:
         self.start = np.stack([self.tasks[i].start for i in assign])  # (N, 3, 3)
         self.end = np.stack([self.tasks[i].end for i in assign])  # (N, 3, 3)
         self.goal = self.end[:, 0]  # P_{t-2}, (N, 3)
-        capacity = 2 * _PORT_POINTS + config.max_steps
+        self.min_bend_radius = np.array([self.tasks[i].min_bend_radius_mm for i in assign])
+        # The start stub's straight span (ports.py): its length is in every route's arc length.
+        self.stub_length = STRAIGHT_PER_SPACING * np.linalg.norm(self.start[:, 1] - self.start[:, 0], axis=1)
+        capacity = 2 * STUB_POINTS + config.max_steps
         self.points = np.zeros((num_envs, capacity, 3))
         self.weights = np.ones((num_envs, capacity))
-        self.count = np.full(num_envs, _PORT_POINTS)
+        self.count = np.full(num_envs, STUB_POINTS)
         self.steps = np.zeros(num_envs, dtype=np.int64)
         self.arc_mm = np.zeros(num_envs)
         self.returns = np.zeros(num_envs)
@@ -198,17 +210,17 @@ class BatchedRoutingEnv:
         """Restart the episodes in mask (all if None) from the port points; returns obs (N, 16)
         (the rows not in mask are the state the last step returned)."""
         idx = self._rows if mask is None else np.flatnonzero(mask)
-        self.points[idx, :_PORT_POINTS] = self.start[idx]
+        self.points[idx, :STUB_POINTS] = self.start[idx]
         self.weights[idx] = 1.0
-        self.count[idx] = _PORT_POINTS
+        self.count[idx] = STUB_POINTS
         self.steps[idx] = 0
-        self.arc_mm[idx] = 0.0
+        self.arc_mm[idx] = self.stub_length[idx]
         self.returns[idx] = 0.0
         self.violations[idx] = 0
         if mask is None or not hasattr(self, "_obs"):
             return self.observe()
         obs = self._obs.copy()
-        obs[idx] = self._state(self.points[idx, _PORT_POINTS - 1], self.goal[idx])
+        obs[idx] = self._state(self.points[idx, STUB_POINTS - 1], self.goal[idx])
         self._obs = obs
         return obs
 
@@ -250,27 +262,27 @@ class BatchedRoutingEnv:
         arrived = d_after <= cfg.arrival_mm
         closing = np.flatnonzero(arrived)
         open_count = self.count.copy()
-        for k in range(_PORT_POINTS):  # append P_{t-2}, P_{t-1}, P_t with weight 1
+        for k in range(STUB_POINTS):  # append the end stub with weight 1
             self.points[closing, self.count[closing] + k] = self.end[closing, k]
             self.weights[closing, self.count[closing] + k] = 1.0
-        self.count[closing] += _PORT_POINTS
+        self.count[closing] += STUB_POINTS
 
-        # Rows to evaluate: the newest open segment of every episode, then 3 closing segments per
-        # arriving episode. j = index of the segment's first control point.
+        # Rows to evaluate: the newest open segment of every episode, then one closing segment per
+        # end stub point of each arriving episode. j = index of the segment's first control point.
         j_open = open_count - 4
-        owner = np.concatenate([rows, np.repeat(closing, 3)])
-        j = np.concatenate([j_open, (j_open[closing, None] + np.arange(1, 4)).ravel()])
+        owner = np.concatenate([rows, np.repeat(closing, STUB_POINTS)])
+        j = np.concatenate([j_open, (j_open[closing, None] + np.arange(1, STUB_POINTS + 1)).ravel()])
         basis = np.empty((owner.size, cfg.dense_samples, 4))
         basis[:n_env] = self._open_basis[np.minimum(j_open, 3)]
         if closing.size:
             n_closed = self.count[closing]
-            j_close = j[n_env:].reshape(-1, 3)
-            for c in range(3):
-                end_key = n_closed - 4 - j_close[:, c]  # 2, 1, 0
+            j_close = j[n_env:].reshape(-1, STUB_POINTS)
+            for c in range(STUB_POINTS):
+                end_key = np.minimum(n_closed - 4 - j_close[:, c], 3)  # ..., 2, 1, 0
                 start_key = np.minimum(j_close[:, c], 3)
                 for s in np.unique(start_key):
                     sel = np.flatnonzero(start_key == s)
-                    basis[n_env + 3 * sel + c] = segment_basis(int(s), int(end_key[sel[0]]),
+                    basis[n_env + STUB_POINTS * sel + c] = segment_basis(int(s), int(end_key[sel[0]]),
                                                                cfg.dense_samples)
         dense = self._evaluate(basis, owner, j)  # (M, K, 3)
         self.last_segments = (owner, j, dense)  # which segment each row is: tests compare with route_curve
@@ -282,7 +294,7 @@ class BatchedRoutingEnv:
         start_arc = np.empty(owner.size)
         start_arc[:n_env] = self.arc_mm
         if closing.size:
-            close_len = seg_len[n_env:].reshape(-1, 3)
+            close_len = seg_len[n_env:].reshape(-1, STUB_POINTS)
             before = np.cumsum(close_len, axis=1) - close_len
             start_arc[n_env:] = ((self.arc_mm[closing] + seg_len[closing])[:, None] + before).ravel()
         added = np.bincount(owner, weights=seg_len, minlength=n_env)
@@ -292,12 +304,13 @@ class BatchedRoutingEnv:
         potentials, violated = self.table.sample(samples)
         self.violations += np.bincount(sample_owner, weights=violated, minlength=n_env).astype(np.int64)
 
-        terms = np.empty((n_env, 5))
+        terms = np.empty((n_env, 6))
         terms[:, 0] = rewards.progress(d_before, d_after)
         terms[:, 1] = rewards.segment_length(added)
         terms[:, 2], terms[:, 3] = rewards.potential_terms(
             potentials, sample_owner, n_env, float(self.table.max_potential))
         terms[:, 4] = rewards.arrival(d_after, cfg.arrival_mm)
+        terms[:, 5] = rewards.bend_excess(dense, owner, n_env, self.min_bend_radius)
         reward = rewards.total_reward(terms, self.reward_weights)
         self.returns += reward
 
@@ -345,8 +358,8 @@ class BatchedRoutingEnv:
         ended = np.flatnonzero(arrived | truncated)
         clean = ended[arrived[ended] & (self.violations[ended] == 0)]
         routes = [
-            (int(e), self.points[e, _PORT_POINTS:open_count[e]].copy(),
-             self.weights[e, _PORT_POINTS:open_count[e]].copy())
+            (int(e), self.points[e, STUB_POINTS:open_count[e]].copy(),
+             self.weights[e, STUB_POINTS:open_count[e]].copy())
             for e in clean
         ]
         return EpisodeEnds(

@@ -20,11 +20,13 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class RewardWeights:
-    """Weights mu_1..mu_5 of Eq. 22 (R = sum mu_k R_k).
+    """Weights mu_1..mu_6 of Eq. 22 (R = sum mu_k R_k; mu_6 beyond the paper).
 
     progress (R1, per mm towards P_{t-2}), length (R2, per mm of new segment), violation (R3, per
     unit of negative sample potential), potential (R4, mean non-negative potential minus max(P_e)),
-    arrival (R5, once on reaching the target).
+    arrival (R5, once on reaching the target), bend (R6, beyond the paper: minus the bend excess
+    of the new segments, `rewards.bend_excess`, so the policy learns bends the tube can take; 0 in
+    the paper's preset).
     """
 
     progress: float = 0.01
@@ -32,9 +34,10 @@ class RewardWeights:
     violation: float = 0.5
     potential: float = 1.0
     arrival: float = 10.0
+    bend: float = 0.05
 
-    def as_array(self) -> tuple[float, float, float, float, float]:
-        return (self.progress, self.length, self.violation, self.potential, self.arrival)
+    def as_array(self) -> tuple[float, float, float, float, float, float]:
+        return (self.progress, self.length, self.violation, self.potential, self.arrival, self.bend)
 
 
 @dataclass(frozen=True)
@@ -96,6 +99,8 @@ class PolishConfig:
 
     enabled: polish at all. max_evaluations: Powell's budget of route evaluations.
     violation_penalty_mm: length penalty per table violation sample (mm), far above any gain.
+    bend_penalty: length penalty (mm) per mm of bend excess (``rewards.bend_excess``: arc where the
+      curvature passes 1 / the bend-radius rule, weighted by the excess ratio).
     drop_points: then remove free control points one at a time while the re-polished route stays
       valid (exact check) and within drop_tolerance (relative) of the length before the removal:
       fewer control points is fewer bends to make (manufacturability). drop_tries: removals tried
@@ -105,6 +110,7 @@ class PolishConfig:
     enabled: bool = True
     max_evaluations: int = 3000
     violation_penalty_mm: float = 1000.0
+    bend_penalty: float = 200.0
     drop_points: bool = True
     drop_tolerance: float = 0.02
     drop_tries: int = 3

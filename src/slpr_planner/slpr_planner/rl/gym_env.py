@@ -16,7 +16,7 @@ class RoutingEnv(gym.Env):
     """Route one task on an EngineEnvironment. Observation: the 16-float state of Eq. 15;
     action: [dx, dy, dz, w] in [-1, 1]^4 (Eq. 16); reward: Eq. 22.
 
-    info of step: ``terms`` (R1..R5 unweighted), ``violations`` and ``length_mm`` of the route so
+    info of step: ``terms`` (R1..R6 unweighted), ``violations`` and ``length_mm`` of the route so
     far, and on termination ``free_points`` (k, 3) mm and ``free_weights`` (k,) of the route.
     """
 
@@ -24,7 +24,7 @@ class RoutingEnv(gym.Env):
 
     def __init__(self, environment, task, config: AgentConfig = AgentConfig()) -> None:
         table = environment.table(task.diameter)
-        self.core = BatchedRoutingEnv(table, environment.layout, [RoutingTask.from_spec(task)], 1,
+        self.core = BatchedRoutingEnv(table, environment.layout, [RoutingTask.for_environment(environment, task)], 1,
                                       config.env, config.reward)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (STATE_SIZE,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_SIZE,), np.float32)

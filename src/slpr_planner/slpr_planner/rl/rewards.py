@@ -1,4 +1,5 @@
-"""Reward terms of the routing MDP, exactly Eq. 17-22 of the paper, on arrays of N episodes.
+"""Reward terms of the routing MDP: Eq. 17-22 of the paper, plus R6 (bend excess, beyond the
+paper), on arrays of N episodes.
 
 Every function is vectorized over episodes; the potentials of one step's Delta l samples arrive as
 a flat array with the index of the episode that owns each sample (episodes have different sample
@@ -44,6 +45,19 @@ def arrival(distance_after_mm: np.ndarray, arrival_mm: float) -> np.ndarray:
     return (distance_after_mm <= arrival_mm).astype(np.float64)
 
 
+def bend_excess(dense: np.ndarray, owner: np.ndarray, num_episodes: int,
+                min_radius_mm: np.ndarray) -> np.ndarray:
+    """R6: minus the sum over each episode's new segments (dense points (M, K, 3), owner (M,))
+    of (kappa * R_min - 1) x arc wherever the discrete curvature kappa (circle through three
+    consecutive points) passes 1 / R_min (min_radius_mm (N,)); mm, (N,)."""
+    a, b = dense[:, 1:-1] - dense[:, :-2], dense[:, 2:] - dense[:, 1:-1]
+    la, lb = np.linalg.norm(a, axis=2), np.linalg.norm(b, axis=2)
+    lc = np.linalg.norm(dense[:, 2:] - dense[:, :-2], axis=2)
+    kappa = 2.0 * np.linalg.norm(np.cross(a, b), axis=2) / np.maximum(la * lb * lc, 1e-12)
+    excess = np.maximum(kappa * min_radius_mm[owner][:, None] - 1.0, 0.0) * 0.5 * (la + lb)
+    return -np.bincount(owner, weights=excess.sum(axis=1), minlength=num_episodes)
+
+
 def total_reward(terms: np.ndarray, weights: RewardWeights) -> np.ndarray:
-    """R = sum_k mu_k R_k (Eq. 22); terms (N, 5) ordered R1..R5 -> (N,)."""
+    """R = sum_k mu_k R_k (Eq. 22, with R6); terms (N, 6) ordered R1..R6 -> (N,)."""
     return terms @ np.asarray(weights.as_array())

@@ -1,13 +1,16 @@
-"""Route polishing (beyond the paper): shorten the chosen route's free control points and weights.
+"""Route polishing (beyond the paper), shared by every method that places NURBS control points.
 
-The RL route is feasible but not locally shortest (the policy stops improving once it arrives
-cleanly). Polishing minimizes length + penalty x (table violation samples) over the free control
-points and weights with Powell's derivative-free method: the table potential is piecewise
+A searched route (RL, B-spline RRT*, QPSO, an OMPL path's fit) is not locally shortest, and its
+bends may be tighter than the tube can take. Polishing is a constrained optimisation over the
+free control points and weights: minimize length + penalty x (table violation samples) +
+penalty x (bend excess, `rewards.bend_excess`: the arc where curvature exceeds 1 / the
+bend-radius rule, weighted by how far) with Powell's derivative-free method: the table potential is piecewise
 constant, so gradients through it carry no information, and the few dozen variables of a route
 (4 per free point) suit Powell. Each evaluation samples the closed curve with the precomputed
-segment bases of ``batched_env`` (no scipy BSpline per call). The exact check of
-``slpr_planner.evaluation`` is the final gate: a polished route it rejects is pulled back
-towards the raw route (halfway, then a quarter) and the raw route is kept if none passes.
+segment bases of ``batched_env`` (no scipy BSpline per call). `validity.check_route` (through
+``evaluation.judged_route``) is the gate: a polished route it rejects is pulled back towards
+the start (halfway, then a quarter); a valid route beats an invalid one, then the shorter wins,
+so a route that broke only the bend rule comes out valid when any tried shape is.
 
 Then free control points are dropped one at a time (cheapest removal first) while the route stays
 valid by the exact check and within ``drop_tolerance`` of its length: the RL route has one control
@@ -23,12 +26,14 @@ import numpy as np
 from scipy.optimize import minimize
 
 from slpr_planner.evaluation import judged_route
-from slpr_planner.ports import port_control_points, route_curve
+from slpr_planner.ports import PORT_POINTS, STUB_POINTS, port_control_points, route_curve
+from slpr_planner.rl import rewards
 from slpr_planner.rl.batched_env import segment_basis
 from slpr_planner.rl.config import EnvConfig, PolishConfig
 from slpr_planner.route import Route
 
 _SAMPLES_PER_SEGMENT = 32
+_ONE = np.zeros(1, dtype=np.int64)  # one curve, owned by episode 0 of rewards.bend_excess
 _POSITION_UNIT_MM = 100.0  # optimizer variables are positions / 100 mm and log weights
 
 
@@ -60,31 +65,33 @@ class ClosedRouteSampler:
         bw = self.basis * weights[self.index][:, None, :]
         return (np.matmul(bw, points[self.index]) / bw.sum(axis=2, keepdims=True)).reshape(-1, 3)
 
-    def length_and_samples(self, points: np.ndarray, weights: np.ndarray) -> tuple[float, np.ndarray]:
-        """Chord-length arc length (mm) and samples every <= Delta l, both ends included."""
+    def length_and_samples(self, points: np.ndarray, weights: np.ndarray
+                           ) -> tuple[float, np.ndarray, np.ndarray]:
+        """Chord-length arc length (mm), samples every <= Delta l (both ends included) and the
+        dense curve points they come from."""
         dense = self.dense(points, weights)
         cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
         total = cum[-1]
         count = max(int(np.ceil(total / self.sample_mm - 1e-9)), 1)
         s = np.linspace(0.0, total, count + 1)
         samples = np.column_stack([np.interp(s, cum, dense[:, k]) for k in range(3)])
-        return float(total), samples
+        return float(total), samples, dense
 
 
-def polish_route(environment, task, free_points: np.ndarray, free_weights: np.ndarray,
-                 config: PolishConfig = PolishConfig(), env_config: EnvConfig = EnvConfig()
-                 ) -> PolishResult:
-    """Shorten a clean route (free points (k, 3) mm, weights (k,)) under the table's rules, then
-    drop free control points while the route stays valid (``config.drop_points``)."""
-    free_points = np.asarray(free_points, float)
-    free_weights = np.asarray(free_weights, float)
-    raw = judged_route(environment, task, route_curve(task, free_points, free_weights), "slpr",
-                       free_control_points=len(free_points))
+def polish_route(environment, task, free_points: np.ndarray, free_weights: np.ndarray | None = None,
+                 config: PolishConfig = PolishConfig(), env_config: EnvConfig = EnvConfig(),
+                 method: str = "slpr") -> PolishResult:
+    """Shorten a route (free points (k, 3) mm, weights (k,), default 1) under the rules, making
+    it valid where it broke only the bend rule, then drop free control points while it stays
+    valid (``config.drop_points``)."""
+    free_points = np.asarray(free_points, float).reshape(-1, 3)
+    free_weights = np.ones(len(free_points)) if free_weights is None else np.asarray(free_weights, float)
+    shortener = _Shortener(environment, task, config, env_config, method)
+    raw = shortener.judge(free_points, free_weights, None)
     raw_length = raw.metrics.length
     raw.metrics.raw_length = raw_length
     if not config.enabled or len(free_points) == 0:
         return PolishResult(raw, free_points, free_weights, raw_length, False, 0)
-    shortener = _Shortener(environment, task, config, env_config)
     best = _shorten(shortener, raw, free_points, free_weights, raw_length, config.max_evaluations)
     evaluations, dropped = best.evaluations, False
     while config.drop_points and len(best.free_points) > 1:
@@ -97,17 +104,28 @@ def polish_route(environment, task, free_points: np.ndarray, free_weights: np.nd
                         config.max_evaluations)
         evaluations += best.evaluations
     best.evaluations = evaluations
-    best.improved = best.route.metrics.length < raw_length or len(best.free_points) < len(free_points)
+    best.improved = best.route is not raw
     return best
 
 
-class _Shortener:
-    """Powell on length + penalty x table violation samples over free points and log weights."""
+def _better(a: Route, b: Route) -> bool:
+    """a is better than b: valid first, then shorter."""
+    if a.success != b.success:
+        return a.success
+    return a.metrics.length < b.metrics.length
 
-    def __init__(self, environment, task, config: PolishConfig, env_config: EnvConfig) -> None:
+
+class _Shortener:
+    """Powell on length + table violation and bend penalties over free points and log weights."""
+
+    def __init__(self, environment, task, config: PolishConfig, env_config: EnvConfig,
+                 method: str) -> None:
         self.environment, self.task, self.config, self.env_config = environment, task, config, env_config
+        self.method = method
+        self._radius = np.array([environment.manufacturing(task).min_bend_radius_mm])
         self.table = environment.table(task.diameter)
-        self.start3, self.end3 = port_control_points(task)
+        self.straight_mm = environment.manufacturing(task).port_straight_mm
+        self.start3, self.end3 = port_control_points(task, self.straight_mm)
         w_min, w_max = env_config.weight_range
         self.log_w_range = (np.log(w_min), np.log(w_max))
         self._samplers: dict[int, ClosedRouteSampler] = {}
@@ -123,24 +141,26 @@ class _Shortener:
         points, weights = self.unpack(x)
         k = len(points)
         if k not in self._samplers:
-            self._samplers[k] = ClosedRouteSampler(k + 6, self.env_config.sample_mm)
-        length, samples = self._samplers[k].length_and_samples(
-            np.vstack([self.start3, points, self.end3]), np.concatenate([np.ones(3), weights, np.ones(3)]))
-        return length + self.config.violation_penalty_mm * np.count_nonzero(self.table.violations(samples))
+            self._samplers[k] = ClosedRouteSampler(k + PORT_POINTS, self.env_config.sample_mm)
+        length, samples, dense = self._samplers[k].length_and_samples(
+            np.vstack([self.start3, points, self.end3]), np.concatenate([np.ones(STUB_POINTS), weights, np.ones(STUB_POINTS)]))
+        return (length + self.config.violation_penalty_mm * np.count_nonzero(self.table.violations(samples))
+                - self.config.bend_penalty * rewards.bend_excess(dense[None], _ONE, 1, self._radius)[0])
 
     def minimize(self, x0: np.ndarray, budget: int):
         return minimize(self.objective, x0, method="Powell",
                         options={"maxfev": budget, "xtol": 1e-3, "ftol": 1e-6})
 
-    def judge(self, points: np.ndarray, weights: np.ndarray, raw_length: float) -> Route:
-        return judged_route(self.environment, self.task, route_curve(self.task, points, weights),
-                            "slpr", free_control_points=len(points), raw_length=raw_length)
+    def judge(self, points: np.ndarray, weights: np.ndarray, raw_length: float | None) -> Route:
+        return judged_route(self.environment, self.task,
+                            route_curve(self.task, points, weights, straight_mm=self.straight_mm),
+                            self.method, free_control_points=len(points), raw_length=raw_length)
 
 
 def _shorten(shortener: _Shortener, current: Route, points: np.ndarray, weights: np.ndarray,
              raw_length: float, budget: int) -> PolishResult:
-    """Polish (points, weights) of the valid route current; keep current unless the polished route
-    (or one pulled back halfway or a quarter towards it) passes the exact check and is shorter."""
+    """Polish (points, weights) of the route current; keep current unless the polished route
+    (or one pulled back halfway or a quarter towards it) is better: valid first, then shorter."""
     x0 = shortener.pack(points, weights)
     start_value = shortener.objective(x0)
     result = shortener.minimize(x0, budget)
@@ -148,7 +168,7 @@ def _shorten(shortener: _Shortener, current: Route, points: np.ndarray, weights:
         for t in (1.0, 0.5, 0.25):
             p, w = shortener.unpack(x0 + t * (result.x - x0))
             route = shortener.judge(p, w, raw_length)
-            if route.success and route.metrics.length < current.metrics.length:
+            if _better(route, current):
                 return PolishResult(route, p, w, raw_length, True, int(result.nfev))
     return PolishResult(current, points, weights, raw_length, current.metrics.length < raw_length,
                         int(result.nfev))

@@ -1,0 +1,208 @@
+"""The one validity definition: a route is valid only when the real geometry meets every rule.
+
+Every method, `slpr evaluate`, both nodes, the bench, the layout and the demo call
+`check_route`; the potential table guides learning and search but never decides validity.
+Measured on the real geometry, not the table:
+
+- the route closes at both ports, along their directions (rule "ports");
+- every repulsive rule's gap (scene rules with kind repulsive): to the obstacle meshes (libigl
+  signed distance, `exact_check`), to the casing / nacelle / z ends (the layout space's analytic
+  surfaces) and to the other routed pipes registered in the environment (their centrelines);
+  besides the declared gaps, nothing may be touched at all (the built-in rule "interference",
+  gap 0, for obstacles, the layout boundary and pipes);
+- the manufacturing rules (`slpr_env_server.manufacturing`): the smallest centreline bend radius
+  (curvature of the NURBS), and the straight on each port's axis.
+
+The centreline is sampled every `EXACT_STEP_MM` of arc length; each broken rule is reported once
+per surface it is broken against, at its worst sample, with the shortfall in mm.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from slpr_env_server.layout_space import BoundaryDistances, to_cylindrical
+from slpr_env_server.pipes import pipe_id, task_of_pipe
+from slpr_planner.exact_check import mesh_signed_distance
+from slpr_planner.nurbs import NurbsCurve
+from slpr_planner.route import RuleViolation
+
+EXACT_STEP_MM = 1.0
+STRAIGHT_STEP_MM = 0.1       # resolution of the port-straight measurement
+STRAIGHT_TOLERANCE_MM = 0.01  # the centreline counts as on the port axis within this distance
+GAP_TOLERANCE_MM = 1e-6
+PORT_TOLERANCE_MM = 1e-3
+PORT_TOLERANCE_DEG = 0.1
+INTERFERENCE = "interference"
+BOUNDARY_TARGETS = ("casing", "nacelle", "layout")
+
+
+@dataclass
+class Verdict:
+    """What `check_route` found: the broken rules and the figures the metrics report (mm)."""
+
+    violations: list[RuleViolation]
+    min_clearance: float            # wall to the nearest obstacle or boundary surface
+    nearest: str                    # that surface ("obstacle <id>" or "layout boundary")
+    min_bend_radius: float          # inf when straight
+    start_straight: float
+    target_straight: float
+    closest_pipe: str | None = None          # task id of the nearest other routed pipe
+    closest_pipe_clearance: float | None = None  # wall to wall
+    failed_rules: list[str] = field(default_factory=list)
+
+    @property
+    def valid(self) -> bool:
+        return not self.violations
+
+    def describe(self) -> str:
+        return "; ".join(v.describe() for v in self.violations)
+
+
+@dataclass
+class _Samples:
+    points: np.ndarray   # (N, 3) mm
+    s: np.ndarray        # (N,) arc length from the start port, mm
+    radius: float        # pipe radius, mm
+
+    def violation(self, rule: str, margin: np.ndarray, detail: str) -> RuleViolation | None:
+        """The worst sample where margin (clearance - gap, (N,)) is negative, as a violation."""
+        worst = int(np.argmin(margin))
+        if margin[worst] >= -GAP_TOLERANCE_MM:
+            return None
+        return RuleViolation(rule, float(self.s[worst]), tuple(self.points[worst].tolist()),
+                             float(-margin[worst]), detail)
+
+
+def check_route(environment, task, curve: NurbsCurve) -> Verdict:
+    """Judge a centreline for task on environment against every rule of its scene."""
+    rules = environment.manufacturing(task)
+    total = curve.length()
+    count = max(int(np.ceil(total / EXACT_STEP_MM - 1e-9)), 1)
+    s = np.linspace(0.0, total, count + 1)
+    u = curve.arc_length_parameters(s)
+    samples = _Samples(curve.evaluate(u), s, task.diameter / 2)
+    violations = [v for v in [_port_violation(task, curve)] if v is not None]
+
+    surfaces = _surface_clearances(environment, samples)
+    pipes = _pipe_clearances(environment, task, samples)
+    for name, target, gap in _gap_rules(environment.scene.rules):
+        for detail, clearance in _selected(target, surfaces, pipes, environment):
+            violation = samples.violation(name, clearance - gap, detail)
+            if violation is not None:
+                violations.append(violation)
+
+    kappa = curve.curvature(u)
+    worst = int(np.argmax(kappa))
+    min_radius = float(np.inf) if kappa[worst] < 1e-12 else float(1.0 / kappa[worst])
+    if min_radius < rules.min_bend_radius_mm * (1.0 - 1e-9):
+        violations.append(RuleViolation(
+            rules.bend_radius_rule, float(s[worst]), tuple(samples.points[worst].tolist()),
+            rules.min_bend_radius_mm - min_radius,
+            f"bend radius {min_radius:.1f} mm < {rules.min_bend_radius_mm:.1f} mm"))
+
+    straights = []
+    for end in ("start", "target"):
+        straight, where = _port_straight(curve, task, end, total, rules.port_straight_mm)
+        straights.append(straight)
+        if straight < rules.port_straight_mm - 1e-6:
+            violations.append(RuleViolation(
+                rules.port_straight_rule, float(where), tuple(curve.evaluate(
+                    curve.arc_length_parameters(np.array([where])))[0].tolist()),
+                rules.port_straight_mm - straight,
+                f"{end} straight {straight:.1f} mm < {rules.port_straight_mm:.1f} mm"))
+
+    boundary = {k: v for k, v in surfaces.items() if k == "layout boundary" or k.startswith("obstacle ")}
+    nearest = min(boundary, key=lambda k: boundary[k].min())
+    closest_pipe, closest_clearance = None, None
+    if pipes:
+        closest = min(pipes, key=lambda k: pipes[k].min())
+        closest_pipe, closest_clearance = task_of_pipe(closest), float(pipes[closest].min())
+    return Verdict(violations, float(boundary[nearest].min()), nearest, min_radius, straights[0],
+                   straights[1], closest_pipe, closest_clearance,
+                   list(dict.fromkeys(v.rule for v in violations)))
+
+
+def _gap_rules(specs) -> list[tuple[str, str, float]]:
+    """(rule name, target, gap mm) of every repulsive rule, plus the built-in no-touching ones."""
+    declared = [(r.name, r.target, float(r.gap)) for r in specs if r.kind == "repulsive"]
+    return declared + [(INTERFERENCE, "obstacles", 0.0), (INTERFERENCE, "layout", 0.0),
+                       (INTERFERENCE, "pipes", 0.0)]
+
+
+def _selected(target: str, surfaces: dict[str, np.ndarray], pipes: dict[str, np.ndarray],
+              environment) -> list[tuple[str, np.ndarray]]:
+    """(detail, wall clearance (N,)) of the surfaces a rule's target picks."""
+    if target == "pipes":
+        return list(pipes.items())
+    if target in BOUNDARY_TARGETS:
+        return [(target, surfaces[target])]
+    if target.startswith("obstacle:"):
+        key = f"obstacle {target.split(':', 1)[1]}"
+        return [(key, surfaces[key])] if key in surfaces else []
+    attractive_only = target == "attractive"
+    return [(f"obstacle {c.id}", surfaces[f"obstacle {c.id}"]) for c in environment.components()
+            if c.kind == "obstacle" and (c.attractive or not attractive_only)]
+
+
+def _surface_clearances(environment, samples: _Samples) -> dict[str, np.ndarray]:
+    """Pipe-wall clearance (N,) mm to each obstacle mesh and to each boundary surface."""
+    zrt = to_cylindrical(samples.points)
+    distances = BoundaryDistances(environment.layout, zrt[:, 0], zrt[:, 1])
+    out = {"casing": distances.casing - samples.radius, "nacelle": distances.nacelle - samples.radius,
+           "layout": distances.layout - samples.radius}
+    out["layout boundary"] = out["layout"]
+    for obstacle_id, mesh in environment.obstacle_meshes().items():
+        out[f"obstacle {obstacle_id}"] = (
+            mesh_signed_distance(samples.points, mesh.vertices, mesh.faces) - samples.radius)
+    return out
+
+
+def _pipe_clearances(environment, task, samples: _Samples) -> dict[str, np.ndarray]:
+    """Wall-to-wall clearance (N,) mm to every routed pipe but the task's own, by EC id."""
+    own = pipe_id(task.id)
+    return {pipe.id: pipe.distance(samples.points) - samples.radius
+            for pipe in environment.pipes() if pipe.id != own}
+
+
+def _port_violation(task, curve: NurbsCurve) -> RuleViolation | None:
+    """The "ports" rule: the curve starts and ends at the ports, along their directions."""
+    u0, u1 = curve.domain
+    ends = curve.evaluate([u0, u1])
+    tangents = curve.derivative([u0, u1])
+    tangents /= np.maximum(np.linalg.norm(tangents, axis=1, keepdims=True), 1e-300)
+    length = curve.length()
+    expected = [(task.start, np.asarray(task.start.direction, float), "start", 0.0),
+                (task.target, -np.asarray(task.target.direction, float), "target", length)]
+    for (port, direction, name, s), end, tangent in zip(expected, ends, tangents):
+        gap = float(np.linalg.norm(end - np.asarray(port.point, float)))
+        if gap > PORT_TOLERANCE_MM:
+            return RuleViolation("ports", s, tuple(end.tolist()), gap,
+                                 f"the route does not reach the {name} port")
+        angle = float(np.degrees(np.arccos(np.clip(
+            tangent @ (direction / np.linalg.norm(direction)), -1.0, 1.0))))
+        if angle > PORT_TOLERANCE_DEG:
+            return RuleViolation("ports", s, tuple(end.tolist()), 0.0,
+                                 f"the route leaves the {name} port direction by {angle:.2f} deg")
+    return None
+
+
+def _port_straight(curve: NurbsCurve, task, end: str, total: float, required: float
+                   ) -> tuple[float, float]:
+    """(length mm of centreline on the port's axis from the port, arc length where it leaves)."""
+    port = task.start if end == "start" else task.target
+    point = np.asarray(port.point, float)
+    direction = np.asarray(port.direction, float)
+    direction /= np.linalg.norm(direction)
+    reach = min(total, max(2.0 * required, required + 10.0))
+    d = np.arange(0.0, reach + STRAIGHT_STEP_MM, STRAIGHT_STEP_MM)
+    d = d[d <= reach]
+    s = d if end == "start" else total - d
+    points = curve.evaluate(curve.arc_length_parameters(s))
+    off_axis = np.linalg.norm(np.cross(points - point, direction), axis=1)
+    ahead = (points - point) @ direction >= -STRAIGHT_TOLERANCE_MM
+    on_axis = (off_axis <= STRAIGHT_TOLERANCE_MM) & ahead
+    leaves = np.flatnonzero(~on_axis)
+    straight = float(d[leaves[0] - 1]) if len(leaves) and leaves[0] > 0 else (0.0 if len(leaves) else float(d[-1]))
+    return straight, float(s[min(leaves[0], len(s) - 1)] if len(leaves) else s[-1])

@@ -1,0 +1,93 @@
+"""The one validity function: every declared rule on the real geometry, each failure located."""
+import numpy as np
+import pytest
+from slpr_env_server.environment import EngineEnvironment
+from slpr_env_server.scene import scene_from_dict
+import yaml
+
+from slpr_planner.evaluation import judged_route
+from slpr_planner.nurbs import NurbsCurve, clamped_uniform_knots
+from slpr_planner.ports import route_curve
+from slpr_planner.validity import check_route
+
+SCENE = """
+name: rules
+units: mm
+layout: {z: [0.0, 600.0], casing: [400.0], nacelle: [700.0]}
+obstacles:
+  - {id: box, box: {center: [0.0, 560.0, 300.0], size: [40.0, 40.0, 40.0]}}
+rules:
+  - {name: clearance, target: obstacles, kind: repulsive, gain: -1.0, gap: 5.0}
+  - {name: boundary, target: layout, kind: repulsive, gain: -1.0, gap: 2.0}
+  - {name: pipe-spacing, target: pipes, kind: repulsive, gain: -1.0, gap: 5.0}
+tasks:
+  - id: beside-box
+    diameter: 19.0
+    start: {point: [32.5, 560.0, 100.0], direction: [0.0, 0.0, 1.0]}
+    target: {point: [32.5, 560.0, 500.0], direction: [0.0, 0.0, -1.0]}
+  - id: free
+    diameter: 19.0
+    start: {point: [-480.0, 0.0, 100.0], direction: [0.0, 0.0, 1.0]}
+    target: {point: [-480.0, 0.0, 500.0], direction: [0.0, 0.0, -1.0]}
+  - id: across
+    diameter: 19.0
+    start: {point: [-480.0, -150.0, 300.0], direction: [0.0, 1.0, 0.0]}
+    target: {point: [-480.0, 150.0, 300.0], direction: [0.0, -1.0, 0.0]}
+"""
+
+
+@pytest.fixture()
+def environment(tmp_path):
+    scene = scene_from_dict(yaml.safe_load(SCENE), tmp_path / "rules.yaml")
+    return EngineEnvironment.from_scene(scene)
+
+
+def test_a_route_3_mm_from_a_box_fails_the_5_mm_gap_although_the_table_calls_it_clean(environment):
+    task = environment.scene.task("beside-box")  # axis 32.5 mm from the box centre: wall 3 mm off its face
+    route = judged_route(environment, task, route_curve(task), "straight")
+    assert route.metrics.violation_points == 0 and route.metrics.table_verdict
+    assert not route.success and route.metrics.failed_rules == ["clearance"]
+    (violation,) = route.violations
+    assert violation.rule == "clearance" and violation.detail == "obstacle box"
+    assert violation.amount == pytest.approx(2.0, abs=1e-6)
+    assert 280.0 - 1.0 <= violation.point[2] <= 320.0 + 1.0  # beside the box's face
+    assert violation.arc_length == pytest.approx(violation.point[2] - 100.0, abs=1.0)
+
+
+def test_a_kinked_curve_fails_the_bend_rule_at_the_kink(environment):
+    task = environment.scene.task("free")
+    kinked = route_curve(task, [[-480.0, 100.0, 200.0], [-480.0, -100.0, 300.0]])  # a sharp zigzag
+    verdict = check_route(environment, task, kinked)
+    assert "bend-radius" in verdict.failed_rules
+    bend = next(v for v in verdict.violations if v.rule == "bend-radius")
+    assert verdict.min_bend_radius < 38.0 and bend.amount == pytest.approx(38.0 - verdict.min_bend_radius)
+    kappa = kinked.curvature(kinked.arc_length_parameters(np.array([bend.arc_length])))[0]
+    assert kappa == pytest.approx(1.0 / verdict.min_bend_radius, rel=1e-6)  # located at the tightest point
+    gentle = route_curve(task, [[-440.0, 0.0, 300.0]])  # a 40 mm offset over 400 mm: R 77 mm
+    assert check_route(environment, task, gentle).valid
+
+
+def test_short_port_straights_fail_the_port_straight_rule(environment):
+    task = environment.scene.task("free")
+    # the paper's stub: P_0, P_1 one and two diameters out, then a free point off the axis
+    start, end = np.array([-480.0, 0, 100]), np.array([-480.0, 0, 500])
+    points = np.array([start, start + [0, 0, 19], start + [0, 0, 38], [-470.0, 0, 300],
+                       end - [0, 0, 38], end - [0, 0, 19], end])
+    curve = NurbsCurve(3, clamped_uniform_knots(len(points)), points, np.ones(len(points)))
+    verdict = check_route(environment, task, curve)
+    assert "port-straight" in verdict.failed_rules
+    assert verdict.start_straight < 38.0 and verdict.target_straight < 38.0
+    assert check_route(environment, task, route_curve(task, [[-470.0, 0, 300]])).start_straight >= 38.0
+
+
+def test_two_crossing_pipes_fail_the_pipes_rule_and_name_the_other_pipe(environment):
+    free = environment.scene.task("free")
+    across = environment.scene.task("across")
+    environment.add_pipe("pipe:free", route_curve(free).sample_by_arc_length(5.0), free.diameter)
+    verdict = check_route(environment, across, route_curve(across))
+    assert {"pipe-spacing", "interference"} <= set(verdict.failed_rules)
+    spacing = next(v for v in verdict.violations if v.rule == "pipe-spacing")
+    assert spacing.detail == "pipe:free" and spacing.amount == pytest.approx(5.0 + 19.0, abs=0.6)
+    assert verdict.closest_pipe == "free" and verdict.closest_pipe_clearance == pytest.approx(-19.0, abs=0.6)
+    # a pipe's own registered centreline never counts against it
+    assert check_route(environment, free, route_curve(free)).valid
