@@ -59,6 +59,10 @@ class Graph:
             return done()
         return spin_until(self.executor, finished, timeout_s)
 
+    def user_events(self) -> list[EnvironmentEvent]:
+        """The events of updates other than the planner's own pipe registrations."""
+        return [e for e in self.events if not any(i.startswith("pipe:") for i in e.changed_ids)]
+
     def latest(self, task_id: str) -> PipeRoute | None:
         mine = [r for r in self.routes if r.task_id == task_id]
         return mine[-1] if mine else None
@@ -146,26 +150,28 @@ def test_route_block_reject_and_reroute(tmp_path, env_server):
         assert not unknown.success and unknown.message.startswith("UnknownMethod"), unknown.message
 
         # Invalid updates: each rejected with a reason, the version does not move, nodes stay up.
+        registered = route.environment_version  # the env_server's version once it holds the routed pipe
+        assert registered == 1
         bad = invalid_updates()
         for _, update in bad:
             graph.updates.publish(update)
-        assert graph.wait(lambda: len(graph.events) >= len(bad), 30.0, env_server, planner)
-        for (what, _), event in zip(bad, graph.events):
+        assert graph.wait(lambda: len(graph.user_events()) >= len(bad), 30.0, env_server, planner)
+        for (what, _), event in zip(bad, graph.user_events()):
             assert not event.accepted, what
             assert event.message, what
-            assert event.version == 0, what
+            assert event.version == registered, what
 
-        # A wall across the straight route: the planner re-routes around it for version 1.
+        # A wall across the straight route: the planner re-routes around it.
         for update in scenario_updates(scene, "blocked"):
             graph.updates.publish(update)
-        assert graph.wait(lambda: any(e.accepted for e in graph.events), 30.0, env_server, planner)
-        accepted = [e for e in graph.events if e.accepted]
-        assert accepted[0].version == 1 and accepted[0].changed_ids == ["wall"]
-        assert graph.wait(lambda: (graph.latest("free-short") or route).environment_version == 1, 120.0,
+        assert graph.wait(lambda: any(e.accepted for e in graph.user_events()), 30.0, env_server, planner)
+        accepted = [e for e in graph.user_events() if e.accepted]
+        assert accepted[0].version == registered + 1 and accepted[0].changed_ids == ["wall"]
+        assert graph.wait(lambda: (graph.latest("free-short") or route).environment_version > registered, 120.0,
                           env_server, planner)
         rerouted = graph.latest("free-short")
         assert rerouted.success, rerouted.message
-        assert rerouted.violation_points == 0 and rerouted.min_clearance >= 0.0
+        assert not list(rerouted.failed_rules) and rerouted.min_clearance >= 0.0
         assert rerouted.length > route.length  # it had to go around the wall
         assert env_server.poll() is None and planner.poll() is None
 
@@ -250,13 +256,15 @@ def test_burst_of_valid_and_invalid_updates(tmp_path, env_server):
         assert graph.wait(lambda: graph.latest("free-short") is not None, 120.0, env_server, planner)
         for update in burst:
             graph.updates.publish(update)
-        assert graph.wait(lambda: len(graph.events) >= len(burst), 60.0, env_server, planner)
-        verdicts = [e.accepted for e in graph.events[:len(burst)]]
+        assert graph.wait(lambda: len(graph.user_events()) >= len(burst), 60.0, env_server, planner)
+        verdicts = [e.accepted for e in graph.user_events()]
         assert verdicts == [True, False] * len(valid), "every valid update accepted, every invalid one rejected"
-        final = max(e.version for e in graph.events)
-        assert final == len(valid)
-        assert graph.wait(lambda: graph.latest("free-short").environment_version == final, 120.0, env_server, planner)
-        assert graph.wait(lambda: states and states[-1].version == final, 30.0, env_server, planner)
+        final = max(e.version for e in graph.user_events())
+        assert final >= len(valid)  # and one more for each registration of the planner's pipe
+        assert graph.wait(lambda: states and states[-1].version >= final
+                          and graph.latest("free-short").environment_version == states[-1].version, 120.0,
+                          env_server, planner)
+        final = states[-1].version
         route_msg = graph.latest("free-short")
     assert route_msg.success, route_msg.message
 
@@ -277,44 +285,90 @@ def test_burst_of_valid_and_invalid_updates(tmp_path, env_server):
     assert verdict.metrics.length == pytest.approx(route_msg.length * 1000.0, rel=1e-9)
 
 
-def crossing_task():
-    """A task across free-short's straight route: from theta -15 to +15 deg at z 200 mm, rho 360 mm."""
-    from slpr_env_server.scene import TaskSpec
-
-    a = np.radians(15.0)
-    start = (360 * np.cos(-a), 360 * np.sin(-a), 200.0)
-    target = (360 * np.cos(a), 360 * np.sin(a), 200.0)
-    tangent = lambda t: (-np.sin(t), np.cos(t), 0.0)  # +theta direction
-    return TaskSpec.model_validate({"id": "crossing", "diameter": 19.0,
-                                    "start": {"point": start, "direction": tangent(-a)},
-                                    "target": {"point": target, "direction": tangent(a)}})
+TWO_PIPES = Path(__file__).resolve().parent / "scenes" / "two-pipes.yaml"
 
 
-def test_registered_pipes_keep_later_pipes_apart(tmp_path, env_server):
+def centreline_mm(route: PipeRoute, step_mm: float = 0.5) -> np.ndarray:
+    """The published NURBS centreline (m) sampled every step_mm, in mm."""
+    from slpr_planner.nurbs import NurbsCurve
+
+    points = [[p.x, p.y, p.z] for p in route.control_points]
+    curve = NurbsCurve(route.degree, list(route.knots), np.array(points) * 1000.0, list(route.weights))
+    return curve.sample_by_arc_length(step_mm)
+
+
+def wall_gap_mm(a: PipeRoute, b: PipeRoute) -> float:
+    """Wall-to-wall distance of two published pipes, from their centrelines (not from the planner's figures)."""
+    from scipy.spatial import cKDTree
+
+    axis_gap = cKDTree(centreline_mm(b)).query(centreline_mm(a))[0].min()
+    return float(axis_gap - 500.0 * (a.diameter + b.diameter))
+
+
+def test_layout_keeps_the_pipes_gap_and_reroutes_around_a_neighbour(tmp_path):
+    """Both tasks of two-pipes.yaml routed on start as one layout (bent pipes, env_server with its own
+    cell size): crossing, routed second, keeps the pipes gap from axial's registered pipe; a box
+    then put on crossing's route makes it invalid and it is re-routed, still clear of axial."""
     from slpr_msgs.msg import ObstacleSet
 
     from slpr_planner.messages import pipes_from_msg
-    from slpr_planner.route import Route
 
-    scene = load_scene(SCENE)
-    with process(planner_command(tmp_path, register_pipes="true")) as planner, ros_node("user") as (node, ex):
-        graph = Graph(node, ex)
+    gap = 5.0  # the scene's pipe-spacing rule, mm
+    with process(node_command("env_server", scene=TWO_PIPES, cell_size=15.0)) as env_server, \
+            process(planner_command(tmp_path, scene=TWO_PIPES, method="bent", route_on_start="true")) as planner, \
+            ros_node("user") as (node, executor):
+        graph = Graph(node, executor)
         states: list[ObstacleSet] = []
         node.create_subscription(ObstacleSet, "/slpr/obstacles", lambda m: states.append(m), LATCHED)
-        first, _ = graph.route_via_action(scene.task("free-short"))
-        assert first.success, first.message
-        assert graph.wait(lambda: states and "pipe:free-short" in pipes_from_msg(states[-1]), 30.0,
-                          env_server, planner), "the routed pipe was not registered with the env_server"
-        second, _ = graph.route_via_action(crossing_task())
-        assert second.success, second.message
+
+        def settled() -> bool:
+            """Both routes published for the newest state, which holds both their pipes."""
+            routes = [graph.latest(t) for t in ("axial", "crossing")]
+            return bool(states) and all(r is not None and r.environment_version == states[-1].version
+                                        for r in routes) and {"pipe:axial", "pipe:crossing"} <= set(
+                pipes_from_msg(states[-1]))
+
+        assert graph.wait(settled, 120.0, env_server, planner), "the layout was not routed and registered"
+        axial, crossing = graph.latest("axial"), graph.latest("crossing")
+        assert axial.success and crossing.success, (axial.message, crossing.message)
+        assert wall_gap_mm(axial, crossing) >= gap - 0.1, f"pipes {wall_gap_mm(axial, crossing):.1f} mm apart"
+        # Alone, crossing would run straight through axial: the gap is the layout's doing.
+        assert abs(centreline_mm(axial)[:, 1]).max() < 1e-6 and abs(centreline_mm(crossing)[:, 0] - 375.0).max() > 20.0
+        assert crossing.closest_pipe == "axial" and crossing.min_bend_radius_d >= 2.0 - 1e-6
+        assert not list(crossing.failed_rules)
+        pipes = pipes_from_msg(states[-1])
+        assert np.allclose(pipes["pipe:crossing"][0][[0, -1]], centreline_mm(crossing)[[0, -1]], atol=1e-6)
+
+        # A box where crossing passes beside axial: crossing must move, keeping clear of axial and the box.
+        points = centreline_mm(crossing)
+        centre = points[np.argmin(np.abs(points[:, 1]))] / 1000.0
+        before = states[-1].version
+        graph.updates.publish(box_update(ObstacleUpdate.ADD, "bracket", tuple(centre), (0.012, 0.012, 0.012)))
+        assert graph.wait(lambda: settled() and states[-1].version > before + 1, 120.0, env_server, planner), \
+            "crossing was not re-routed and re-registered after the box"
+        moved, axial_now = graph.latest("crossing"), graph.latest("axial")
+    assert moved.success and axial_now.success, (moved.message, axial_now.message)
+    assert wall_gap_mm(axial_now, moved) >= gap - 0.1, f"pipes {wall_gap_mm(axial_now, moved):.1f} mm apart"
+    box_gap = np.abs(centreline_mm(moved) - centre * 1000.0).max(axis=1).min() - 6.0 - 9.5  # Chebyshev: a lower bound
+    assert box_gap >= 0.0, f"the re-routed crossing still touches the box ({box_gap:.1f} mm)"
+    assert axial_now.length == pytest.approx(axial.length, abs=1e-9), "axial was valid and should have stayed"
+
+
+def test_planner_refuses_tables_that_differ_from_the_env_servers(tmp_path):
+    """A planner whose scene file builds other tables than the env_server's fails goals and says why."""
+    import yaml
+
+    other = yaml.safe_load(TWO_PIPES.read_text())
+    other["rules"][0]["gap"] = 8.0  # same scene name, another clearance: other tables
+    scene_file = tmp_path / "two-pipes.yaml"
+    scene_file.write_text(yaml.safe_dump(other))
+    with process(node_command("env_server", scene=TWO_PIPES)) as env_server, \
+            process(planner_command(tmp_path, scene=scene_file)) as planner, ros_node("user") as (node, executor):
+        graph = Graph(node, executor)
+        route, _ = graph.route_via_action(load_scene(TWO_PIPES).task("axial"), method="bent")
         assert env_server.poll() is None and planner.poll() is None
-    first_axis = Route.from_json(tmp_path / "models" / "free-short" / "route.json").curve.sample_by_arc_length(1.0)
-    second_axis = Route.from_json(tmp_path / "models" / "crossing" / "route.json").curve.sample_by_arc_length(1.0)
-    gaps = np.linalg.norm(first_axis[:, None, :] - second_axis[None, :, :], axis=2)
-    assert gaps.min() >= 19.0, f"the pipes interfere: axes {gaps.min():.1f} mm apart, need >= 19 mm"
-    # Without the registered pipe the shortest crossing route runs straight through the first pipe.
-    chord_gap = np.linalg.norm(np.array([360.0 * np.cos(np.radians(15.0)), 0.0]) - np.array([360.0, 0.0]))
-    assert chord_gap < 19.0
+    assert not route.success and route.message.startswith("refused"), route.message
+    assert "table" in route.message and "same scene file" in route.message, route.message
 
 
 def test_cancel_a_long_training_goal(tmp_path, env_server):

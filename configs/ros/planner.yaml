@@ -7,6 +7,8 @@ planner:
     rrd: results/planner.rrd
     route_on_start: true    # route every task (or `tasks`) once the first environment state arrives
     tasks: [""]             # subset of task ids; [""] = all
+    register_pipes: true    # route the tasks as one layout, each routed pipe registered with env_server
+    order: [""]             # tasks routed first, in this order; the rest larger diameter, then longer, first
     episodes: 0             # training episodes for a new route; 0 = configs/slpr.yaml's
     finetune_episodes: 100  # after a change (Section 5.4)
     seed: 0

@@ -6,6 +6,7 @@ Everything a ROS peer can get wrong in an obstacle message is caught here and ra
 
 from __future__ import annotations
 
+import hashlib
 import math
 
 import numpy as np
@@ -141,8 +142,10 @@ def obstacle_to_msg(obstacle_id: str, mesh: trimesh.Trimesh, attractive: bool) -
                   triangles=[MeshTriangle(vertex_indices=[int(i) for i in f]) for f in mesh.faces]))
 
 
-def obstacle_set_to_msg(version: int, obstacles: list[Obstacle], frame_id: str, stamp) -> ObstacleSet:
-    msg = ObstacleSet(version=version, obstacles=obstacles)
+def obstacle_set_to_msg(version: int, obstacles: list[Obstacle], frame_id: str, stamp, *, scene: str = "",
+                        cell_size_mm: float | None = None) -> ObstacleSet:
+    """The state message; scene and cell_size_mm (None = per pipe diameter) say how its tables are built."""
+    msg = ObstacleSet(version=version, obstacles=obstacles, scene=scene, cell_size=(cell_size_mm or 0.0) / MM_PER_M)
     msg.header.frame_id, msg.header.stamp = frame_id, stamp
     return msg
 
@@ -153,8 +156,14 @@ def table_to_msg(table: Table, version: int, frame_id: str, stamp) -> PotentialT
                          rho_min=table.rho_min / MM_PER_M, cell_size=table.cell_size / MM_PER_M,
                          shape=[int(n) for n in table.shape])
     msg.data = np.ascontiguousarray(table.data, dtype=np.float32).ravel()
+    msg.repulsive_sha256 = repulsive_sha256(table)
     msg.header.frame_id, msg.header.stamp = frame_id, stamp
     return msg
+
+
+def repulsive_sha256(table: Table) -> str:
+    """SHA-256 (hex) of the table's repulsive grid, one byte per cell in the order of ``data``."""
+    return hashlib.sha256(np.ascontiguousarray(table.repulsive, dtype=np.uint8).tobytes()).hexdigest()
 
 
 def scenario_updates(scene, scenario_id: str, frame_id: str = "engine") -> list[ObstacleUpdate]:

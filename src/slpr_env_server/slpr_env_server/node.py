@@ -3,7 +3,10 @@
 A thin rclpy adapter over ``EngineEnvironment``. Obstacle updates are queued as they arrive and
 applied in one batch per timer tick, so a burst is coalesced: tables and the obstacle set are
 published once per batch, always for a fully applied state. Every update, accepted or not, gets an
-EnvironmentEvent; a rejected one leaves the environment exactly as it was.
+EnvironmentEvent; a rejected one leaves the environment exactly as it was. The state carries the
+scene name and the table cell size, and each table the SHA-256 of its repulsive grid, so a planner
+builds the same tables and can prove it (it is the one owner of the environment, routed pipes
+included: planners register their pipes here as PIPE updates).
 """
 
 from __future__ import annotations
@@ -157,7 +160,8 @@ class EnvServer(Node):
         obstacles = [messages.obstacle_to_msg(i, env.obstacle_mesh(i), env.obstacle(i).attractive)
                      for i in env.obstacle_ids()]
         obstacles += [messages.pipe_to_msg(i, env.pipe(i).centerline, env.pipe(i).diameter) for i in env.pipe_ids()]
-        self.obstacles_pub.publish(messages.obstacle_set_to_msg(env.version, obstacles, self.frame_id, stamp))
+        self.obstacles_pub.publish(messages.obstacle_set_to_msg(env.version, obstacles, self.frame_id, stamp,
+                                                                scene=env.scene.name, cell_size_mm=env.cell_size))
         for diameter in self.diameters:
             self.table_pub.publish(messages.table_to_msg(env.table(diameter), env.version, self.frame_id, stamp))
         if self.recording is not None:

@@ -3,3 +3,7 @@
 std_msgs/Header header
 uint64 version
 Obstacle[] obstacles
+# What else defines the potential tables, so a mirror builds the very same ones: the scene's name and
+# the table cell size in metres (0 = each table's cells are as large as its pipe diameter).
+string scene
+float64 cell_size

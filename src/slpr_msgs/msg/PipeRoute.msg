@@ -24,3 +24,11 @@ float64 min_clearance
 float64 planning_time
 # The environment version this route was checked against.
 uint64 environment_version
+# The tightest centreline bend in pipe diameters (inf when the route is straight; the default bend rule asks >= 2).
+float64 min_bend_radius_d
+# The nearest other registered pipe (its task id; empty when there is none) and the wall-to-wall gap
+# to it, metres (NaN when there is none).
+string closest_pipe
+float64 closest_pipe_clearance
+# Names of the rules the route breaks on the real geometry; empty when it is valid.
+string[] failed_rules

@@ -12,3 +12,7 @@ float64 cell_size
 uint32[3] shape
 # Row-major (z, rho, theta) potentials, dimensionless.
 float32[] data
+# SHA-256 (hex) of the repulsive grid: one byte per cell in the order of `data`, 1 where the cell
+# centre lies in a repulsive zone or outside the layout space. With `data` it lets a planner prove
+# that the table it plans on is this one.
+string repulsive_sha256

@@ -1,9 +1,11 @@
 """The main job (`slpr demo`): the real service on a scene, driven the way a user drives it.
 
-Starts env_server and planner as separate processes on an isolated ROS domain, waits for every
-task's route, publishes each scenario of the scene as ObstacleUpdate messages (as a user would),
-waits until every route is republished for the new environment version, and writes a results
-table (per task and environment version: length, violations, control points, time, success).
+Starts env_server and planner as separate processes on an isolated ROS domain, waits until the
+planner has routed every task as one layout and the env_server holds each valid route's pipe,
+publishes each scenario of the scene as ObstacleUpdate messages (as a user would), waits until
+the layout has settled again on the new environment, and writes a results table (per task and
+environment version: length, violations, control points, bend radius, closest other pipe, the
+rules a route breaks, time, success as judged by the planner's one validity check).
 """
 
 from __future__ import annotations
@@ -18,16 +20,18 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-from slpr_msgs.msg import EnvironmentEvent, ObstacleUpdate, PipeRoute
+from slpr_msgs.msg import EnvironmentEvent, Obstacle, ObstacleSet, ObstacleUpdate, PipeRoute
 
 from slpr_env_server.messages import scenario_updates
 from slpr_env_server.scene import load_scene
 
 MM_PER_M = 1000.0
+ON_ROUTE_MM = 0.5  # a registered pipe lies on its route: every centreline point this close to the route's path
 
 
 @dataclass
@@ -40,6 +44,10 @@ class RouteRow:
     violations: int
     control_points: int
     min_clearance_mm: float
+    min_bend_radius_d: float  # inf when straight
+    closest_pipe: str  # empty when no other pipe is registered
+    closest_pipe_mm: float  # wall to wall; NaN when none
+    failed_rules: str  # comma-separated; empty when valid
     planning_s: float
     wall_s: float
     message: str
@@ -56,7 +64,10 @@ class DemoClient:
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self.routes: dict[str, PipeRoute] = {}
         self.events: list[EnvironmentEvent] = []
+        self.state: ObstacleSet | None = None
         self.node.create_subscription(PipeRoute, "/slpr/routes", self._on_route, latched)
+        self.node.create_subscription(ObstacleSet, "/slpr/obstacles", self._on_state, QoSProfile(
+            depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL))
         self.node.create_subscription(EnvironmentEvent, "/slpr/environment_events", lambda m: self.events.append(m), 100)
         self.updates = self.node.create_publisher(ObstacleUpdate, "/slpr/obstacle_updates", 100)
         self.arrival: dict[tuple[str, int], float] = {}
@@ -66,6 +77,23 @@ class DemoClient:
     def _on_route(self, msg: PipeRoute) -> None:
         self.routes[msg.task_id] = msg
         self.arrival.setdefault((msg.task_id, msg.environment_version), time.monotonic())
+
+    def _on_state(self, msg: ObstacleSet) -> None:
+        self.state = msg
+
+    def settled(self, tasks: list[str]) -> bool:
+        """Every task's route published for the env_server's newest state, which holds the pipe of
+        each valid route, along that route, and none of the others."""
+        if self.state is None or any(t not in self.routes for t in tasks):
+            return False
+        pipes = {o.id: o for o in self.state.obstacles if o.geometry == Obstacle.PIPE}
+        for task in tasks:
+            route, pipe = self.routes[task], pipes.get(f"pipe:{task}")
+            if route.environment_version != self.state.version or (pipe is None) == route.success:
+                return False
+            if pipe is not None and not _on_route(pipe, route):
+                return False
+        return True
 
     def spin_until(self, done, timeout_s: float, what: str, children: list[subprocess.Popen]) -> None:
         deadline = time.monotonic() + timeout_s
@@ -84,6 +112,24 @@ class DemoClient:
         rclpy.try_shutdown(context=self.context)
 
 
+def _xyz_mm(points) -> np.ndarray:
+    return np.array([[p.x, p.y, p.z] for p in points], dtype=float).reshape(-1, 3) * MM_PER_M
+
+
+def _on_route(pipe: Obstacle, route: PipeRoute) -> bool:
+    """Whether every point of a registered pipe's centreline lies on the route's path (polyline)."""
+    path = _xyz_mm([pose.pose.position for pose in route.path.poses])
+    points = _xyz_mm(pipe.centerline)
+    if len(path) < 2 or len(points) == 0:
+        return False
+    a, b = path[:-1], path[1:]
+    ab = b - a
+    t = np.clip(np.einsum("nmk,mk->nm", points[:, None, :] - a[None], ab) / np.maximum(
+        np.einsum("mk,mk->m", ab, ab), 1e-12), 0.0, 1.0)
+    distance = np.linalg.norm(points[:, None, :] - (a[None] + t[..., None] * ab[None]), axis=2).min(axis=1)
+    return bool(distance.max() <= ON_ROUTE_MM)
+
+
 def _start(executable: str, params: dict[str, object], log: Path) -> subprocess.Popen:
     args = [str(Path(sys.prefix) / "bin" / executable), "--ros-args"]
     for name, value in params.items():
@@ -97,18 +143,26 @@ def _rows(client: DemoClient, stage: str, version: int, tasks: list[str], since:
         msg = client.routes[task]
         wall = client.arrival.get((task, version), since) - since
         rows.append(RouteRow(stage, version, task, msg.success, msg.length * MM_PER_M, msg.violation_points,
-                             max(len(msg.control_points) - 6, 0), msg.min_clearance * MM_PER_M, msg.planning_time,
-                             wall, msg.message))
+                             max(len(msg.control_points) - 6, 0), msg.min_clearance * MM_PER_M,
+                             msg.min_bend_radius_d, msg.closest_pipe, msg.closest_pipe_clearance * MM_PER_M,
+                             ", ".join(msg.failed_rules), msg.planning_time, wall, msg.message))
     return rows
+
+
+def _closest(row: RouteRow) -> str:
+    return "-" if not row.closest_pipe or not np.isfinite(row.closest_pipe_mm) else \
+        f"{row.closest_pipe_mm:.1f} ({row.closest_pipe})"
 
 
 def format_table(rows: list[RouteRow]) -> str:
     head = "| stage | env version | task | success | length (mm) | violations | free control points | " \
-           "min clearance (mm) | planning (s) | published after (s) |\n|---|---|---|---|---|---|---|---|---|---|\n"
+           "min clearance (mm) | min bend radius / D | closest other pipe (mm) | failed rule | planning (s) | " \
+           "published after (s) |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     body = "".join(
         f"| {r.stage} | {r.version} | {r.task} | {'yes' if r.success else 'NO: ' + r.message[:60]} | "
-        f"{r.length_mm:.1f} | {r.violations} | {r.control_points} | {r.min_clearance_mm:.1f} | {r.planning_s:.1f} | "
-        f"{r.wall_s:.1f} |\n"
+        f"{r.length_mm:.1f} | {r.violations} | {r.control_points} | {r.min_clearance_mm:.1f} | "
+        f"{'straight' if np.isinf(r.min_bend_radius_d) else f'{r.min_bend_radius_d:.2f}'} | {_closest(r)} | "
+        f"{r.failed_rules} | {r.planning_s:.1f} | {r.wall_s:.1f} |\n"
         for r in rows)
     return head + body
 
@@ -137,10 +191,10 @@ def run_demo(scene_path: Path, out_dir: Path, tasks: list[str] | None = None, ep
     try:
         started = time.monotonic()
         log(f"routing {len(task_ids)} tasks of {scene.name} (logs in {out_dir})")
-        client.spin_until(lambda: all(t in client.routes for t in task_ids), timeout_s, "the first routes", children)
-        rows += _rows(client, "initial", 0, task_ids, started)
+        client.spin_until(lambda: client.settled(task_ids), timeout_s, "the first layout", children)
+        version = client.state.version
+        rows += _rows(client, "initial", version, task_ids, started)
         log(format_table(rows))
-        version = 0
         for scenario in scene.scenarios:
             updates = scenario_updates(scene, scenario.id)
             seen = len(client.events)
@@ -155,9 +209,10 @@ def run_demo(scene_path: Path, out_dir: Path, tasks: list[str] | None = None, ep
             for event in answers:
                 if not event.accepted:
                     raise RuntimeError(f"env_server rejected {scenario.id}: {event.message}")
-            version = max(e.version for e in answers)
-            client.spin_until(lambda: all(client.routes[t].environment_version >= version for t in task_ids),
-                              timeout_s, f"routes for environment version {version}", children)
+            changed = max(e.version for e in answers)
+            client.spin_until(lambda: client.state.version >= changed and client.settled(task_ids),
+                              timeout_s, f"the layout after environment version {changed}", children)
+            version = client.state.version
             stage_rows = _rows(client, scenario.id, version, task_ids, started)
             rows += stage_rows
             log(format_table(stage_rows))

@@ -7,16 +7,21 @@ import trimesh
 from geometry_msgs.msg import Point, PoseStamped
 from nav_msgs.msg import Path as PathMsg
 from pydantic import ValidationError
-from slpr_msgs.msg import Obstacle, ObstacleSet, ObstacleUpdate, PipeRoute, PipeTask, Port
+from slpr_msgs.msg import Obstacle, ObstacleSet, ObstacleUpdate, PipeRoute, PipeTask, Port, PotentialTable
 from visualization_msgs.msg import Marker, MarkerArray
 
 from slpr_env_server.errors import SceneError
-from slpr_env_server.messages import pipe_to_msg
+from slpr_env_server.messages import pipe_to_msg, repulsive_sha256
+from slpr_env_server.potential_table import PotentialTable as Table
 from slpr_env_server.scene import TaskSpec, format_loc
 from slpr_planner.route import Route
 
 MM_PER_M = 1000.0
 PATH_STEP_MM = 5.0
+GRID_MATCH_MM = 1e-6  # grid origins and cell sizes equal up to m <-> mm round trips
+# Potentials equal up to float32 rounding: a mirror may add the same fields in another order.
+POTENTIAL_RTOL = 1e-5
+POTENTIAL_ATOL = 1e-6
 
 
 def _xyz_mm(v) -> list[float]:
@@ -70,9 +75,40 @@ def pipes_from_msg(msg: ObstacleSet) -> dict[str, tuple[np.ndarray, float]]:
             for o in msg.obstacles if o.geometry == Obstacle.PIPE}
 
 
-def pipe_update(operation: int, pipe_id: str, centerline_mm: np.ndarray, diameter_mm: float, frame_id: str):
-    """The ObstacleUpdate that registers (ADD/MODIFY) a routed pipe with the env_server."""
-    update = ObstacleUpdate(operation=operation, obstacle=pipe_to_msg(pipe_id, centerline_mm, diameter_mm))
+def table_cell_size_mm(msg: ObstacleSet) -> float | None:
+    """The cell size (mm) the env_server builds its tables with; None = each table's pipe diameter."""
+    return msg.cell_size * MM_PER_M if msg.cell_size > 0.0 else None
+
+
+def table_mismatch(table: Table, msg: PotentialTable) -> str:
+    """Empty when `msg` carries `table` (same grid, same repulsive cells, potentials equal to float32
+    rounding), else a sentence saying what differs."""
+    name = f"the {table.diameter:g} mm table"
+    if tuple(table.shape) != tuple(int(n) for n in msg.shape):
+        return f"{name} has shape {list(table.shape)} here, {list(msg.shape)} on the env_server"
+    ours = np.array([table.diameter, table.z_min, table.rho_min, table.cell_size])
+    theirs = np.array([msg.diameter, msg.z_min, msg.rho_min, msg.cell_size]) * MM_PER_M
+    if not np.allclose(ours, theirs, rtol=0.0, atol=GRID_MATCH_MM):
+        return (f"{name}'s grid (diameter, z_min, rho_min, cell size) is {ours.round(6).tolist()} mm here, "
+                f"{theirs.round(6).tolist()} mm on the env_server")
+    if msg.repulsive_sha256 and msg.repulsive_sha256 != repulsive_sha256(table):
+        return f"{name}'s repulsive cells differ from the env_server's"
+    data = np.asarray(msg.data, dtype=np.float32)
+    ours_data = table.data.ravel()
+    if data.shape != ours_data.shape or not np.allclose(ours_data, data, rtol=POTENTIAL_RTOL, atol=POTENTIAL_ATOL):
+        worst = float(np.max(np.abs(ours_data - data))) if data.shape == ours_data.shape else float("nan")
+        return f"{name}'s potentials differ from the env_server's (by up to {worst:.3g})"
+    return ""
+
+
+def pipe_update(operation: str, pipe_id: str, centerline_mm: np.ndarray | None, diameter_mm: float,
+                frame_id: str) -> ObstacleUpdate:
+    """The ObstacleUpdate that registers (ADD/MODIFY) or removes (REMOVE) a routed pipe at the env_server."""
+    if operation == "REMOVE":
+        update = ObstacleUpdate(operation=ObstacleUpdate.REMOVE, obstacle=Obstacle(id=pipe_id))
+    else:
+        update = ObstacleUpdate(operation=getattr(ObstacleUpdate, operation),
+                                obstacle=pipe_to_msg(pipe_id, centerline_mm, diameter_mm))
     update.header.frame_id = frame_id
     return update
 
@@ -111,6 +147,13 @@ def route_to_msg(route: Route, version: int, frame_id: str, stamp) -> PipeRoute:
         msg.min_bend_radius = float(m.min_bend_radius) / MM_PER_M if np.isfinite(m.min_bend_radius) else float("inf")
         msg.min_clearance = float(m.min_clearance) / MM_PER_M
         msg.planning_time = float(m.time_s)
+        msg.min_bend_radius_d = float(m.min_bend_radius) / route.diameter  # inf when straight
+        msg.closest_pipe = m.closest_pipe or ""
+        msg.closest_pipe_clearance = (float("nan") if m.closest_pipe_clearance is None
+                                      else float(m.closest_pipe_clearance) / MM_PER_M)
+        msg.failed_rules = [str(rule) for rule in m.failed_rules]
+    else:
+        msg.min_bend_radius_d = msg.closest_pipe_clearance = float("nan")
     return msg
 
 

@@ -1,10 +1,13 @@
-"""planner: routes pipes on request and re-routes them whenever the environment changes.
+"""planner: routes the scene's pipes as one layout and re-routes them whenever the environment changes.
 
 A thin rclpy adapter over `RoutingService`. One worker thread does all planning, in order, so
 the environment mirror is never changed half-way through a plan; the executor threads only
 queue work and publish. Environment states arrive latched on /slpr/obstacles (a restarted
 planner gets the current one at once); when several arrive while the worker is busy, only the
-newest is applied.
+newest is applied. The env_server owns the environment: the mirror is built with the table
+settings its state carries, every table is compared with the one it published (a mismatch
+refuses planning), and each pipe the planner routes is sent to it as an ObstacleUpdate and
+waited for before the next pipe is planned.
 """
 
 from __future__ import annotations
@@ -24,17 +27,18 @@ from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from slpr_msgs.action import RoutePipe
-from slpr_msgs.msg import ObstacleSet, ObstacleUpdate, PipeRoute
+from slpr_msgs.msg import ObstacleSet, ObstacleUpdate, PipeRoute, PotentialTable
 from visualization_msgs.msg import MarkerArray
 
 from slpr_env_server.environment import EngineEnvironment
 from slpr_env_server.errors import SceneError
 from slpr_env_server.node_main import run_node
-from slpr_env_server.node import DEFAULT_SCENE, TOPIC_OBSTACLES, TOPIC_UPDATES
+from slpr_env_server.node import DEFAULT_SCENE, TOPIC_OBSTACLES, TOPIC_TABLE, TOPIC_UPDATES
 from slpr_env_server.scene import load_scene
 from slpr_planner import messages
+from slpr_planner.layout import LayoutError, LayoutProgress, routing_order
 from slpr_planner.route import Route
-from slpr_planner.routing_service import RoutingService
+from slpr_planner.routing_service import KEPT_STAGES, EnvironmentChange, RoutingService, holds
 
 TOPIC_ROUTES = "/slpr/routes"
 TOPIC_MARKERS = "/slpr/route_markers"
@@ -43,6 +47,9 @@ MM_PER_M = 1000.0
 FIRST_STATE_WAIT_S = 10.0
 EXECUTOR_THREADS = 8
 MAX_GOALS_IN_FLIGHT = EXECUTOR_THREADS - 3  # the rest serve cancels, states and goal requests
+CONFIRM_WAIT_S = 10.0  # how long the env_server may take to hold a pipe the planner sent
+TABLE_WAIT_S = 5.0  # how long the tables of a state may lag behind it
+MAX_REACTIONS = 4  # re-check rounds per change (a round that moves pipes is checked once more)
 
 
 def latched(depth: int) -> QoSProfile:
@@ -77,15 +84,22 @@ class PlannerNode(Node):
         tasks = p("tasks", [""], "subset of the scene's tasks to route on start; empty = all")
         self.frame_id = p("frame_id", "engine", "frame of every message")
         seed = p("seed", 0, "random seed of the training runs")
-        self.register_pipes = p("register_pipes", False,
-                                "register each routed pipe with env_server as an EC (rule target `pipes`)")
+        register_pipes = p("register_pipes", True, "route the tasks as one layout: register each routed pipe "
+                                                   "with env_server (rule target `pipes`); false = each alone")
+        order = [t for t in p("order", [""], "tasks routed first, in this order; the rest in the default "
+                                             "order (larger diameter, then longer, first)") if t]
 
         self.scene = load_scene(scene_path)
-        environment = EngineEnvironment.from_scene(self.scene)
+        try:
+            routing_order(self.scene.tasks, order)
+        except LayoutError as error:
+            raise SceneError("planner parameter", "order", str(error)) from None
+        environment = EngineEnvironment.from_scene(self.scene)  # rebuilt with env_server's settings on its first state
         self.recording = self._open_recording(rrd, environment)
         self.service = RoutingService(
             environment, method=method, model_dir=Path(model_dir) if model_dir else None,
-            episodes=episodes or None, finetune_episodes=finetune, seed=seed, recording=self.recording)
+            episodes=episodes or None, finetune_episodes=finetune, seed=seed, recording=self.recording,
+            register_pipes=register_pipes, order=order)
         self.start_tasks = [self.scene.task(t) for t in tasks if t] or list(self.scene.tasks)
 
         self.routes_pub = self.create_publisher(PipeRoute, TOPIC_ROUTES, latched(100))
@@ -94,11 +108,16 @@ class PlannerNode(Node):
         self.path_pubs: dict[str, object] = {}
         self.jobs: queue.Queue = queue.Queue()
         self.latest_state: ObstacleSet | None = None
+        self.tables: dict[float, PotentialTable] = {}  # the env_server's latest table per diameter (mm)
         self.state_lock = threading.Lock()
         self.synced_once = False
+        self.started = False  # the first state has been reacted to (and route_on_start routed)
+        self.pending: EnvironmentChange | None = None  # changes applied to the mirror, not yet reacted to
+        self.refusal = ""  # why planning is refused (the tables differ from the env_server's); empty = none
         self.goals_in_flight = 0
         group = ReentrantCallbackGroup()
         self.create_subscription(ObstacleSet, TOPIC_OBSTACLES, self._on_state, latched(1), callback_group=group)
+        self.create_subscription(PotentialTable, TOPIC_TABLE, self._on_table, latched(10), callback_group=group)
         self.action = ActionServer(self, RoutePipe, ACTION_ROUTE, execute_callback=self._execute,
                                    goal_callback=self._on_goal,
                                    cancel_callback=lambda handle: CancelResponse.ACCEPT, callback_group=group)
@@ -123,6 +142,10 @@ class PlannerNode(Node):
         with self.state_lock:
             self.latest_state = msg
         self.jobs.put("sync")
+
+    def _on_table(self, msg: PotentialTable) -> None:
+        with self.state_lock:
+            self.tables[round(msg.diameter * MM_PER_M, 6)] = msg
 
     def _on_goal(self, goal) -> GoalResponse:
         """Each goal in flight holds an executor thread until its plan is done: keep some free
@@ -209,6 +232,10 @@ class PlannerNode(Node):
 
     def _route(self, job: RouteJob) -> None:
         self._await_first_state()
+        if self.refusal:
+            job.result = Route(task=job.task.id, method=job.method, scene=self.scene.name,
+                               diameter=job.task.diameter, success=False, message=f"refused: {self.refusal}")
+            return
         handle = job.goal_handle
 
         def feedback(progress) -> None:
@@ -220,19 +247,32 @@ class PlannerNode(Node):
         job.result = self.service.route(job.task, method=job.method, episodes=job.episodes,
                                         training_progress=feedback,
                                         cancel_checker=lambda: handle.is_cancel_requested)
+        self.service.hold_pipe(job.task.id)
+        self._push_pipes()
         job.version = self.service.version
         remembered = self.service.routes.get(job.task.id)
         # The latched topics keep the task's valid route when a goal for it failed or was cancelled;
         # the failure itself goes back as the action's result.
         self.publish(job.result if job.result.success or remembered is None else remembered)
 
-    def _sync(self) -> None:
+    # ----- the environment state ----------------------------------------------------------
+    def _apply_state(self) -> None:
+        """Make the mirror the newest state (with the env_server's table settings), check its tables,
+        and keep what changed for the next re-check."""
         with self.state_lock:
             state, self.latest_state = self.latest_state, None
         if state is None:
             return  # an older queued sync already applied the newest state
+        if state.scene and state.scene != self.scene.name:
+            self._refuse(f"the env_server publishes scene {state.scene!r}, this planner loaded {self.scene.name!r}")
+            return
+        cell_size = messages.table_cell_size_mm(state)
+        if self.service.adopt_cell_size(cell_size):
+            self.get_logger().info(f"tables built like the env_server's: cell size "
+                                   f"{'the pipe diameter' if cell_size is None else f'{cell_size:g} mm'}")
         change = self.service.sync(messages.obstacles_from_msg(state), int(state.version),
                                    messages.pipes_from_msg(state))
+        self.synced_once = True
         self.get_logger().info(f"environment version {state.version}: changed {change.changed_ids or 'nothing'}")
         if self.recording is not None:
             from slpr_env_server import recording
@@ -240,28 +280,119 @@ class PlannerNode(Node):
             recording.log_environment_version(self.recording, self.service.environment, change.changed_ids,
                                               version=int(state.version))
             self.recording.flush(timeout_sec=5.0)
+        self._check_tables(int(state.version))
+        self.pending = change if self.pending is None else self.pending.merge(change)
+
+    def _check_tables(self, version: int) -> None:
+        """Compare each table of the mirror with the one the env_server published for this version."""
+        deadline = time.monotonic() + TABLE_WAIT_S
+        while True:
+            with self.state_lock:
+                tables = dict(self.tables)
+            if tables and min(t.version for t in tables.values()) >= version:
+                break
+            if time.monotonic() > deadline or not rclpy.ok(context=self.context):
+                self.get_logger().warning(f"no potential tables of version {version} from the env_server within "
+                                          f"{TABLE_WAIT_S:.0f} s: tables not checked")
+                return
+            time.sleep(0.01)
+        problems = [messages.table_mismatch(self.service.environment.table(diameter), msg)
+                    for diameter, msg in sorted(tables.items()) if msg.version == version]
+        problems = [p for p in problems if p]
+        if problems:
+            self._refuse(f"version {version}: {'; '.join(problems)}")
+        elif self.refusal:
+            self.get_logger().info(f"tables of version {version} equal the env_server's again: planning resumes")
+            self.refusal = ""
+
+    def _refuse(self, reason: str) -> None:
+        self.refusal = (f"the planner would not plan on the env_server's environment ({reason}); "
+                        "start both nodes with the same scene file")
+        self.get_logger().error(self.refusal)
+
+    def _push_pipes(self) -> bool:
+        """Send the env_server every pipe the mirror holds differently, and wait until its state holds
+        them (applying that state), so the next plan runs on what the env_server published.
+        Whether anything was sent."""
+        updates = self.service.pipe_updates()
+        if not updates:
+            return False
+        for update in updates:
+            self.updates_pub.publish(messages.pipe_update(update.operation, update.pipe_id, update.centerline,
+                                                          update.diameter, self.frame_id))
         if not self.synced_once:
-            self.synced_once = True
+            return True  # no env_server (yet): the mirror alone holds them
+        deadline, seen = time.monotonic() + CONFIRM_WAIT_S, None
+        while time.monotonic() < deadline and rclpy.ok(context=self.context):
+            with self.state_lock:
+                state = self.latest_state
+            if state is not None and state is not seen:
+                seen = state
+                if holds(messages.pipes_from_msg(state), updates):
+                    self._apply_state()
+                    return True
+            time.sleep(0.01)
+        self.get_logger().error(f"the env_server did not confirm {[u.pipe_id for u in updates]} within "
+                                f"{CONFIRM_WAIT_S:.0f} s")
+        return True
+
+    # ----- reacting -----------------------------------------------------------------------
+    def _sync(self) -> None:
+        self._apply_state()
+        if not self.synced_once or self.refusal:
+            return
+        if not self.started:
+            self.started = True
+            self.pending = None  # the first layout is planned on this very state
             if self.route_on_start:
                 self._route_start_tasks()
-            if not change:
-                return
-        for decision in self.service.decide(change).values():
-            self.get_logger().info(f"{decision.task_id}: {decision.action} ({decision.reason})")
-            try:
-                route = self.service.reroute(decision)
-            except Exception as error:  # one planner's crash must not skip the other routes
-                self.get_logger().error(f"{decision.task_id}: re-routing failed: {type(error).__name__}: {error}")
-                continue
-            self.publish(route)
+        self._react()
 
     def _route_start_tasks(self) -> None:
-        for task in self.start_tasks:
-            restored = self.service.restore(task)
-            if restored is not None and self.service.is_restored(task.id):
-                self.get_logger().info(f"{task.id}: restored the saved route (still valid for this environment)")
-            route = restored if restored is not None else self.service.route(task)
-            self.publish(route)
+        result = self.service.route_layout(self.start_tasks, progress=self._on_layout_step)
+        self._push_pipes()
+        self.pending = self.pending or EnvironmentChange(self.service.version)  # judge all on the final layout
+        if result is None:
+            return
+        pair = result.closest_pair
+        closest = "-" if pair is None else f"{pair.first} x {pair.second} {pair.clearance:.1f} mm"
+        self.get_logger().info(f"layout of {len(result.order)} tasks in {result.wall_s:.1f} s, order "
+                               f"{', '.join(result.order)}; closest pipes {closest} (gap {result.pipe_gap:g} mm), "
+                               f"{result.rounds} rip-up rounds")
+        for conflict in result.conflicts:
+            self.get_logger().warning(f"{conflict.task}: {conflict.message}")
+
+    def _react(self) -> None:
+        """Re-check every route after the changes not yet reacted to; publish them all once a round
+        moved no pipe (a round that moved some is checked again on the env_server's new state)."""
+        if self.pending is None:
+            return
+        for _ in range(MAX_REACTIONS):
+            change, self.pending = self.pending, None
+            if change is None or self.refusal:
+                break
+            try:
+                decisions = self.service.react(change, progress=self._on_layout_step)
+            except Exception as error:  # one planner's crash must not stop the re-check of the others
+                self.get_logger().error(f"re-check failed: {type(error).__name__}: {error}")
+                break
+            for decision in decisions:
+                self.get_logger().info(f"{decision.task_id}: {decision.action} ({decision.reason})")
+            if not self._push_pipes():
+                break
+        if self.refusal:
+            return  # nothing is republished for an environment the planner cannot plan on
+        for task_id in self.service.layout_order():
+            self.publish(self.service.results[task_id])
+
+    def _on_layout_step(self, step: LayoutProgress) -> None:
+        if step.route is None:
+            self._push_pipes()  # every pipe placed so far is on the env_server before the next plan
+            self.get_logger().info(f"layout {step.index}/{step.total}: {step.task} ({step.stage})")
+        elif step.stage in KEPT_STAGES:
+            if self.service.is_restored(step.task) and step.stage == "layout":
+                self.get_logger().info(f"{step.task}: restored the saved route (still valid for this environment)")
+            self.publish(step.route)
 
     def publish(self, route: Route) -> None:
         """Record the route, then publish it (PipeRoute, the task's Path, all tubes as markers)."""
@@ -278,20 +409,9 @@ class PlannerNode(Node):
             self.path_pubs[topic] = self.create_publisher(PathMsg, topic, latched(1))
         self.path_pubs[topic].publish(messages.path_msg(route, self.frame_id, stamp))
         self.markers_pub.publish(messages.markers_msg(list(self.service.routes.values()), self.frame_id, stamp))
-        if self.register_pipes and route.success and self.service.routes.get(route.task) is route:
-            self._register_pipe(route.task)
         status = "ok" if route.success else f"FAILED: {route.message}"
         length = f"{route.metrics.length:.1f} mm" if route.metrics else "-"
         self.get_logger().info(f"route {route.task} ({route.method}) v{self.service.version}: {length} {status}")
-
-
-    def _register_pipe(self, task_id: str) -> None:
-        registered = self.service.register_pipe(task_id)
-        if registered is None:
-            return
-        pipe_id, is_new, centerline, diameter = registered
-        operation = ObstacleUpdate.ADD if is_new else ObstacleUpdate.MODIFY
-        self.updates_pub.publish(messages.pipe_update(operation, pipe_id, centerline, diameter, self.frame_id))
 
 
 def main(args: list[str] | None = None) -> None:
