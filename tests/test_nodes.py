@@ -354,6 +354,37 @@ def test_layout_keeps_the_pipes_gap_and_reroutes_around_a_neighbour(tmp_path):
     assert axial_now.length == pytest.approx(axial.length, abs=1e-9), "axial was valid and should have stayed"
 
 
+def test_a_removed_neighbour_pipe_lets_a_route_get_shorter(tmp_path):
+    """Planner B routes crossing around planner A's registered axial pipe; once A is gone and its
+    pipe removed at the env_server, B's crossing could be shorter and is re-routed straight."""
+    from slpr_msgs.msg import ObstacleSet
+
+    from slpr_planner.messages import pipes_from_msg
+
+    with process(node_command("env_server", scene=TWO_PIPES)) as env_server, ros_node("user") as (node, executor):
+        graph = Graph(node, executor)
+        states: list[ObstacleSet] = []
+        node.create_subscription(ObstacleSet, "/slpr/obstacles", lambda m: states.append(m), LATCHED)
+        holds = lambda key: bool(states) and key in pipes_from_msg(states[-1])
+        with process(planner_command(tmp_path / "a", scene=TWO_PIPES, method="bent", route_on_start="true",
+                                     tasks="[axial]")) as planner_a:
+            assert graph.wait(lambda: holds("pipe:axial"), 60.0, env_server, planner_a)
+        with process(planner_command(tmp_path / "b", scene=TWO_PIPES, method="bent", route_on_start="true",
+                                     tasks="[crossing]")) as planner_b:
+            assert graph.wait(lambda: holds("pipe:crossing"), 60.0, env_server, planner_b)
+            around = graph.latest("crossing")
+            assert around.success and around.length > 0.341, around.length  # the straight run is 340 mm
+            removal = ObstacleUpdate(operation=ObstacleUpdate.REMOVE, obstacle=Obstacle(id="pipe:axial"))
+            graph.updates.publish(removal)
+            assert graph.wait(lambda: not holds("pipe:axial") and graph.latest("crossing").length < around.length,
+                              60.0, env_server, planner_b), "crossing did not get shorter"
+            straight_registered = graph.wait(lambda: holds("pipe:crossing") and np.allclose(
+                pipes_from_msg(states[-1])["pipe:crossing"][0][:, 0], 375.0, atol=1e-6), 30.0, env_server, planner_b)
+        shorter = graph.latest("crossing")
+    assert shorter.success and shorter.length == pytest.approx(0.340, abs=1e-6), shorter.length
+    assert straight_registered, "the straight crossing was not registered in place of the detour"
+
+
 def test_planner_refuses_tables_that_differ_from_the_env_servers(tmp_path):
     """A planner whose scene file builds other tables than the env_server's fails goals and says why."""
     import yaml

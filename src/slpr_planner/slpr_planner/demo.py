@@ -149,6 +149,19 @@ def _rows(client: DemoClient, stage: str, version: int, tasks: list[str], since:
     return rows
 
 
+def _bend(row: RouteRow) -> str:
+    if np.isnan(row.min_bend_radius_d):
+        return "-"
+    return "straight" if np.isinf(row.min_bend_radius_d) else f"{row.min_bend_radius_d:.2f}"
+
+
+def _failed(row: RouteRow) -> str:
+    """The rules a failed route breaks; for a search that ended without a route, its error's name."""
+    if row.success or row.failed_rules:
+        return row.failed_rules
+    return row.message.split(":", 1)[0] if ":" in row.message else "no route"
+
+
 def _closest(row: RouteRow) -> str:
     return "-" if not row.closest_pipe or not np.isfinite(row.closest_pipe_mm) else \
         f"{row.closest_pipe_mm:.1f} ({row.closest_pipe})"
@@ -161,8 +174,7 @@ def format_table(rows: list[RouteRow]) -> str:
     body = "".join(
         f"| {r.stage} | {r.version} | {r.task} | {'yes' if r.success else 'NO: ' + r.message[:60]} | "
         f"{r.length_mm:.1f} | {r.violations} | {r.control_points} | {r.min_clearance_mm:.1f} | "
-        f"{'straight' if np.isinf(r.min_bend_radius_d) else f'{r.min_bend_radius_d:.2f}'} | {_closest(r)} | "
-        f"{r.failed_rules} | {r.planning_s:.1f} | {r.wall_s:.1f} |\n"
+        f"{_bend(r)} | {_closest(r)} | {_failed(r)} | {r.planning_s:.1f} | {r.wall_s:.1f} |\n"
         for r in rows)
     return head + body
 

@@ -327,6 +327,8 @@ class RoutingService:
         kept = self._stage in KEPT_STAGES
         route = self._plan(task, method, episodes=self.finetune_episodes if fine_tune else None,
                            from_model=self.task_dir(task.id) if fine_tune else None, save_model=kept)
+        if fine_tune and kept and not route.success:  # the old policy cannot adapt: train anew
+            route = self._plan(task, method, save_model=True)
         if kept and route.success:
             self._save(task, route)  # on disk at once: a planner stopped mid-layout restores it
         return route
@@ -425,7 +427,8 @@ class RoutingService:
             route = self.routes.get(task_id)
             task = self.tasks[task_id]
             if route is None:
-                decisions[task_id] = RerouteDecision(task_id, "fine-tuned", "its last plan failed", False)
+                decisions[task_id] = (RerouteDecision(task_id, "fine-tuned", "its last plan failed", False) if change
+                                      else RerouteDecision(task_id, "kept", "no valid route; nothing changed", False))
                 continue
             rejudged = self._judge(task, route)
             if not rejudged.success:
@@ -451,9 +454,11 @@ class RoutingService:
         if self.register_pipes:
             before = {task_id: route.curve for task_id, route in self.routes.items()}
             order = self.layout_order()
+            # Without a change (only this planner's own pipes confirmed) a failed task would fail again.
+            tasks = [self.tasks[t] for t in order if change or t in self.routes]
             try:
                 result = recheck_layout(self.environment, self._router(), dict(self.routes),
-                                        tasks=list(self.tasks.values()), order=order, progress=self._tracked(progress))
+                                        tasks=tasks, order=[t.id for t in tasks], progress=self._tracked(progress))
             except Exception:  # a planner crashed: an invalid route must not stay a success
                 for decision in decisions.values():
                     if not decision.still_valid and self.routes.pop(decision.task_id, None) is not None:
