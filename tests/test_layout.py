@@ -1,6 +1,7 @@
 """Layout routing: every pipe an obstacle for the next, the routing order, rip-up and re-route,
 conflicts named, re-checking after a change, and `slpr layout` (configs/scenes/test-layout.yaml)."""
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -10,7 +11,7 @@ from slpr_env_server.environment import EngineEnvironment
 from slpr_env_server.pipes import pipe_id
 from slpr_env_server.scene import ObstacleSpec, load_scene
 from slpr_planner.cli import main
-from slpr_planner.layout import (Conflict, LayoutError, PlannerRouter, default_order,
+from slpr_planner.layout import (Conflict, LayoutError, PipePair, PlannerRouter, default_order,
                                  recheck_layout, route_layout, routing_order)
 from slpr_planner.ports import route_curve
 
@@ -47,22 +48,20 @@ def test_the_second_pipe_goes_around_the_first(scene):
     assert result.order == ["axial", "crossing"] and result.success
     first, second = result.routes["axial"], result.routes["crossing"]
     assert first.success and second.success
-    assert second.metrics.length > 350.5  # not its straight port-to-port line
+    assert second.metrics.length > 400.5  # not its straight port-to-port line
     assert wall_gap(first, second) >= PIPE_GAP_MM
     assert result.closest_pair.clearance == pytest.approx(wall_gap(first, second), abs=1.0)
     assert sorted(environment.pipe_ids()) == [pipe_id("axial"), pipe_id("crossing")]
+    too_close = replace(result, closest_pair=PipePair("axial", "crossing", PIPE_GAP_MM - 1.0))
+    assert not too_close.success  # the layout's own measure of the gap also decides
 
 
-def test_an_ompl_layout_is_a_success_only_when_the_gap_holds(scene):
-    """The layout's verdict measures the pipes gap on the final centrelines itself, so a pair
-    closer than the gap fails the layout even where each route's own judgement passed it."""
+def test_an_ompl_layout_keeps_the_gap_too(scene):
     environment = EngineEnvironment.from_scene(scene)
     result = route_layout(environment, PlannerRouter("ompl-bitstar", {"budget_s": 1.0, "seed": 1}),
                           tasks=tasks_of(scene, "axial", "crossing"))
-    routes = result.routes
-    gap_held = wall_gap(routes["axial"], routes["crossing"]) >= PIPE_GAP_MM
-    assert all(route.success for route in routes.values()), [v.message for v in result.verdicts]
-    assert result.success == gap_held
+    assert result.success, [v.message for v in result.verdicts]
+    assert wall_gap(result.routes["axial"], result.routes["crossing"]) >= PIPE_GAP_MM
 
 
 def test_default_order_is_larger_diameter_then_longer_distance(repo):
@@ -88,8 +87,8 @@ def test_an_explicit_order_goes_first_and_decides_who_goes_around(scene):
     result = route_layout(environment, PlannerRouter("bent"),
                           tasks=tasks_of(scene, "axial", "crossing"), order=["crossing"])
     assert result.order == ["crossing", "axial"] and result.success
-    assert result.routes["crossing"].metrics.length == pytest.approx(350.0, abs=0.5)
-    assert result.routes["axial"].metrics.length > 360.5  # now the first one goes around
+    assert result.routes["crossing"].metrics.length == pytest.approx(400.0, abs=0.5)
+    assert result.routes["axial"].metrics.length > 740.5  # now the first one goes around
     assert wall_gap(result.routes["axial"], result.routes["crossing"]) >= PIPE_GAP_MM
 
 
@@ -135,23 +134,36 @@ def test_a_task_with_no_route_even_alone_is_a_conflict_without_pipes(small_scene
     assert pipe_id("walled-in") not in environment.pipe_ids()
 
 
-def test_a_pipe_invalid_after_a_change_is_rerouted_around_its_neighbour(scene):
+def layout_with_change(scene, lug: dict):
+    """The axial + crossing layout (crossing goes around axial), then a box added."""
     environment = EngineEnvironment.from_scene(scene)
     tasks = tasks_of(scene, "axial", "crossing")
-    router = PlannerRouter("bent")
-    before = route_layout(environment, router, tasks=tasks)
-    assert before.success
-    environment.add_obstacle(ObstacleSpec.model_validate(
-        {"id": "lug", "box": {"center": [375.0, 0.0, 130.0], "size": [20.0, 40.0, 20.0]}}))
-    after = recheck_layout(environment, router, before.routes, tasks=tasks)
+    before = route_layout(environment, PlannerRouter("bent"), tasks=tasks)
+    assert before.success and before.routes["crossing"].metrics.length > 400.5
+    environment.add_obstacle(ObstacleSpec.model_validate({"id": "lug", "box": lug}))
+    after = recheck_layout(environment, PlannerRouter("bent"), before.routes, tasks=tasks)
+    return environment, before, after
+
+
+def test_a_pipe_invalid_after_a_change_is_rerouted_around_its_neighbour(scene):
+    lug = {"center": [390.0, 0.0, 200.0], "size": [20.0, 40.0, 20.0]}  # on axial's straight line
+    environment, before, after = layout_with_change(scene, lug)
     axial, crossing = after.routes["axial"], after.routes["crossing"]
+    assert before.routes["axial"] is not axial and axial.metrics.length > 740.5
     assert after.success and axial.success and crossing.success
-    assert axial.metrics.length > before.routes["axial"].metrics.length + 1.0  # around the lug
     assert wall_gap(axial, crossing) >= PIPE_GAP_MM
-    # axial moved off crossing's straight line, so crossing was freed to get shorter
-    assert crossing.metrics.length < before.routes["crossing"].metrics.length - 1.0
-    centreline = environment.pipe(pipe_id("crossing")).centerline
-    assert np.allclose(centreline[[0, -1]], crossing.curve.sample_by_arc_length(5.0)[[0, -1]])
+    assert crossing.metrics.length <= before.routes["crossing"].metrics.length
+    registered = environment.pipe(pipe_id("axial")).centerline
+    assert np.allclose(registered, axial.curve.sample_by_arc_length(5.0))
+
+
+def test_a_pipe_that_goes_away_frees_its_neighbour_to_get_shorter(scene):
+    lug = {"center": [390.0, 0.0, 60.0], "size": [40.0, 40.0, 40.0]}  # over axial's start port
+    environment, before, after = layout_with_change(scene, lug)
+    assert [(c.task, c.blocking) for c in after.conflicts] == [("axial", [])]
+    assert pipe_id("axial") not in environment.pipe_ids()
+    crossing = after.routes["crossing"]
+    assert crossing.success and crossing.metrics.length == pytest.approx(400.0, abs=0.5)
 
 
 def test_cli_writes_every_route_and_the_layout(repo, tmp_path, capsys):

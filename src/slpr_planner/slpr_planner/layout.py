@@ -17,8 +17,9 @@ order.
 Rip-up and re-route: a task that finds no valid route is planned once more on the environment with
 every other pipe lifted (its *probe*). No valid probe: obstacles alone block it, and no rip-up can
 help. Otherwise its blockers are the registered pipes the probe comes within the pipes gap plus one
-table cell of (the table that guides the planners is exact only at cell centres); they are removed,
-the task is routed, then the blockers are re-routed around it in layout order. A pipe that still
+cell diagonal of (`blocker_reach`: the table that guides the planners is evaluated at cell centres,
+so a pipe that close can still close the probe's cells to the planner); they are removed, the task
+is routed, then the blockers are re-routed around it in layout order. A pipe that still
 fails is retried in the next round, up to `max_rounds`; what still fails is reported as a
 `Conflict` naming the pipes that block it.
 
@@ -48,6 +49,7 @@ from slpr_planner.route import Route
 
 CENTRELINE_STEP_MM = 5.0  # registered centreline spacing: chord error 0.08 mm on a 38 mm bend
 CLEARANCE_STEP_MM = 1.0  # centreline samples for pipe-to-pipe clearances (errs high by < 1 mm)
+GAP_TOLERANCE_MM = 0.1  # the judgement measures against the registered 5 mm polyline, not the curve
 DEFAULT_MAX_ROUNDS = 3
 NEIGHBOUR_REACH_MM = 50.0  # a pipe this close (wall to wall) to a moved pipe may get shorter
 SHORTER_BY_MM = 1.0  # a neighbour's new route must be at least this much shorter to replace it
@@ -148,7 +150,8 @@ class LayoutResult:
     @property
     def success(self) -> bool:
         """Every route valid, and no two centrelines measurably closer than the pipes gap."""
-        gap_held = self.closest_pair is None or self.closest_pair.clearance >= self.pipe_gap
+        gap_held = (self.closest_pair is None
+                    or self.closest_pair.clearance >= self.pipe_gap - GAP_TOLERANCE_MM)
         return gap_held and all(v.success for v in self.verdicts)
 
     def to_dict(self) -> dict:
@@ -186,6 +189,16 @@ def pipe_gap(environment: EngineEnvironment) -> float:
     gaps = [rule.gap for rule in environment.scene.rules
             if rule.target == "pipes" and rule.kind == "repulsive"]
     return max(gaps, default=0.0)
+
+
+def blocker_reach(environment: EngineEnvironment, diameter: float) -> float:
+    """Wall-to-wall distance (mm) within which a pipe may block a route of diameter mm on the
+    potential table: the pipes gap plus the diagonal of the table's widest cell (a point is up to
+    half a diagonal from its cell centre, and a conservative zone is widened by another half)."""
+    cell = environment.table(diameter).cell_size
+    layout = environment.layout
+    widest_arc = cell * layout.rho_max / layout.rho_min
+    return pipe_gap(environment) + float(np.sqrt(2.0 * cell * cell + widest_arc * widest_arc))
 
 
 def closest_pairs(routes: dict[str, Route]) -> dict[tuple[str, str], float]:
@@ -372,15 +385,15 @@ class _Layout:
             self.environment.modify_pipe(key, centreline, diameter)
 
     def _blockers(self, task_id: str) -> list[str]:
-        """Task ids of the registered pipes the task's probe route comes within the pipes gap
-        plus one table cell of, in layout order ([] when it has no valid probe)."""
+        """Task ids of the registered pipes the task's probe route comes within `blocker_reach`
+        of, in layout order ([] when it has no valid probe)."""
         if task_id not in self.probes:
             self.probes[task_id] = self._plan(task_id, "probe", self.environment.pipe_ids())
         probe = self.probes[task_id]
         if not probe.success:
             return []
         diameter = self.tasks[task_id].diameter
-        reach = self.gap + self.environment.table(diameter).cell_size
+        reach = blocker_reach(self.environment, diameter)
         points = probe.curve.sample_by_arc_length(CLEARANCE_STEP_MM)
         held = set(self.environment.pipe_ids())
         return [other for other in self.order if other != task_id and pipe_id(other) in held
