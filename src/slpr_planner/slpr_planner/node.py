@@ -219,14 +219,15 @@ class PlannerNode(Node):
     def _await_first_state(self, timeout_s: float = FIRST_STATE_WAIT_S) -> None:
         """Plan on the env_server's environment, not the scene file's: wait for its first state."""
         deadline = time.monotonic() + timeout_s
-        while not self.synced_once and time.monotonic() < deadline and rclpy.ok(context=self.context):
+        while (not (self.synced_once or self.refusal) and time.monotonic() < deadline
+               and rclpy.ok(context=self.context)):
             with self.state_lock:
                 arrived = self.latest_state is not None
             if arrived:
                 self._sync()
             else:
                 time.sleep(0.05)
-        if not self.synced_once:
+        if not (self.synced_once or self.refusal):
             self.get_logger().warning(f"no environment state from env_server after {timeout_s:.0f} s: "
                                       "planning on the scene file's obstacles")
 

@@ -286,7 +286,8 @@ class RoutingService:
         """
         route = self._plan(task, method or self.method, episodes=episodes, from_model=from_model, progress=progress,
                            training_progress=training_progress, cancel_checker=cancel_checker)
-        self._remember(task, route, keep_valid=True)
+        if task.id in self.tasks:  # not for a goal whose method could not even be loaded
+            self._remember(task, route, keep_valid=True)
         return route
 
     def route_layout(self, tasks: list[TaskSpec], progress: Callable[[LayoutProgress], None] | None = None
@@ -295,12 +296,12 @@ class RoutingService:
         that is still valid keeps it. None when pipes are not registered: each task is routed alone."""
         for task in tasks:
             self.tasks[task.id] = task
+        order = [t for t in self.order if t in {task.id for task in tasks}]
         if not self.register_pipes:
-            for task_id in routing_order(tasks, [t for t in self.order if t in {t.id for t in tasks}]):
+            for task_id in routing_order(tasks, order):
                 self._remember(self.tasks[task_id], self._plan_in_layout(self.tasks[task_id]), keep_valid=False)
             return None
-        result = route_layout(self.environment, self._router(), tasks=tasks, order=[t for t in self.order
-                                                                                    if t in {t.id for t in tasks}],
+        result = route_layout(self.environment, self._router(), tasks=tasks, order=order,
                               progress=self._tracked(progress))
         for task_id in result.order:
             self._remember(self.tasks[task_id], result.routes[task_id], keep_valid=False)
