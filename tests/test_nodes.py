@@ -307,8 +307,9 @@ def wall_gap_mm(a: PipeRoute, b: PipeRoute) -> float:
 
 def test_layout_keeps_the_pipes_gap_and_reroutes_around_a_neighbour(tmp_path):
     """Both tasks of two-pipes.yaml routed on start as one layout (bent pipes, env_server with its own
-    cell size): crossing, routed second, keeps the pipes gap from axial's registered pipe; a box
-    then put on crossing's route makes it invalid and it is re-routed, still clear of axial."""
+    cell size): crossing, routed second, keeps the pipes gap from axial's registered pipe (or, if it
+    finds no way around, axial is ripped up and goes around it); a box then put on crossing's route
+    makes it invalid and it is re-routed, still clear of axial."""
     from slpr_msgs.msg import ObstacleSet
 
     from slpr_planner.messages import pipes_from_msg
@@ -332,10 +333,11 @@ def test_layout_keeps_the_pipes_gap_and_reroutes_around_a_neighbour(tmp_path):
         axial, crossing = graph.latest("axial"), graph.latest("crossing")
         assert axial.success and crossing.success, (axial.message, crossing.message)
         assert wall_gap_mm(axial, crossing) >= gap - 0.1, f"pipes {wall_gap_mm(axial, crossing):.1f} mm apart"
-        # Alone, crossing would run straight through axial: the gap is the layout's doing.
-        assert abs(centreline_mm(axial)[:, 1]).max() < 1e-6 and abs(centreline_mm(crossing)[:, 0] - 375.0).max() > 20.0
-        assert crossing.closest_pipe == "axial" and crossing.min_bend_radius_d >= 2.0 - 1e-6
-        assert not list(crossing.failed_rules)
+        # Alone, both would run straight and cross at (375, 0, 200): the gap is the layout's doing.
+        assert axial.length > 0.361 or crossing.length > 0.341, "neither pipe went around the other"
+        for route, other in ((axial, "crossing"), (crossing, "axial")):
+            assert route.closest_pipe == other and route.min_bend_radius_d >= 2.0 - 1e-6
+            assert not list(route.failed_rules)
         pipes = pipes_from_msg(states[-1])
         assert np.allclose(pipes["pipe:crossing"][0][[0, -1]], centreline_mm(crossing)[[0, -1]], atol=1e-6)
 

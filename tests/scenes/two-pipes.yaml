@@ -1,12 +1,13 @@
-# Two-pipe layout for the node tests (the annulus of test-small.yaml: casing 300, nacelle 450,
-# z 0-400). crossing's straight line runs through axial's straight route at (375, 0, 200); the
-# default order routes axial (longer) first, so crossing must keep the pipes gap from it.
+# Two-pipe layout for the node tests: an annulus of casing 300, nacelle 500, z 0-400 (room on both
+# sides of axial for a detour). crossing's straight line runs through axial's straight route at
+# (375, 0, 200); the default order routes axial (longer) first, so crossing must keep the pipes gap
+# from it.
 name: two-pipes
 units: mm
 layout:
   z: [0.0, 400.0]
   casing: [300.0]
-  nacelle: [450.0]
+  nacelle: [500.0]
 obstacles:
   - id: block
     box: {center: [0.0, 360.0, 200.0], size: [120.0, 100.0, 80.0]}
