@@ -148,7 +148,8 @@ class RoutingService:
         self.tasks: dict[str, TaskSpec] = {}
         self.restored: set[str] = set()
         self.methods: dict[str, str] = {}  # the method each task was last planned with
-        self.server_pipes: dict[str, np.ndarray] = {}  # what the env_server holds (or was sent) per pipe id
+        self.server_pipes: dict[str, np.ndarray] = {}  # the centreline the env_server holds (or was sent) per pipe id
+        self.sent: dict[str, np.ndarray] = {}  # the centreline this planner last sent per pipe id
         self._stage = "layout"  # the layout step being planned (from its progress report)
 
     # ----- the environment mirror ---------------------------------------------------------
@@ -158,7 +159,6 @@ class RoutingService:
         if cell_size == self.environment.cell_size:
             return False
         self.environment = EngineEnvironment.from_scene(self.environment.scene, cell_size=cell_size)
-        self.server_pipes = {}
         return True
 
     def sync(self, obstacles: dict[str, tuple[trimesh.Trimesh, bool]], version: int,
@@ -204,9 +204,10 @@ class RoutingService:
     def pipe_updates(self) -> list[PipeUpdate]:
         """What the env_server must apply to hold this planner's pipes as the mirror holds them.
 
-        Compared with what the env_server holds or was already sent, never with the routes alone:
-        a pipe the env_server got from another planner is not sent back, so two planners never
-        update each other in a loop. Each update is counted as sent once returned.
+        A pipe is sent only when the mirror's differs both from what the env_server holds and from
+        what this planner last sent, and removed only when this planner registered it: a pipe of
+        this planner's task that another planner sent is never fought over, so two planners never
+        update each other in a loop. Each update counts as sent once returned.
         """
         if not self.register_pipes:
             return []
@@ -214,15 +215,18 @@ class RoutingService:
         held = set(self.environment.pipe_ids())
         for task_id in self.tasks:
             key = pipe_id(task_id)
-            sent = self.server_pipes.get(key)
+            server, sent = self.server_pipes.get(key), self.sent.get(key)
             if key in held:
-                pipe = self.environment.pipe(key)
-                if not same_centerline(sent, pipe.centerline):
-                    updates.append(PipeUpdate("ADD" if sent is None else "MODIFY", key, pipe.centerline, pipe.diameter))
-                    self.server_pipes[key] = pipe.centerline
+                centerline = self.environment.pipe(key).centerline
+                if not (same_centerline(server, centerline) or same_centerline(sent, centerline)):
+                    updates.append(PipeUpdate("ADD" if server is None else "MODIFY", key, centerline,
+                                              self.environment.pipe(key).diameter))
+                    self.sent[key] = self.server_pipes[key] = centerline
             elif sent is not None:
-                updates.append(PipeUpdate("REMOVE", key))
-                del self.server_pipes[key]
+                del self.sent[key]
+                if server is not None:
+                    updates.append(PipeUpdate("REMOVE", key))
+                    del self.server_pipes[key]
         return updates
 
     def hold_pipe(self, task_id: str) -> None:
