@@ -372,13 +372,16 @@ class PlannerNode(Node):
             change, self.pending = self.pending, None
             if change is None or self.refusal:
                 break
+            decisions = self.service.decide(change)
+            for decision in decisions.values():
+                self.get_logger().info(f"{decision.task_id}: {decision.action} ({decision.reason})")
             try:
-                decisions = self.service.react(change, progress=self._on_layout_step)
-            except Exception as error:  # one planner's crash must not stop the re-check of the others
+                problems = self.service.carry_out(decisions, progress=self._on_layout_step)
+            except Exception as error:  # a planner crashed: the re-check stops, invalid routes go out as failures
                 self.get_logger().error(f"re-check failed: {type(error).__name__}: {error}")
                 break
-            for decision in decisions:
-                self.get_logger().info(f"{decision.task_id}: {decision.action} ({decision.reason})")
+            for problem in problems:
+                self.get_logger().error(problem)
             if not self._push_pipes():
                 break
         if self.refusal:

@@ -450,17 +450,18 @@ class RoutingService:
                 decisions[task_id] = RerouteDecision(task_id, "kept", "still valid", True)
         return decisions
 
-    def react(self, change: EnvironmentChange, progress: Callable[[LayoutProgress], None] | None = None
-              ) -> list[RerouteDecision]:
-        """After a change: re-check every route; the invalid and unrouted tasks re-routed in order with
-        rip-up (layout.recheck_layout, which also lets the neighbours of a pipe it moved get shorter);
-        then each route the change could shorten planned once more. The decisions, in routing order."""
-        decisions = self.decide(change)
+    def carry_out(self, decisions: dict[str, RerouteDecision],
+                  progress: Callable[[LayoutProgress], None] | None = None) -> list[str]:
+        """Act on `decide`'s verdicts: the invalid and unrouted tasks re-routed in order with rip-up
+        (layout.recheck_layout, which judges every route once more and lets the neighbours of a pipe
+        it moved get shorter); then each route the change could shorten planned once more.
+        Returns what went wrong on the way (a planner's crash), one sentence per task."""
+        problems = []
         if self.register_pipes:
             before = {task_id: route.curve for task_id, route in self.routes.items()}
             order = self.layout_order()
-            # Without a change (only this planner's own pipes confirmed) a failed task would fail again.
-            tasks = [self.tasks[t] for t in order if change or t in self.routes]
+            # A failed task is planned again only when the change may have opened a way.
+            tasks = [self.tasks[t] for t in order if t in self.routes or decisions[t].action != "kept"]
             try:
                 result = recheck_layout(self.environment, self._router(), dict(self.routes),
                                         tasks=tasks, order=[t.id for t in tasks], progress=self._tracked(progress))
@@ -486,8 +487,8 @@ class RoutingService:
                                                success=False, message=f"internal error: {type(error).__name__}: "
                                                                       f"{error}"), keep_valid=False)
                     self.hold_pipe(task.id)
-                decision.reason += f"; re-routing failed: {type(error).__name__}: {error}"
-        return list(decisions.values())
+                problems.append(f"{decision.task_id}: re-routing failed: {type(error).__name__}: {error}")
+        return problems
 
     def reroute(self, decision: RerouteDecision, progress: Callable | None = None) -> Route:
         """Carry out one decision; a new plan that is not SHORTER_BY_MM shorter than a still-valid
