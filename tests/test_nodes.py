@@ -396,12 +396,16 @@ def test_planner_refuses_tables_that_differ_from_the_env_servers(tmp_path):
     scene_file = tmp_path / "two-pipes.yaml"
     scene_file.write_text(yaml.safe_dump(other))
     with process(node_command("env_server", scene=TWO_PIPES)) as env_server, \
-            process(planner_command(tmp_path, scene=scene_file)) as planner, ros_node("user") as (node, executor):
+            process(planner_command(tmp_path, scene=scene_file, route_on_start="true",
+                                    tasks="[crossing]")) as planner, ros_node("user") as (node, executor):
         graph = Graph(node, executor)
         route, _ = graph.route_via_action(load_scene(TWO_PIPES).task("axial"), method="bent")
+        assert graph.wait(lambda: graph.latest("crossing") is not None, 20.0, env_server, planner)
         assert env_server.poll() is None and planner.poll() is None
     assert not route.success and route.message.startswith("refused"), route.message
     assert "table" in route.message and "same scene file" in route.message, route.message
+    announced = graph.latest("crossing")  # the layout it would not route says why on /slpr/routes
+    assert not announced.success and announced.message == route.message
 
 
 def test_cancel_a_long_training_goal(tmp_path, env_server):

@@ -114,6 +114,7 @@ class PlannerNode(Node):
         self.started = False  # the first state has been reacted to (and route_on_start routed)
         self.pending: EnvironmentChange | None = None  # changes applied to the mirror, not yet reacted to
         self.refusal = ""  # why planning is refused (the tables differ from the env_server's); empty = none
+        self.announced = ""  # the refusal last published as the start tasks' routes
         self.goals_in_flight = 0
         group = ReentrantCallbackGroup()
         self.create_subscription(ObstacleSet, TOPIC_OBSTACLES, self._on_state, latched(1), callback_group=group)
@@ -340,6 +341,11 @@ class PlannerNode(Node):
     # ----- reacting -----------------------------------------------------------------------
     def _sync(self) -> None:
         self._apply_state()
+        if self.refusal and self.route_on_start and not self.started and self.announced != self.refusal:
+            self.announced = self.refusal  # say on the topics why the layout is not routed
+            for task in self.start_tasks:
+                self.publish(Route(task=task.id, method=self.service.method, scene=self.scene.name,
+                                   diameter=task.diameter, success=False, message=f"refused: {self.refusal}"))
         if not self.synced_once or self.refusal:
             return
         if not self.started:
