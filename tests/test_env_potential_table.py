@@ -57,7 +57,10 @@ def test_cell_centres_query_their_own_cell():
     centres = table.cell_centers()
     inside = table.layout.contains(centres)
     np.testing.assert_allclose(table.query(centres)[inside], table.data.ravel()[inside], atol=1e-6)
-    assert np.array_equal(table.violations(centres)[inside] | table.repulsive.ravel()[inside], table.repulsive.ravel()[inside])
+    violated, repulsive = table.violations(centres)[inside], table.repulsive.ravel()[inside]
+    assert violated[repulsive].all()  # conservative: every repulsive centre is a violation
+    # and at a centre (offset 0) it widens the zones only by the obstacle model's error (4 mm)
+    assert (violated & ~repulsive).sum() < 0.1 * (~repulsive).sum()
 
 
 def test_outside_the_layout_space_is_the_boundary_repulsive_value(small):

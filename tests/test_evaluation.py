@@ -53,11 +53,13 @@ def environment(scene_path):
     return EngineEnvironment.from_scene(load_scene(scene_path), cell_size=CELL)
 
 
-def test_exact_check_catches_a_route_that_grazes_an_obstacle_between_cells(environment):
+def test_a_route_that_grazes_an_obstacle_between_cells_fails_on_table_and_geometry(environment):
     task = environment.scene.task("through-pebble")
     curve = route_curve(task)
     metrics = evaluate_route(environment, task, curve)
-    assert metrics.violation_points == 0 and metrics.table_verdict
+    # every cell centre is > 30 mm from the pebble, yet the conservative table flags the samples
+    # near it (a centre's slack covers less than their offset from it)
+    assert 0 < metrics.violation_points <= 2 * CELL / 5 and not metrics.table_verdict
     assert metrics.min_clearance == pytest.approx(-3.0 - 9.5, abs=0.05)
     assert not metrics.exact_verdict
     route = judged_route(environment, task, curve, "straight")

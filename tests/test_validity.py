@@ -25,6 +25,10 @@ tasks:
     diameter: 19.0
     start: {point: [32.5, 560.0, 100.0], direction: [0.0, 0.0, 1.0]}
     target: {point: [32.5, 560.0, 500.0], direction: [0.0, 0.0, -1.0]}
+  - id: near-box
+    diameter: 19.0
+    start: {point: [-39.5, 560.0, 100.0], direction: [0.0, 0.0, 1.0]}
+    target: {point: [-39.5, 560.0, 500.0], direction: [0.0, 0.0, -1.0]}
   - id: free
     diameter: 19.0
     start: {point: [-480.0, 0.0, 100.0], direction: [0.0, 0.0, 1.0]}
@@ -42,16 +46,20 @@ def environment(tmp_path):
     return EngineEnvironment.from_scene(scene)
 
 
-def test_a_route_3_mm_from_a_box_fails_the_5_mm_gap_although_the_table_calls_it_clean(environment):
+def test_the_gap_is_measured_on_the_mesh_and_the_table_never_decides(environment):
     task = environment.scene.task("beside-box")  # axis 32.5 mm from the box centre: wall 3 mm off its face
     route = judged_route(environment, task, route_curve(task), "straight")
-    assert route.metrics.violation_points == 0 and route.metrics.table_verdict
     assert not route.success and route.metrics.failed_rules == ["clearance"]
     (violation,) = route.violations
     assert violation.rule == "clearance" and violation.detail == "obstacle box"
     assert violation.amount == pytest.approx(2.0, abs=1e-6)
     assert 280.0 - 1.0 <= violation.point[2] <= 320.0 + 1.0  # beside the box's face
     assert violation.arc_length == pytest.approx(violation.point[2] - 100.0, abs=1.0)
+    # 10 mm off the other face: valid on the mesh, although the conservative table flags samples
+    near = environment.scene.task("near-box")
+    route = judged_route(environment, near, route_curve(near), "straight")
+    assert route.success and route.metrics.min_clearance == pytest.approx(10.0, abs=1e-6)
+    assert route.metrics.violation_points > 0 and not route.metrics.table_verdict
 
 
 def test_a_kinked_curve_fails_the_bend_rule_at_the_kink(environment):

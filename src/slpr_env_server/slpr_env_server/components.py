@@ -30,6 +30,7 @@ class ExternalComponent:
     attractive: bool = False
     bounds: CylindricalBounds
     margin: float = 0.0  # mm the EC's surface may extend beyond ``bounds`` (a pipe's radius)
+    distance_error: float = 0.0  # mm ``distance`` may exceed the exact distance to the surface
 
     def distance(self, points: np.ndarray, cutoff: float = np.inf) -> np.ndarray:
         """(N,3) xyz mm -> (N,) distance from the points to the EC's surface, <= 0 inside; exact below cutoff."""

@@ -37,6 +37,7 @@ class Obstacle(ExternalComponent):
         self.id = obstacle_id
         self.mesh = mesh
         self.attractive = attractive
+        self.distance_error = float(sample_spacing)  # the high-side bound above
         count = max(64, math.ceil(mesh.area / sample_spacing**2))
         # Fixed seed: the same obstacle always gives the same cloud, so rebuilds are reproducible.
         samples, _ = trimesh.sample.sample_surface(mesh, count, seed=0)

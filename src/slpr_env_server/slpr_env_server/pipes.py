@@ -44,6 +44,7 @@ class RoutedPipe(ExternalComponent):
         zrt = to_cylindrical(self.samples)
         start, width = theta_span(zrt[:, 2])
         self.margin = 0.5 * self.diameter
+        self.distance_error = 0.5 * CENTERLINE_SPACING
         self.bounds = CylindricalBounds(zrt[:, 0].min(), zrt[:, 0].max(), zrt[:, 1].min(), zrt[:, 1].max(), start, width)
 
     def distance(self, points: np.ndarray, cutoff: float = np.inf) -> np.ndarray:

@@ -10,13 +10,19 @@ What is stored per cell, at its centre:
 - the summed fields of every EC (obstacles, routed pipes) within its reach, and a separate
   boolean "in a repulsive zone" grid, so a violation never depends on sums cancelling;
 - ``data``: the total potential (ECs plus boundary rules; ``outside_value`` where the centre lies
-  outside the layout space), float32 [n_z, n_rho, n_theta], for visualisation and ``max_potential``.
+  outside the layout space), float32 [n_z, n_rho, n_theta], for visualisation and ``max_potential``;
+- the repulsive slack at the centre: over every EC and repulsive rule, the least (clearance - gap
+  - the EC model's distance error) in mm.
 
 ``query`` and ``violations`` add the boundary rules (casing, nacelle, layout) analytically at
 the query point rather than at the cell centre, so the boundary's repulsive zone is exact even
-in cells the casing cuts through. EC fields are evaluated at the cell centre: the clearance a
-point sees differs from its cell centre's by at most half the cell diagonal (plus the obstacle
-model's own error, see obstacles.py). Each EC's field lives only in its influence box, so adding,
+in cells the casing cuts through. EC fields are evaluated at the cell centre. ``violations`` is
+nevertheless conservative: distance is 1-Lipschitz, so a point p of a cell with centre c keeps
+at least the centre's clearance minus |p - c|, and p counts as a violation wherever the centre's
+slack is below |p - c| (the EC model's own error, ``distance_error``, is in the slack). A point
+the table calls clean is clean on the EC models; only points in the cells right at a zone's
+edge pay (by how far they are from their centre), not whole cells. ``repulsive`` (rays, graphs)
+stays the cell-centre verdict. Each EC's field lives only in its influence box, so adding,
 modifying or removing one EC recomputes only those cells, with the same arithmetic in the same
 order as a full build: the result equals a rebuild bit for bit.
 """
@@ -53,6 +59,7 @@ class ComponentField:
     cells: np.ndarray
     potential: np.ndarray
     repulsive: np.ndarray
+    slack: np.ndarray
 
 
 def ray_directions(points: np.ndarray) -> np.ndarray:
@@ -117,6 +124,8 @@ class PotentialTable:
         size = n_z * n_rho * n_theta
         self._ec_potential = np.zeros(size)
         self._ec_repulsive = np.zeros(size, dtype=bool)
+        self._ec_slack = np.full(size, np.inf)
+        self._centre_xyz: np.ndarray | None = None  # built on the first violation query
         self._data = np.zeros(size, dtype=np.float32)
         self._impassable = np.zeros(size, dtype=bool)
         self._runs: np.ndarray | None = None  # caches of rays(): see _free_runs, _padded_impassable
@@ -182,17 +191,25 @@ class PotentialTable:
         flat, inside, boundary_potential, _ = self._lookup(points)
         return np.where(inside, self._ec_potential[flat] + boundary_potential, self.outside_value)
 
+    def _ec_violated(self, points: np.ndarray, flat: np.ndarray) -> np.ndarray:
+        """Conservative EC verdict: the centre's slack does not cover the point's offset from it."""
+        if self._centre_xyz is None:
+            self._centre_xyz = self.cell_centers()
+        offset = np.linalg.norm(np.asarray(points, dtype=float) - self._centre_xyz[flat], axis=1)
+        return self._ec_slack[flat] < offset
+
     def violations(self, points: np.ndarray) -> np.ndarray:
-        """(N,3) xyz mm -> (N,) bool: in any repulsive zone, or outside the layout space."""
+        """(N,3) xyz mm -> (N,) bool: possibly in any repulsive zone (conservative, see the module
+        docstring), or outside the layout space."""
         flat, inside, _, boundary_repulsive = self._lookup(points)
-        return ~inside | boundary_repulsive | self._ec_repulsive[flat]
+        return ~inside | boundary_repulsive | self._ec_violated(points, flat)
 
     def sample(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(query(points), violations(points))`` from one lookup: what the RL step and the
         evaluation need for every curve sample."""
         flat, inside, boundary_potential, boundary_repulsive = self._lookup(points)
         potential = np.where(inside, self._ec_potential[flat] + boundary_potential, self.outside_value)
-        return potential, ~inside | boundary_repulsive | self._ec_repulsive[flat]
+        return potential, ~inside | boundary_repulsive | self._ec_violated(points, flat)
 
     def rays(self, points: np.ndarray, step: float | None = None) -> np.ndarray:
         """(N,3) xyz mm -> (N,10) mm distance to the nearest impassable cell along ``ray_directions``.
@@ -313,9 +330,14 @@ class PotentialTable:
 
     def _component_field(self, component: ExternalComponent) -> ComponentField:
         reach = self.rules.component_reach(component)
-        empty = ComponentField(np.zeros(0, np.int64), np.zeros(0), np.zeros(0, bool))
+        empty = ComponentField(np.zeros(0, np.int64), np.zeros(0), np.zeros(0, bool), np.zeros(0))
         if reach <= 0.0:
             return empty
+        # the farthest a point is from its cell's centre: half the widest cell's arc, and 1.5
+        # cells in z and rho (a partial last cell is clamped onto the full one before it)
+        s = self.cell_size
+        widest = math.sqrt(4.5 * s * s + (0.5 * self.layout.rho_max * self.theta_step) ** 2)
+        reach += widest + component.distance_error
         cells = self._influence_cells(component, reach + component.margin)
         if len(cells) == 0:
             return empty
@@ -323,8 +345,9 @@ class PotentialTable:
         xyz = np.column_stack([zrt[:, 1] * np.cos(zrt[:, 2]), zrt[:, 1] * np.sin(zrt[:, 2]), zrt[:, 0]])
         distance = component.distance(xyz, cutoff=reach)
         potential, repulsive = self.rules.component_field(component, distance)
-        keep = (potential != 0.0) | repulsive
-        return ComponentField(cells[keep], potential[keep], repulsive[keep])
+        slack = self.rules.component_slack(component, distance) - component.distance_error
+        keep = (potential != 0.0) | repulsive | (slack < widest)
+        return ComponentField(cells[keep], potential[keep], repulsive[keep], slack[keep])
 
     def set_component(self, component: ExternalComponent) -> None:
         """Add an EC (appended) or replace the EC of the same id (in place); recomputes its cells only."""
@@ -346,19 +369,24 @@ class PotentialTable:
         if region is None:
             self._ec_potential[:] = 0.0
             self._ec_repulsive[:] = False
+            self._ec_slack[:] = np.inf
             for component_id in self._order:
                 f = self._fields[component_id]
                 self._ec_potential[f.cells] += f.potential
                 self._ec_repulsive[f.cells] |= f.repulsive
+                self._ec_slack[f.cells] = np.minimum(self._ec_slack[f.cells], f.slack)
             region = slice(None)
         elif len(region):
             self._ec_potential[region] = 0.0
             self._ec_repulsive[region] = False
+            self._ec_slack[region] = np.inf
             for component_id in self._order:
                 f = self._fields[component_id]
                 sel = np.isin(f.cells, region, assume_unique=True)
-                self._ec_potential[f.cells[sel]] += f.potential[sel]
-                self._ec_repulsive[f.cells[sel]] |= f.repulsive[sel]
+                cells = f.cells[sel]
+                self._ec_potential[cells] += f.potential[sel]
+                self._ec_repulsive[cells] |= f.repulsive[sel]
+                self._ec_slack[cells] = np.minimum(self._ec_slack[cells], f.slack[sel])
         inside = self._centre_inside[region]
         self._data[region] = np.where(
             inside, self._ec_potential[region] + self._boundary_potential[region], self.outside_value

@@ -147,6 +147,16 @@ class RuleSet:
             repulsive |= zone
         return total, repulsive
 
+    def component_slack(self, component: ExternalComponent, distance: np.ndarray) -> np.ndarray:
+        """EC distance (N,) mm -> (N,) mm by which the tightest repulsive rule selecting the EC is
+        kept (clearance - gap; negative: broken; inf when no repulsive rule selects it)."""
+        clearance = distance - 0.5 * self.diameter
+        slack = np.full(len(distance), np.inf)
+        for rule in self.rules_for(component):
+            if rule.repulsive:
+                slack = np.minimum(slack, clearance - rule.spec.gap)
+        return slack
+
     def boundary_field(self, distances: BoundaryDistances) -> tuple[np.ndarray, np.ndarray]:
         """Analytic boundary potential at the points of ``distances`` -> (potential (N,), repulsive (N,) bool)."""
         total = np.zeros(np.shape(distances.z))

@@ -87,11 +87,7 @@ def check_route(environment, task, curve: NurbsCurve) -> Verdict:
 
     surfaces = _surface_clearances(environment, samples)
     pipes = _pipe_clearances(environment, task, samples)
-    for name, target, gap in _gap_rules(environment.scene.rules):
-        for detail, clearance in _selected(target, surfaces, pipes, environment):
-            violation = samples.violation(name, clearance - gap, detail)
-            if violation is not None:
-                violations.append(violation)
+    violations += _gap_violations(environment, task, samples)
 
     kappa = curve.curvature(u)
     worst = int(np.argmax(kappa))
@@ -122,6 +118,34 @@ def check_route(environment, task, curve: NurbsCurve) -> Verdict:
     return Verdict(violations, float(boundary[nearest].min()), nearest, min_radius, straights[0],
                    straights[1], closest_pipe, closest_clearance,
                    list(dict.fromkeys(v.rule for v in violations)))
+
+
+def port_straight_violations(environment, task) -> dict[str, list[RuleViolation]]:
+    """The gap rules broken on each port's straight ("start", "target"): the fixed part of every
+    route of the task (the port-straight rule's length along the port axis), so no search can
+    mend them. Arc lengths are measured from that port."""
+    straight = environment.manufacturing(task).port_straight_mm
+    d = np.linspace(0.0, straight, max(int(np.ceil(straight / EXACT_STEP_MM)), 1) + 1)
+    out = {}
+    for end in ("start", "target"):
+        port = getattr(task, end)
+        direction = np.asarray(port.direction, float)
+        points = np.asarray(port.point, float) + d[:, None] * direction / np.linalg.norm(direction)
+        samples = _Samples(points, d, task.diameter / 2)
+        out[end] = _gap_violations(environment, task, samples)
+    return out
+
+
+def _gap_violations(environment, task, samples: _Samples) -> list[RuleViolation]:
+    surfaces = _surface_clearances(environment, samples)
+    pipes = _pipe_clearances(environment, task, samples)
+    found = []
+    for name, target, gap in _gap_rules(environment.scene.rules):
+        for detail, clearance in _selected(target, surfaces, pipes, environment):
+            violation = samples.violation(name, clearance - gap, detail)
+            if violation is not None:
+                found.append(violation)
+    return found
 
 
 def _gap_rules(specs) -> list[tuple[str, str, float]]:

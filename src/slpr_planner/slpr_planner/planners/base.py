@@ -93,20 +93,19 @@ def get_planner(name: str, **config) -> Planner:
 
 
 def check_ports(task, environment) -> None:
-    """StartOccupied / GoalOccupied when a port's straight (the port-straight rule) is in a repulsive zone.
+    """StartOccupied / GoalOccupied when a port's straight (the port-straight rule's length along
+    the port axis) breaks a gap on the real geometry (`validity.port_straight_violations`).
 
-    Every route of every method contains both stubs, so no search can make such a task valid;
-    planners call this first to fail fast with the reason instead of searching in vain.
+    Every route of every method contains both straights, so no search can make such a task
+    valid; planners call this first to fail fast with the reason instead of searching in vain.
     """
-    table = environment.table(task.diameter)
-    straight = environment.manufacturing(task).port_straight_mm
-    t = np.linspace(0.0, straight, max(int(np.ceil(straight / 5.0)), 1) + 1)[:, None]
-    for port, error, name in ((task.start, StartOccupied, "start"), (task.target, GoalOccupied, "target")):
-        direction = np.asarray(port.direction, float)
-        samples = np.asarray(port.point, float) + t * direction / np.linalg.norm(direction)
-        if table.violations(samples).any():
-            raise error(f"the {name} port of {task.id} or its straight ({straight:.0f} mm along the "
-                        f"port axis) lies in a repulsive zone of the scene's rules")
+    from slpr_planner.validity import port_straight_violations
+
+    broken = port_straight_violations(environment, task)
+    for end, error in (("start", StartOccupied), ("target", GoalOccupied)):
+        if broken[end]:
+            raise error(f"the {end} port straight of {task.id} breaks "
+                        + "; ".join(v.describe() for v in broken[end]))
 
 
 def run_planner(planner: Planner, task, environment, *, scenario: str | None = None,
