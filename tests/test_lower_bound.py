@@ -45,9 +45,12 @@ def test_free_line_gives_the_straight_distance(environment):
     assert length_lower_bound(environment, task) == pytest.approx(_straight(task), abs=1e-9)
 
 
-def test_obstacle_on_the_line_raises_the_bound(environment):
-    task = environment.scene.task("around-block")
-    assert length_lower_bound(environment, task) > _straight(task) + 0.5  # the block is 80 mm wide
+def test_obstacle_on_the_line_raises_the_bound(repo):
+    # pipe-5 of the default scene: its straight line crosses the fuel pump (test-small's block is
+    # too small against 19 mm cells for the bound's shrunken obstacles to cut the line)
+    environment = EngineEnvironment.from_scene(load_scene(repo / "configs/scenes/engine-default.yaml"))
+    task = environment.scene.task("pipe-5")
+    assert length_lower_bound(environment, task) > _straight(task) + 20.0
 
 
 @pytest.mark.parametrize("method, options", [("straight", {}),

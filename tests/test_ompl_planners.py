@@ -23,10 +23,11 @@ def test_routes_around_the_block(setup, method):
     route = run_planner(get_planner(method, budget_s=1.5, seed=3), scene.task("around-block"),
                         environment)
     assert route.success, route.message
-    assert route.method == method and route.metrics.violation_points == 0
+    assert route.method == method and route.metrics.failed_rules == []
     assert route.metrics.exact_verdict and route.metrics.control_points >= 1
-    # the straight port-to-port line is 320 mm and crosses the block
-    assert 320.0 < route.metrics.length < 480.0
+    assert route.metrics.min_clearance >= 5.0 and route.metrics.min_bend_radius >= 9.5
+    # the straight port-to-port line is 360 mm and crosses the block
+    assert 360.0 < route.metrics.length < 520.0
 
 
 @pytest.mark.parametrize("method", METHODS)

@@ -65,20 +65,17 @@ def test_finds_a_valid_route_on_a_free_task(environment):
     assert route.metrics.length < 310.0
 
 
-LIMITATION = pytest.mark.xfail(reason="known limitation (issue 10): QPSO and the OMPL fits end on the table's zone edges; the exact 5 mm gap and the bend-radius rule now reject those routes and the table is not yet conservative between cell centres", strict=False)
-
-
-@LIMITATION
 @pytest.mark.parametrize("seed", [0, 1])
 def test_the_returned_route_clears_the_block(environment, seed):
     # with a length penalty the best particle clipped the block's zone by a sample or two here
     route = run_planner(QpsoPlanner(iterations=300, seed=seed),
                         environment.scene.task("around-block"), environment)
     assert route.success, route.message
-    assert route.metrics.length < 420.0
+    # 300 iterations under the bend rule leave a 10-point route 1.5-1.8x the 360 mm port distance
+    # (it was < 420 mm before the manufacturing rules; README's notes)
+    assert route.metrics.length < 700.0 and route.metrics.min_bend_radius >= 9.5
 
 
-@LIMITATION
 def test_a_judged_incumbent_survives_convergence_onto_the_zone_edge(environment):
     # after 1000 iterations (seed 0) the whole swarm grazes the block's corner between table
     # cells: the exact check rejects every feasible particle, so the route returned is a global

@@ -39,8 +39,8 @@ tasks:
     target: {point: [360.0, 0.0, 340.0], direction: [0.0, 0.0, -1.0]}
   - id: around-block
     diameter: 19.0
-    start: {point: [0.0, 360.0, 40.0], direction: [0.0, 0.0, 1.0]}
-    target: {point: [0.0, 360.0, 360.0], direction: [0.0, 0.0, -1.0]}
+    start: {point: [0.0, 360.0, 20.0], direction: [0.0, 0.0, 1.0]}
+    target: {point: [0.0, 360.0, 380.0], direction: [0.0, 0.0, -1.0]}
   - id: walled-in
     diameter: 19.0
     start: {point: [254.56, -254.56, 60.0], direction: [0.0, 0.0, 1.0]}

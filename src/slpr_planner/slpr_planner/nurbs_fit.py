@@ -13,12 +13,11 @@ need their path turned into the route every method is judged by: the clamped cub
 3. Reduce: greedily drop the control point whose removal gives the shortest still-valid route,
    until no removal keeps it valid ("as few control points as keep it valid").
 4. Shape: when every gap holds but a bend is tighter than the bend-radius rule, the shared
-   polish (``slpr_planner.polish``) bends it open under the validity gate.
+   polish (``slpr_planner.polish``) bends it open under the validity gate, from the fewest
+   points of step 3 back to up to `SHAPE_TRIES` larger sets.
 
-Validity while fitting is the judgement's: the table's verdict on the 5 mm samples, then, for
-table-clean curves, the exact mesh check (the table's cells are a pipe diameter wide, so a clean
-table verdict is necessary, not sufficient); the result is judged with
-``evaluation.judged_route``.
+Validity while fitting is the judgement's (`validity.check_route`, the real geometry); the
+result is judged with ``evaluation.judged_route``.
 """
 from __future__ import annotations
 
@@ -33,6 +32,8 @@ from slpr_planner.polish import polish_route
 from slpr_planner.rl.config import PolishConfig
 from slpr_planner.route import Route
 from slpr_planner.validity import check_route
+
+SHAPE_TRIES = 3  # reduced control sets tried for shaping, fewest points first
 
 
 @dataclass
@@ -51,16 +52,12 @@ def table_valid(table, task, free_points: np.ndarray, straight_mm: float | None 
 
 
 def route_faults(environment, task, free_points: np.ndarray) -> np.ndarray:
-    """Where the route over free_points (k, 3) breaks a gap, (F, 3) mm: its table violation
-    samples, else the worst point of each gap rule `check_route` finds broken; empty (0, 3)
-    when every gap holds. The exact check runs only on table-clean routes (it is the expensive
-    one). The bend and straight rules are not faults to repair here: refining the polygon only
+    """Where the route over free_points (k, 3) breaks a gap on the real geometry, (F, 3) mm: the
+    worst point of each gap rule `check_route` finds broken; empty (0, 3) when every gap holds.
+    Not the table's samples: its conservative zones would flag corners that clear the meshes.
+    The bend and straight rules are not faults to repair here: refining the polygon only
     sharpens its bends (the shaping polish meets them)."""
     curve = route_curve(task, free_points, straight_mm=environment.manufacturing(task).port_straight_mm)
-    samples = curve.sample_by_arc_length(SAMPLE_STEP_MM)
-    bad = environment.table(task.diameter).violations(samples)
-    if bad.any():
-        return samples[bad]
     rules = environment.manufacturing(task)
     shape_rules = {rules.bend_radius_rule, rules.port_straight_rule, "ports"}
     faults = [v.point for v in check_route(environment, task, curve).violations if v.rule not in shape_rules]
@@ -128,11 +125,16 @@ def fit_route(environment, task, polyline: np.ndarray, method: str) -> FitResult
     if free is None:
         return None
     straight = environment.manufacturing(task).port_straight_mm
-    free = reduce(task, free, lambda f: not len(route_faults(environment, task, f)), straight)[-1]
-    route = judged_route(environment, task, route_curve(task, free, straight_mm=straight), method,
-                         free_control_points=len(free))
-    if not route.success:  # every gap holds: shape it for the bend rule (and shorten it)
-        polished = polish_route(environment, task, free, config=PolishConfig(drop_points=False),
-                                method=method)
-        route, free = polished.route, polished.free_points
-    return FitResult(route, free, len(polyline)) if route.success else None
+    history = reduce(task, free, lambda f: not len(route_faults(environment, task, f)), straight)
+    # every set in the history keeps every gap; the fewest points that can also be shaped to the
+    # bend rule win (fewer points bend more sharply, so walk back to more of them)
+    for free in history[::-1][:SHAPE_TRIES]:
+        route = judged_route(environment, task, route_curve(task, free, straight_mm=straight), method,
+                             free_control_points=len(free))
+        if not route.success:
+            polished = polish_route(environment, task, free, config=PolishConfig(drop_points=False),
+                                    method=method)
+            route, free = polished.route, polished.free_points
+        if route.success:
+            return FitResult(route, free, len(polyline))
+    return None

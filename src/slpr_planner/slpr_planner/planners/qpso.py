@@ -17,6 +17,7 @@ once for the whole swarm (one basis matrix, nurbs.basis_matrix):
 
     violation_mm = length of the polyline pieces with an end in a repulsive zone
                    + 5 mm x the judgement's 5 mm arc-length samples in one (table.violations)
+                   + the bend excess past the bend-radius rule (rewards.bend_excess, mm)
     objective_mm = length_mm - potential_weight * mean_potential
 
 0 violation_mm means feasible. The dense samples (about 1 mm apart) grade the violation; the
@@ -37,13 +38,14 @@ Initialisation: one particle exactly on the straight line P_1 -> P_{t-2}, most a
 Gaussian noise of `noise` x the annulus thickness, `arc_particles` along the shorter arc at the
 layout space's mean radius (z linear) with the same noise.
 
-Result: the shared evaluation (the table check and the exact mesh check) is the final gate. The
+Result: the shared judgement (`validity.check_route`) is the final gate. The
 feasible personal bests, best first (at most `CANDIDATES`), are judged at the end and the first
 that passes is returned. The table's cells are a pipe diameter wide, so a converged swarm can
 hug a zone's edge where it leaves an obstacle's corner uncovered and every candidate fails the
 exact check; hence every `judge_every` iterations a new feasible global best is judged too, and
-the best one that passed is returned when no final candidate does. Deviations from the paper:
-the figures, rules and judgements above (the paper gives no fitness).
+the best one that passed is returned when no final candidate does. Then the shared polish
+(`slpr_planner.polish`) shortens it and holds the bend rule. Deviations from the paper: the
+figures, rules, judgements and the polish above (the paper gives no fitness).
 """
 from __future__ import annotations
 
@@ -57,6 +59,7 @@ from slpr_planner.planners.base import (NoValidRouteFound, PlannerTimedOut, Plan
                                         check_ports, register_planner)
 from slpr_planner.ports import PORT_POINTS, STUB_POINTS, port_control_points, route_curve, stub_entry
 from slpr_planner.polish import polish_route
+from slpr_planner.rl import rewards
 from slpr_planner.rl.config import PolishConfig
 from slpr_planner.route import Route
 
@@ -69,8 +72,9 @@ class RouteFitness:
     """Violation and objective of a whole swarm at once; see the module docstring."""
 
     def __init__(self, task, table, control_points: int, potential_weight: float,
-                 straight_mm: float | None = None) -> None:
+                 straight_mm: float | None = None, min_bend_radius_mm: float = 0.0) -> None:
         self.start3, self.end3 = port_control_points(task, straight_mm)
+        self.min_bend_radius_mm = float(min_bend_radius_mm)
         n = control_points + PORT_POINTS
         self.basis = basis_matrix(clamped_uniform_knots(n), 3, np.linspace(0.0, 1.0, CURVE_SAMPLES))
         self.table = table
@@ -99,6 +103,10 @@ class RouteFitness:
                         real).sum(axis=1)
         violation = (pieces * (bad[:, :-1] | bad[:, 1:])).sum(axis=1) + \
             SAMPLE_STEP_MM * bad_stations
+        if self.min_bend_radius_mm > 0.0:
+            rows = np.arange(len(samples))
+            violation = violation - rewards.bend_excess(
+                samples, rows, len(samples), np.full(len(samples), self.min_bend_radius_mm))
         mean_potential = (pieces * (potential[:, :-1] + potential[:, 1:]) / 2).sum(axis=1) / \
             np.maximum(length, 1e-9)
         return violation, length - self.potential_weight * mean_potential
@@ -195,9 +203,10 @@ class QpsoPlanner:
         check_ports(task, environment)
         rng = np.random.default_rng(self.seed)
         layout = environment.layout
-        straight = environment.manufacturing(task).port_straight_mm
+        rules = environment.manufacturing(task)
+        straight = rules.port_straight_mm
         fitness = RouteFitness(task, environment.table(task.diameter), self.control_points,
-                               self.potential_weight, straight)
+                               self.potential_weight, straight, rules.min_bend_radius_mm)
         x, w = initial_swarm(task, layout, self.swarm, self.control_points, self.arc_particles,
                              self.noise, rng, straight)
         lo = np.array([-layout.rho_max, -layout.rho_max, layout.z_min])
@@ -248,11 +257,19 @@ class QpsoPlanner:
                 incumbent = route
                 break
             first = first or route
-        if incumbent is None and candidates.size:  # shape the best feasible particle to the rules
-            i = candidates[0]
-            shaped = polish_route(environment, task, best_x[i], best_w[i],
-                                  config=PolishConfig(drop_points=False), method=self.name).route
-            incumbent = shaped if shaped.success else None
+        # the shared polish shapes the result to the rules and shortens it (beyond the paper):
+        # the incumbent, else the best feasible particle, which may break only the bend rule
+        start = None
+        if incumbent is not None:
+            cp, cw = incumbent.curve.control_points, incumbent.curve.weights
+            start = (cp[STUB_POINTS:-STUB_POINTS], cw[STUB_POINTS:-STUB_POINTS])
+        elif candidates.size:
+            start = (best_x[candidates[0]], best_w[candidates[0]])
+        if start is not None:
+            shaped = polish_route(environment, task, *start, config=PolishConfig(drop_points=False),
+                                  method=self.name).route
+            if shaped.success and (incumbent is None or shaped.metrics.length < incumbent.metrics.length):
+                incumbent = shaped
         if incumbent is not None:
             incumbent.metrics.time_s = time.perf_counter() - started
             return incumbent
