@@ -373,7 +373,8 @@ def test_a_removed_neighbour_pipe_lets_a_route_get_shorter(tmp_path):
             assert graph.wait(lambda: holds("pipe:axial"), 60.0, env_server, planner_a)
         with process(planner_command(tmp_path / "b", scene=TWO_PIPES, method="bent", route_on_start="true",
                                      tasks="[crossing]")) as planner_b:
-            assert graph.wait(lambda: holds("pipe:crossing"), 60.0, env_server, planner_b)
+            assert graph.wait(lambda: holds("pipe:crossing") and graph.latest("crossing") is not None, 60.0,
+                              env_server, planner_b)
             around = graph.latest("crossing")
             assert around.success and around.length > 0.341, around.length  # the straight run is 340 mm
             removal = ObstacleUpdate(operation=ObstacleUpdate.REMOVE, obstacle=Obstacle(id="pipe:axial"))
