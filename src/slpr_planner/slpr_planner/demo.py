@@ -5,7 +5,9 @@ planner has routed every task as one layout and the env_server holds each valid 
 publishes each scenario of the scene as ObstacleUpdate messages (as a user would), waits until
 the layout has settled again on the new environment, and writes a results table (per task and
 environment version: length, violations, control points, bend radius, closest other pipe, the
-rules a route breaks, time, success as judged by the planner's one validity check).
+rules a route breaks, time, success as judged by the planner's one validity check), with one line
+per version: how many routes are valid and the closest pair of pipes, measured here from the
+published centrelines against the scene's pipes gap.
 """
 
 from __future__ import annotations
@@ -27,8 +29,12 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from slpr_msgs.msg import EnvironmentEvent, Obstacle, ObstacleSet, ObstacleUpdate, PipeRoute
 
+from scipy.spatial import cKDTree
+
 from slpr_env_server.messages import scenario_updates
+from slpr_env_server.pipes import PIPE_PREFIX
 from slpr_env_server.scene import load_scene
+from slpr_planner.nurbs import NurbsCurve
 
 MM_PER_M = 1000.0
 ON_ROUTE_MM = 0.5  # a registered pipe lies on its route: every centreline point this close to the route's path
@@ -167,6 +173,30 @@ def _closest(row: RouteRow) -> str:
         f"{row.closest_pipe_mm:.1f} ({row.closest_pipe})"
 
 
+def _axis_mm(route: PipeRoute, step_mm: float = 1.0) -> np.ndarray:
+    """The published NURBS centreline sampled every step_mm (mm)."""
+    curve = NurbsCurve(route.degree, list(route.knots), _xyz_mm(route.control_points), list(route.weights))
+    return curve.sample_by_arc_length(step_mm)
+
+
+def layout_summary(stage: str, version: int, routes: list[PipeRoute], gap_mm: float) -> str:
+    """One line per environment version: valid routes, and the closest pair of valid pipes measured
+    here from the published centrelines (1 mm samples, wall to wall), against the pipes gap."""
+    valid = [r for r in routes if r.success]
+    axes = {r.task_id: (_axis_mm(r), r.diameter * MM_PER_M) for r in valid}
+    closest = None
+    for i, a in enumerate(valid):
+        for b in valid[i + 1:]:
+            (pa, da), (pb, db) = axes[a.task_id], axes[b.task_id]
+            clearance = float(cKDTree(pb).query(pa)[0].min() - 0.5 * (da + db))
+            if closest is None or clearance < closest[2]:
+                closest = (a.task_id, b.task_id, clearance)
+    pair = "no two valid pipes" if closest is None else (
+        f"closest pipes {closest[0]} x {closest[1]} {closest[2]:.1f} mm apart "
+        f"({'holds' if closest[2] >= gap_mm - 0.1 else 'BREAKS'} the {gap_mm:g} mm pipes gap)")
+    return f"- {stage} (v{version}): {len(valid)}/{len(routes)} routes valid; {pair}"
+
+
 def format_table(rows: list[RouteRow]) -> str:
     head = "| stage | env version | task | success | length (mm) | violations | free control points | " \
            "min clearance (mm) | min bend radius / D | closest other pipe (mm) | failed rule | planning (s) | " \
@@ -200,13 +230,19 @@ def run_demo(scene_path: Path, out_dir: Path, tasks: list[str] | None = None, ep
     children = [env_server, planner]
     client = DemoClient()
     rows: list[RouteRow] = []
+    summaries: list[str] = []
+    gap_mm = max((r.gap for r in scene.rules if r.target == "pipes" and r.kind == "repulsive"), default=0.0)
+
+    def record(stage: str, version: int, since: float) -> None:
+        stage_rows = _rows(client, stage, version, task_ids, since)
+        rows.extend(stage_rows)
+        summaries.append(layout_summary(stage, version, [client.routes[t] for t in task_ids], gap_mm))
+        log(format_table(stage_rows) + "\n" + summaries[-1] + "\n")
     try:
         started = time.monotonic()
         log(f"routing {len(task_ids)} tasks of {scene.name} (logs in {out_dir})")
         client.spin_until(lambda: client.settled(task_ids), timeout_s, "the first layout", children)
-        version = client.state.version
-        rows += _rows(client, "initial", version, task_ids, started)
-        log(format_table(rows))
+        record("initial", client.state.version, started)
         for scenario in scene.scenarios:
             updates = scenario_updates(scene, scenario.id)
             seen = len(client.events)
@@ -215,19 +251,20 @@ def run_demo(scene_path: Path, out_dir: Path, tasks: list[str] | None = None, ep
             for update in updates:
                 update.header.stamp = client.node.get_clock().now().to_msg()
                 client.updates.publish(update)
-            client.spin_until(lambda: len(client.events) >= seen + len(updates), 120.0,
+
+            def answers() -> list[EnvironmentEvent]:  # not the planner's own pipe registrations
+                return [e for e in client.events[seen:]
+                        if not any(i.startswith(PIPE_PREFIX) for i in e.changed_ids)][:len(updates)]
+
+            client.spin_until(lambda: len(answers()) >= len(updates), 120.0,
                               f"the env_server's answer to {scenario.id}", children)
-            answers = client.events[seen:seen + len(updates)]
-            for event in answers:
+            for event in answers():
                 if not event.accepted:
                     raise RuntimeError(f"env_server rejected {scenario.id}: {event.message}")
-            changed = max(e.version for e in answers)
+            changed = max(e.version for e in answers())
             client.spin_until(lambda: client.state.version >= changed and client.settled(task_ids),
                               timeout_s, f"the layout after environment version {changed}", children)
-            version = client.state.version
-            stage_rows = _rows(client, scenario.id, version, task_ids, started)
-            rows += stage_rows
-            log(format_table(stage_rows))
+            record(scenario.id, client.state.version, started)
     finally:
         client.close()
         for child in children:
@@ -238,7 +275,7 @@ def run_demo(scene_path: Path, out_dir: Path, tasks: list[str] | None = None, ep
             except subprocess.TimeoutExpired:
                 child.kill()
         # Whatever was measured is written, also when a wait failed.
-        (out_dir / "results.md").write_text(format_table(rows))
+        (out_dir / "results.md").write_text(format_table(rows) + "\n" + "".join(f"{line}\n" for line in summaries))
         with (out_dir / "results.csv").open("w", newline="") as handle:
             writer = csv.writer(handle)
             writer.writerow(RouteRow.__dataclass_fields__)
