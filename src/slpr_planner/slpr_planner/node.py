@@ -312,18 +312,17 @@ class PlannerNode(Node):
                         "start both nodes with the same scene file")
         self.get_logger().error(self.refusal)
 
-    def _push_pipes(self) -> bool:
+    def _push_pipes(self) -> None:
         """Send the env_server every pipe the mirror holds differently, and wait until its state holds
-        them (applying that state), so the next plan runs on what the env_server published.
-        Whether anything was sent."""
+        them (applying that state), so the next plan runs on what the env_server published."""
         updates = self.service.pipe_updates()
         if not updates:
-            return False
+            return
         for update in updates:
             self.updates_pub.publish(messages.pipe_update(update.operation, update.pipe_id, update.centerline,
                                                           update.diameter, self.frame_id))
         if not self.synced_once:
-            return True  # no env_server (yet): the mirror alone holds them
+            return  # no env_server (yet): the mirror alone holds them
         deadline, seen = time.monotonic() + CONFIRM_WAIT_S, None
         while time.monotonic() < deadline and rclpy.ok(context=self.context):
             with self.state_lock:
@@ -332,11 +331,10 @@ class PlannerNode(Node):
                 seen = state
                 if holds(messages.pipes_from_msg(state), updates):
                     self._apply_state()
-                    return True
+                    return
             time.sleep(0.01)
         self.get_logger().error(f"the env_server did not confirm {[u.pipe_id for u in updates]} within "
                                 f"{CONFIRM_WAIT_S:.0f} s")
-        return True
 
     # ----- reacting -----------------------------------------------------------------------
     def _sync(self) -> None:
@@ -371,7 +369,7 @@ class PlannerNode(Node):
 
     def _react(self) -> None:
         """Re-check every route after the changes not yet reacted to; publish them all once a round
-        moved no pipe (a round that moved some is checked again on the env_server's new state)."""
+        ran without a new state (a round that moved pipes is checked again on the state holding them)."""
         if self.pending is None:
             return
         for _ in range(MAX_REACTIONS):
@@ -388,8 +386,9 @@ class PlannerNode(Node):
                 break
             for problem in problems:
                 self.get_logger().error(problem)
-            if not self._push_pipes():
-                break
+            self._push_pipes()
+            if self.pending is None:
+                break  # no state arrived during the round: every route was judged on the current one
         if self.refusal:
             return  # nothing is republished for an environment the planner cannot plan on
         for task_id in self.service.layout_order():
