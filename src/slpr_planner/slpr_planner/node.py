@@ -392,7 +392,8 @@ class PlannerNode(Node):
         if self.refusal:
             return  # nothing is republished for an environment the planner cannot plan on
         for task_id in self.service.layout_order():
-            self.publish(self.service.results[task_id])
+            if task_id in self.service.results:  # a task whose layout was cut short has none
+                self.publish(self.service.results[task_id])
 
     def _on_layout_step(self, step: LayoutProgress) -> None:
         if step.route is None:

@@ -118,7 +118,12 @@ class _ServiceRouter:
     method: str
 
     def __call__(self, task: TaskSpec, environment: EngineEnvironment) -> Route:
-        return self.service._plan_in_layout(task)
+        try:
+            return self.service._plan_in_layout(task)
+        except Exception as error:  # one planner's crash fails its task, not the whole layout
+            return Route(task=task.id, method=self.service.methods.get(task.id, self.method),
+                         scene=environment.scene.name, diameter=task.diameter, success=False,
+                         message=f"internal error: {type(error).__name__}: {error}")
 
 
 class RoutingService:
