@@ -65,28 +65,32 @@ def _delete(keys):
 
 
 CASES = {
-    "unknown key": (_set(["obstacles", 0, "colour"], "red"), "obstacles[0].colour: unknown key"),
-    "degenerate box": (_set(["obstacles", 0, "box", "size"], [0, 1, 2]), "obstacles[0].box.size: must be three positive numbers"),
-    "missing field": (_delete(["tasks", 1, "diameter"]), "tasks[1].diameter: Field required"),
-    "non-positive diameter": (_set(["tasks", 0, "diameter"], -19.0), "tasks[0].diameter: must be a positive number"),
-    "nan": (_set(["obstacles", 1, "cylinder", "radius"], float("nan")), "obstacles[1].cylinder.radius: Input should be a finite number"),
-    "two geometries": (_set(["obstacles", 0, "sphere"], {"center": [0, 360, 200], "radius": 5}), "obstacles[0]: needs exactly one of"),
-    "missing mesh": (_set(["obstacles", 0], {"id": "x", "mesh": "meshes/none.stl"}), "obstacles[0].mesh: mesh file not found"),
+    "unknown key": (_set(["obstacles", 0, "colour"], "red"), "obstacle 'block' at obstacles[0].colour: unknown key"),
+    "degenerate box": (_set(["obstacles", 0, "box", "size"], [0, 1, 2]), "obstacle 'block' at obstacles[0].box.size: must be three positive numbers"),
+    "missing field": (_delete(["tasks", 1, "diameter"]), "task 'around-block' at tasks[1].diameter: Field required"),
+    "non-positive diameter": (_set(["tasks", 0, "diameter"], -19.0), "task 'free-short' at tasks[0].diameter: must be a positive number"),
+    "nan": (_set(["obstacles", 1, "cylinder", "radius"], float("nan")), "obstacle 'post' at obstacles[1].cylinder.radius: Input should be a finite number"),
+    "two geometries": (_set(["obstacles", 0, "sphere"], {"center": [0, 360, 200], "radius": 5}), "obstacle 'block' at obstacles[0]: needs exactly one of"),
+    "missing mesh": (_set(["obstacles", 0], {"id": "x", "mesh": "meshes/none.stl"}), "obstacle 'x' (meshes/none.stl) at obstacles[0].mesh: mesh file not found"),
     "casing above nacelle": (_set(["layout", "casing"], [300.0, 0.5]), "layout: casing must lie below the nacelle"),
-    "duplicate obstacle": (_set(["obstacles", 1, "id"], "block"), "obstacles[1].id: duplicate id 'block'"),
-    "duplicate task": (_set(["tasks", 1, "id"], "free-short"), "tasks[1].id: duplicate id 'free-short'"),
-    "port in obstacle": (_set(["tasks", 0, "start", "point"], [0.0, 360.0, 200.0]), "tasks[0].start.point: port point [0.0, 360.0, 200.0] is inside obstacle 'block'"),
-    "port outside": (_set(["tasks", 0, "target", "point"], [100.0, 0.0, 200.0]), "tasks[0].target.point: port point [100.0, 0.0, 200.0] is outside the layout space"),
+    "duplicate obstacle": (_set(["obstacles", 1, "id"], "block"), "obstacle 'block' at obstacles[1].id: duplicate id 'block'"),
+    "duplicate task": (_set(["tasks", 1, "id"], "free-short"), "task 'free-short' at tasks[1].id: duplicate id 'free-short'"),
+    "port in obstacle": (_set(["tasks", 0, "start", "point"], [0.0, 360.0, 200.0]), "task 'free-short' at tasks[0].start.point: port point [0.0, 360.0, 200.0] is inside obstacle 'block'"),
+    "port outside": (_set(["tasks", 0, "target", "point"], [100.0, 0.0, 200.0]), "task 'free-short' at tasks[0].target.point: port point [100.0, 0.0, 200.0] is outside the layout space"),
     "stub outside": (
         _set(["tasks", 0, "target"], {"point": [420.0, 0.0, 200.0], "direction": [1.0, 0.0, 0.0]}),
-        "tasks[0].target.point: port stub at two diameters [458.0, 0.0, 200.0] is outside the layout space",
+        "task 'free-short' at tasks[0].target.point: port stub at two diameters [458.0, 0.0, 200.0] is outside the layout space",
     ),
-    "zero direction": (_set(["tasks", 0, "start", "direction"], [0, 0, 0]), "tasks[0].start.direction: must be a non-zero direction"),
-    "bad rule target": (_set(["rules", 0, "target"], "engines"), "rules[0]: target must be obstacles"),
-    "repulsive without gap": (_delete(["rules", 0, "gap"]), "rules[0]: a repulsive rule takes gap"),
-    "rule on unknown obstacle": (_set(["rules", 0, "target"], "obstacle:nope"), "rules[0].target: no obstacle 'nope'"),
-    "scenario on unknown task": (_set(["scenarios", 0, "task"], "nope"), "scenarios[0].task: no task 'nope'"),
-    "scenario removes unknown": (_set(["scenarios", 1, "remove"], ["nope"]), "scenarios[1].remove[0]: no obstacle 'nope' to remove"),
+    "zero direction": (_set(["tasks", 0, "start", "direction"], [0, 0, 0]), "task 'free-short' at tasks[0].start.direction: must be a non-zero direction"),
+    "bad rule target": (_set(["rules", 0, "target"], "engines"), "rule 'clearance' at rules[0]: target must be obstacles"),
+    "repulsive without gap": (_delete(["rules", 0, "gap"]), "rule 'clearance' at rules[0]: a repulsive rule takes gap"),
+    "scenario adds a bad box": (
+        _set(["scenarios", 0, "add", 0, "box", "size"], [1, -1, 1]),
+        "scenario 'blocked', obstacle 'wall' at scenarios[0].add[0].box.size: must be three positive numbers",
+    ),
+    "rule on unknown obstacle": (_set(["rules", 0, "target"], "obstacle:nope"), "rule 'clearance' at rules[0].target: no obstacle 'nope'"),
+    "scenario on unknown task": (_set(["scenarios", 0, "task"], "nope"), "scenario 'blocked' at scenarios[0].task: no task 'nope'"),
+    "scenario removes unknown": (_set(["scenarios", 1, "remove"], ["nope"]), "scenario 'moved-block' at scenarios[1].remove[0]: no obstacle 'nope' to remove"),
 }
 
 
@@ -111,13 +115,21 @@ def test_unreadable_files(tmp_path):
     mesh = tmp_path / "broken.stl"
     mesh.write_text("this is no mesh")
     path = _write(tmp_path, _set(["obstacles", 0], {"id": "x", "mesh": str(mesh)}))
-    with pytest.raises(SceneError, match=r"obstacles\[0\].mesh: "):
+    with pytest.raises(SceneError, match=rf"obstacle 'x' \({mesh}\) at obstacles\[0\].mesh: "):
         load_scene(path)
+
+
+def test_an_empty_mesh_is_named_by_obstacle_id_and_file(tmp_path):
+    (tmp_path / "empty.stl").write_text("solid empty\nendsolid empty\n")
+    path = _write(tmp_path, lambda raw: raw["obstacles"].append({"id": "fuel-pump", "mesh": "empty.stl"}))
+    with pytest.raises(SceneError) as caught:
+        load_scene(path)
+    assert str(caught.value).startswith(f"{path}: obstacle 'fuel-pump' (empty.stl) at obstacles[7].mesh: "), caught.value
 
 
 def test_a_scenario_removing_an_obstacle_twice_is_refused_at_load(tmp_path):
     path = _write(tmp_path, _set(["scenarios", 1, "remove"], ["post", "post"]))
-    with pytest.raises(SceneError, match=r"scenarios\[1\]\.remove\[1\]: no obstacle 'post' to remove"):
+    with pytest.raises(SceneError, match=r"scenario 'moved-block' at scenarios\[1\]\.remove\[1\]: no obstacle 'post' to remove"):
         load_scene(path)
 
 

@@ -283,14 +283,53 @@ def format_loc(loc: tuple) -> str:
     return text
 
 
-def _translate(error: ValidationError, source: str) -> SceneError:
+_LIST_KINDS = {"obstacles": "obstacle", "add": "obstacle", "modify": "obstacle", "tasks": "task",
+               "scenarios": "scenario", "rules": "rule"}
+
+
+def describe(raw: dict, loc: tuple) -> str:
+    """The objects a key path runs through, by the names the user gave them:
+    ('scenarios', 0, 'add', 1, 'mesh') -> "scenario 'new-obstacle', obstacle 'bracket-new' (meshes/b.stl)".
+
+    Entries without a usable id are left out (the key path still locates them)."""
+    names, node, parent = [], raw, None
+    for part in loc:
+        try:
+            node = node[part]
+        except (KeyError, IndexError, TypeError):
+            break
+        if isinstance(part, int) and parent in _LIST_KINDS and isinstance(node, dict):
+            name = node.get("name" if parent == "rules" else "id")
+            if isinstance(name, str) and name.strip():
+                text = f"{_LIST_KINDS[parent]} {name!r}"
+                source_file = node.get("mesh") or node.get("step")
+                if isinstance(source_file, dict):
+                    source_file = source_file.get("file")
+                if isinstance(source_file, str):
+                    text += f" ({source_file})"
+                names.append(text)
+        parent = part
+    return ", ".join(names)
+
+
+def parse_loc(key: str) -> tuple:
+    """'obstacles[3].box.size' -> ('obstacles', 3, 'box', 'size'): the inverse of format_loc."""
+    return tuple(int(p) if p.isdigit() else p for p in re.findall(r"[^.\[\]]+", key))
+
+
+def _error(raw: dict, source: str, key: str, reason: str) -> SceneError:
+    """A SceneError at ``key`` naming the objects on its path (see describe)."""
+    return SceneError(source, key, reason, describe(raw, parse_loc(key)))
+
+
+def _translate(error: ValidationError, source: str, raw: dict) -> SceneError:
     first = error.errors()[0]
     reason = first["msg"].removeprefix("Value error, ")
     if "got" not in reason and first["type"] not in ("missing", "extra_forbidden"):
         reason += f", got {first.get('input')!r}"
     if first["type"] == "extra_forbidden":
         reason = "unknown key (check the spelling against docs/scene.md)"
-    return SceneError(source, format_loc(first["loc"]), reason)
+    return SceneError(source, format_loc(first["loc"]), reason, describe(raw, tuple(first["loc"])))
 
 
 def load_scene(path: str | Path) -> Scene:
@@ -313,35 +352,35 @@ def scene_from_dict(raw: dict, path: Path) -> Scene:
     try:
         scene = Scene.model_validate(raw)
     except ValidationError as error:
-        raise _translate(error, str(path)) from None
+        raise _translate(error, str(path), raw) from None
     scene._path = path
-    _check_semantics(scene)
+    _check_semantics(scene, raw)
     return scene
 
 
-def _check_semantics(scene: Scene) -> None:
+def _check_semantics(scene: Scene, raw: dict) -> None:
     source = str(scene.path)
     try:
         layout = scene.layout.space()
     except ValueError as error:
         raise SceneError(source, "layout", str(error)) from None
 
-    _check_unique([o.id for o in scene.obstacles], source, "obstacles")
-    _check_unique([t.id for t in scene.tasks], source, "tasks")
-    _check_unique([s.id for s in scene.scenarios], source, "scenarios")
+    _check_unique([o.id for o in scene.obstacles], raw, source, "obstacles")
+    _check_unique([t.id for t in scene.tasks], raw, source, "tasks")
+    _check_unique([s.id for s in scene.scenarios], raw, source, "scenarios")
 
     for i, obstacle in enumerate(scene.obstacles):
-        scene._meshes[obstacle.id] = _mesh_or_error(obstacle, scene.base_dir, source, f"obstacles[{i}]")
+        scene._meshes[obstacle.id] = _mesh_or_error(obstacle, scene.base_dir, raw, source, f"obstacles[{i}]")
 
     ids = set(scene._meshes)
     for i, rule in enumerate(scene.rules):
         if rule.target is not None and rule.target.startswith("obstacle:") and rule.target.split(":", 1)[1] not in ids:
-            raise SceneError(source, f"rules[{i}].target", f"no obstacle {rule.target.split(':', 1)[1]!r}")
+            raise _error(raw, source, f"rules[{i}].target", f"no obstacle {rule.target.split(':', 1)[1]!r}")
 
     for i, task in enumerate(scene.tasks):
         for end in ("start", "target"):
             port: PortSpec = getattr(task, end)
-            _check_port(port, task.diameter, layout, scene._meshes, source, f"tasks[{i}].{end}")
+            _check_port(port, task.diameter, layout, scene._meshes, raw, source, f"tasks[{i}].{end}")
 
     _check_port_clashes(scene, source)
 
@@ -349,20 +388,20 @@ def _check_semantics(scene: Scene) -> None:
     for i, scenario in enumerate(scene.scenarios):
         key = f"scenarios[{i}]"
         if scenario.task is not None and scenario.task not in task_ids:
-            raise SceneError(source, f"{key}.task", f"no task {scenario.task!r}")
+            raise _error(raw, source, f"{key}.task", f"no task {scenario.task!r}")
         current = set(ids)
         for j, spec in enumerate(scenario.add):
             if spec.id in current:
-                raise SceneError(source, f"{key}.add[{j}].id", f"obstacle {spec.id!r} already exists")
-            _mesh_or_error(spec, scene.base_dir, source, f"{key}.add[{j}]")
+                raise _error(raw, source, f"{key}.add[{j}].id", f"obstacle {spec.id!r} already exists")
+            _mesh_or_error(spec, scene.base_dir, raw, source, f"{key}.add[{j}]")
             current.add(spec.id)
         for j, spec in enumerate(scenario.modify):
             if spec.id not in current:
-                raise SceneError(source, f"{key}.modify[{j}].id", f"no obstacle {spec.id!r} to modify")
-            _mesh_or_error(spec, scene.base_dir, source, f"{key}.modify[{j}]")
+                raise _error(raw, source, f"{key}.modify[{j}].id", f"no obstacle {spec.id!r} to modify")
+            _mesh_or_error(spec, scene.base_dir, raw, source, f"{key}.modify[{j}]")
         for j, obstacle_id in enumerate(scenario.remove):
             if obstacle_id not in current:
-                raise SceneError(source, f"{key}.remove[{j}]", f"no obstacle {obstacle_id!r} to remove")
+                raise _error(raw, source, f"{key}.remove[{j}]", f"no obstacle {obstacle_id!r} to remove")
             current.discard(obstacle_id)  # so removing it twice is an error here, not half-way through applying
 
 
@@ -403,37 +442,39 @@ def _check_port_clashes(scene: Scene, source: str) -> None:
                     source, f"tasks[{ib}].{end_b}.point",
                     f"task {id_b!r} {end_b} port clashes with task {id_a!r} {end_a} port: their straights are "
                     f"{distance:.1f} mm apart (axis to axis), the pipes need {needed:.1f} mm "
-                    f"(half of each diameter plus the {gap:g} mm pipes gap)")
+                    f"(half of each diameter plus the {gap:g} mm pipes gap)",
+                    subject=f"task {id_b!r}")
 
 
-def _check_unique(ids: list[str], source: str, key: str) -> None:
+def _check_unique(ids: list[str], raw: dict, source: str, key: str) -> None:
     seen: set[str] = set()
     for i, item in enumerate(ids):
         if item in seen:
-            raise SceneError(source, f"{key}[{i}].id", f"duplicate id {item!r}")
+            raise _error(raw, source, f"{key}[{i}].id", f"duplicate id {item!r}")
         seen.add(item)
 
 
-def _mesh_or_error(spec: ObstacleSpec, base_dir: Path, source: str, key: str) -> trimesh.Trimesh:
+def _mesh_or_error(spec: ObstacleSpec, base_dir: Path, raw: dict, source: str, key: str) -> trimesh.Trimesh:
     try:
         return spec.to_mesh(base_dir)
     except ValueError as error:
-        raise SceneError(source, f"{key}.{spec.kind}", str(error)) from None
+        raise _error(raw, source, f"{key}.{spec.kind}", str(error)) from None
 
 
 def _check_port(
-    port: PortSpec, diameter: float, layout: LayoutSpace, meshes: dict[str, trimesh.Trimesh], source: str, key: str
+    port: PortSpec, diameter: float, layout: LayoutSpace, meshes: dict[str, trimesh.Trimesh], raw: dict,
+    source: str, key: str,
 ) -> None:
     stub = port.stub(diameter)
     names = ("point", "stub at one diameter", "stub at two diameters")
     inside_layout = layout.contains(stub)
     for name, ok, point in zip(names, inside_layout, stub):
         if not ok:
-            raise SceneError(source, f"{key}.point", f"port {name} {point.round(1).tolist()} is outside the layout space")
+            raise _error(raw, source, f"{key}.point", f"port {name} {point.round(1).tolist()} is outside the layout space")
     for obstacle_id, mesh in meshes.items():
         inside = mesh.contains(stub)
         for name, hit, point in zip(names, inside, stub):
             if hit:
-                raise SceneError(
-                    source, f"{key}.point", f"port {name} {point.round(1).tolist()} is inside obstacle {obstacle_id!r}"
+                raise _error(
+                    raw, source, f"{key}.point", f"port {name} {point.round(1).tolist()} is inside obstacle {obstacle_id!r}"
                 )
