@@ -34,10 +34,29 @@ def test_every_interface_imports_with_its_constants_and_fields():
                  "length", "violation_points", "mean_potential", "min_bend_radius",
                  "environment_version"):
         assert name in route_fields, name
-    assert set(RoutePipe.Goal.get_fields_and_field_types()) == {"task", "method", "episodes"}
+    assert set(RoutePipe.Goal.get_fields_and_field_types()) == {"task", "method", "episodes", "fresh_start"}
     assert set(RoutePipe.Feedback.get_fields_and_field_types()) == {
         "episode", "total_episodes", "best_return", "best_length"}
-    assert set(RoutePipe.Result.get_fields_and_field_types()) == {"route"}
+    assert set(RoutePipe.Result.get_fields_and_field_types()) == {"route", "error_code", "error_msg"}
+    assert route_fields["error_code"] == "uint16"
+
+
+def test_error_code_constants_are_the_planners_table():
+    """Every ErrorCode is a constant of PipeRoute and of the RoutePipe result, with the same value,
+    and every typed routing error maps to one of them."""
+    from slpr_msgs.action import RoutePipe
+    from slpr_msgs.msg import PipeRoute
+
+    from slpr_planner import error_codes
+    from slpr_planner.error_codes import ErrorCode
+
+    for code in ErrorCode:
+        assert getattr(PipeRoute, code.name) == code.value, code.name
+        assert getattr(RoutePipe.Result, code.name) == code.value, code.name
+    typed = [c for c in vars(error_codes).values() if isinstance(c, type) and issubclass(c, Exception)]
+    assert len(typed) >= 10 and all(isinstance(c.code, ErrorCode) for c in typed)
+    assert error_codes.code_of_exception(KeyError("x")) == ErrorCode.INTERNAL
+    assert error_codes.code_of_exception(error_codes.GoalOccupied("x")) == ErrorCode.TARGET_INVALID
 
 
 def test_obstacle_update_crosses_process_boundary():

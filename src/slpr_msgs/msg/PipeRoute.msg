@@ -32,3 +32,18 @@ string closest_pipe
 float64 closest_pipe_clearance
 # Names of the rules the route breaks on the real geometry; empty when it is valid.
 string[] failed_rules
+# Why the route failed, as a code (nav2 style; slpr_planner/error_codes.py is the one table) and the
+# message above in words. NONE for a valid route. The route JSON carries the code's name.
+uint16 NONE=0
+uint16 UNKNOWN_TASK=1
+uint16 UNKNOWN_METHOD=2
+uint16 BAD_GOAL=3
+uint16 START_INVALID=4
+uint16 TARGET_INVALID=5
+uint16 NO_VALID_ROUTE=6
+uint16 RULE_VIOLATED=7
+uint16 TIMED_OUT=8
+uint16 CANCELLED=9
+uint16 ENVIRONMENT_NOT_READY=10
+uint16 INTERNAL=11
+uint16 error_code

@@ -130,7 +130,7 @@ def path_msg(route: Route, frame_id: str, stamp) -> PathMsg:
 def route_to_msg(route: Route, version: int, frame_id: str, stamp) -> PipeRoute:
     """A PipeRoute (m) for a route (mm), checked against environment `version`."""
     msg = PipeRoute(task_id=route.task, method=route.method, success=bool(route.success), message=route.message,
-                    diameter=route.diameter / MM_PER_M, environment_version=int(version))
+                    diameter=route.diameter / MM_PER_M, environment_version=int(version), error_code=int(route.code))
     msg.header.frame_id, msg.header.stamp = frame_id, stamp
     msg.path = path_msg(route, frame_id, stamp)
     if route.curve is not None:

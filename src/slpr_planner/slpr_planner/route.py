@@ -11,6 +11,9 @@ Extra metrics beyond the contract: `raw_length` (length before polishing, null i
 `closest_pipe_clearance` (the nearest other routed pipe and the wall-to-wall gap, mm) and
 `failed_rules` (names of the rules the route breaks). `violations` lists each broken rule once:
 its name, where (arc length from the start port and the point, mm) and by how much (mm).
+`error_code` is the name of the failure's code (`slpr_planner.error_codes.ErrorCode`: NONE for a
+valid route, RULE_VIOLATED when `failed_rules` names what broke, ...); files written before it
+existed read as the code their other fields imply.
 """
 from __future__ import annotations
 
@@ -19,6 +22,7 @@ import math
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
+from slpr_planner.error_codes import ErrorCode, code_of
 from slpr_planner.nurbs import NurbsCurve
 
 
@@ -118,6 +122,13 @@ class Route:
     metrics: RouteMetrics | None = None
     violations: list[RuleViolation] = field(default_factory=list)
     extras: dict = field(default_factory=dict)  # in-memory only (e.g. the bend table)
+    error_code: str = ""  # an ErrorCode name; empty: implied by success and failed_rules (see `code`)
+
+    @property
+    def code(self) -> ErrorCode:
+        """Why the route failed (NONE when it is valid)."""
+        return code_of(self.success, "" if self.success else self.error_code,
+                       self.metrics.failed_rules if self.metrics is not None else None)
 
     def to_dict(self) -> dict:
         return {
@@ -127,6 +138,7 @@ class Route:
             "curve": None if self.curve is None else self.curve.to_dict(),
             "metrics": None if self.metrics is None else self.metrics.to_dict(),
             "violations": [v.to_dict() for v in self.violations],
+            "error_code": self.code.name,
         }
 
     def to_json(self, path: str | Path | None = None) -> str:
@@ -161,10 +173,14 @@ class Route:
         if data.get("metrics"):  # {} or null: a centreline made elsewhere, metrics still to compute
             metrics = RouteMetrics.from_dict(data["metrics"], where)
         violations = [RuleViolation.from_dict(v, where) for v in data.get("violations") or []]
+        error_code = str(data.get("error_code") or "")
+        if error_code and error_code not in ErrorCode.__members__:
+            raise RouteFileError(f"{where}: error_code {error_code!r} is not one of "
+                                 f"{', '.join(ErrorCode.__members__)}")
         return cls(task=str(data["task"]), method=str(data["method"]), scene=str(data["scene"]),
                    scenario=data.get("scenario"), success=bool(data["success"]),
                    message=str(data.get("message", "")), diameter=diameter, curve=curve,
-                   metrics=metrics, violations=violations)
+                   metrics=metrics, violations=violations, error_code=error_code)
 
     @classmethod
     def from_json(cls, path: str | Path) -> "Route":

@@ -1,8 +1,11 @@
 """One interface for every routing method (nav2's planner plugins, loaded by name).
 
 A planner turns a task on an environment into a `Route`. It reports failures by raising a typed
-`RoutingError`; `run_planner` turns those into a route with success false and the reason, so a
-failed search is written as a failure, never as a straight line drawn through obstacles.
+`RoutingError` (slpr_planner.error_codes, with the code each one maps to); `run_planner` turns
+those into a route with success false, the code and the reason, so a failed search is written as
+a failure, never as a straight line drawn through obstacles. `run_planner` is the skeleton every
+method shares (port checks before the search, timing, a cancel honoured even when the method
+returned a route), so a method's `create_plan` only searches.
 Methods register themselves with `register_planner(name, factory)`; a new method is a module
 that calls it plus one import line in `slpr_planner/planners/__init__.py`.
 """
@@ -13,44 +16,13 @@ import time
 from collections.abc import Callable
 from typing import Protocol
 
-import numpy as np
-
+from slpr_planner.error_codes import (BadGoal, EnvironmentNotReady, GoalOccupied, NoValidRouteFound,  # noqa: F401
+                                     PlannerConfigError, PlannerTimedOut, PlanningCancelled, RoutingError,
+                                     StartOccupied, UnknownMethod, UnknownTask)
 from slpr_planner.route import Route
 
 CancelChecker = Callable[[], bool]
 Progress = Callable[[str, float], None]  # (what is happening, fraction done in [0, 1])
-
-
-class RoutingError(Exception):
-    """Base of the failures a planner reports; str() is the message for the user."""
-
-
-class StartOccupied(RoutingError):
-    """The start port (or its stub P_s-P_1) lies in a repulsive zone."""
-
-
-class GoalOccupied(RoutingError):
-    """The target port (or its stub P_{t-2}-P_t) lies in a repulsive zone."""
-
-
-class NoValidRouteFound(RoutingError):
-    """The search ended without a route that satisfies the rules."""
-
-
-class PlannerTimedOut(RoutingError):
-    """The time budget ran out before a valid route was found."""
-
-
-class PlanningCancelled(RoutingError):
-    """cancel_checker() asked the planner to stop."""
-
-
-class PlannerConfigError(ValueError):
-    """A method name or setting the registry cannot honour (a user error)."""
-
-
-class UnknownMethod(RoutingError, PlannerConfigError):
-    """No planner is registered under the requested name."""
 
 
 class Planner(Protocol):
@@ -97,7 +69,7 @@ def check_ports(task, environment) -> None:
     the port axis) breaks a gap on the real geometry (`validity.port_straight_violations`).
 
     Every route of every method contains both straights, so no search can make such a task
-    valid; planners call this first to fail fast with the reason instead of searching in vain.
+    valid; `run_planner` calls this before any search to fail fast with the reason.
     """
     from slpr_planner.validity import port_straight_violations
 
@@ -111,7 +83,9 @@ def check_ports(task, environment) -> None:
 def run_planner(planner: Planner, task, environment, *, scenario: str | None = None,
                 cancel_checker: CancelChecker = lambda: False,
                 progress: Progress | None = None) -> Route:
-    """Run a planner and return a Route: RoutingErrors become success false + message.
+    """Check the ports, run the planner, and return a Route: RoutingErrors become success false,
+    their code and message; a cancel requested while the method ran fails the route as CANCELLED
+    even when the method returned one (a cancelled goal never yields a success).
 
     Only RoutingErrors are caught. A planner turns every failure a user's task or scene can cause
     (occupied port, no path, bends that do not fit) into one; any other exception is a bug in
@@ -119,12 +93,15 @@ def run_planner(planner: Planner, task, environment, *, scenario: str | None = N
     """
     started = time.perf_counter()
     try:
+        check_ports(task, environment)
         route = planner.create_plan(task, environment, cancel_checker=cancel_checker,
                                     progress=progress)
+        if cancel_checker() and route.success:
+            raise PlanningCancelled(f"routing of {task.id} cancelled")
     except RoutingError as exc:
         route = Route(task=task.id, method=planner.name, scene=environment.scene.name,
                       diameter=task.diameter, success=False,
-                      message=f"{type(exc).__name__}: {exc}")
+                      message=f"{type(exc).__name__}: {exc}", error_code=exc.code.name)
     elapsed = time.perf_counter() - started
     route.scenario = scenario
     if route.metrics is not None and route.metrics.time_s == 0.0:

@@ -25,7 +25,7 @@ from slpr_planner.bent_pipe import BendGeometryError, bend_table, bent_curve, fe
     simplify_vertices
 from slpr_planner.evaluation import judged_route
 from slpr_planner.planners.base import NoValidRouteFound, PlannerConfigError, PlanningCancelled, \
-    check_ports, register_planner
+    register_planner
 from slpr_planner.ports import port_control_points
 from slpr_planner.route import Route
 
@@ -293,7 +293,6 @@ class BentPlanner:
 
     def create_plan(self, task, environment, *, cancel_checker=lambda: False,
                     progress=None) -> Route:
-        check_ports(task, environment)
         rules = environment.manufacturing(task)
         start_stub, end_stub = port_control_points(task, rules.port_straight_mm)
         entry, exit_ = start_stub[-1], end_stub[0]

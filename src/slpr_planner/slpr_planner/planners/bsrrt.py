@@ -31,7 +31,7 @@ import numpy as np
 
 from slpr_planner.evaluation import judged_route
 from slpr_planner.planners.base import (NoValidRouteFound, PlannerTimedOut, PlanningCancelled,
-                                        check_ports, register_planner)
+                                        register_planner)
 from slpr_planner.ports import STUB_POINTS, port_control_points, route_curve
 from slpr_planner.rl.batched_env import segment_basis
 from slpr_planner.route import Route
@@ -147,7 +147,6 @@ class BsrrtPlanner:
     def create_plan(self, task, environment, *, cancel_checker=lambda: False,
                     progress=None) -> Route:
         started = time.perf_counter()
-        check_ports(task, environment)
         rng = np.random.default_rng(self.seed)
         straight = environment.manufacturing(task).port_straight_mm
         start_stub, end_stub = port_control_points(task, straight)
@@ -203,7 +202,7 @@ class BsrrtPlanner:
                 progress(f"iteration {done}, {tree.size - STUB_POINTS} nodes, best {best:.0f} mm",
                          min(done / self.iterations,
                              (time.perf_counter() - started) / self.budget_s))
-        return self._best_route(task, environment, tree, closings, started, timed_out, done)
+        return self._best_route(task, environment, tree, closings, timed_out, done)
 
     @staticmethod
     def _good_enough(tree, closings, shortest: float) -> bool:
@@ -273,14 +272,13 @@ class BsrrtPlanner:
             moved = True
         return moved
 
-    def _best_route(self, task, environment, tree, closings, started, timed_out, done
-                    ) -> Route:
+    def _best_route(self, task, environment, tree, closings, timed_out, done) -> Route:
         ranked = sorted(closings, key=lambda n: tree.cost[n] + closings[n])
         straight = environment.manufacturing(task).port_straight_mm
         message = ""
         for node in ranked[:5]:
             route = judged_route(environment, task, route_curve(task, tree.branch(node), straight_mm=straight),
-                                 self.name, time_s=time.perf_counter() - started)
+                                 self.name)
             if route.success:
                 return route
             message = route.message

@@ -31,7 +31,7 @@ import numpy as np
 
 from slpr_planner.nurbs_fit import fit_route
 from slpr_planner.planners.base import (NoValidRouteFound, PlannerTimedOut, PlanningCancelled,
-                                        check_ports, register_planner)
+                                        register_planner)
 from slpr_planner.ports import stub_entry
 from slpr_planner.route import Route
 
@@ -72,7 +72,6 @@ class OmplPlanner:
         from ompl import util as ou
 
         started = time.perf_counter()
-        check_ports(task, environment)
         table = environment.table(task.diameter)
         layout = environment.layout
         start, goal = stub_entry(task, environment.manufacturing(task).port_straight_mm)
@@ -132,7 +131,6 @@ class OmplPlanner:
             raise NoValidRouteFound(f"{self.algorithm} found a path for {task.id}, but no "
                                     f"port-tangent NURBS fitted to its {len(polyline)} vertices "
                                     f"passed the rules and the exact check")
-        fit.route.metrics.time_s = time.perf_counter() - started
         return fit.route
 
 

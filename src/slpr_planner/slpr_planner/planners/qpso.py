@@ -56,7 +56,7 @@ import numpy as np
 from slpr_planner.evaluation import SAMPLE_STEP_MM, judged_route
 from slpr_planner.nurbs import basis_matrix, clamped_uniform_knots
 from slpr_planner.planners.base import (NoValidRouteFound, PlannerTimedOut, PlanningCancelled,
-                                        check_ports, register_planner)
+                                        register_planner)
 from slpr_planner.ports import PORT_POINTS, STUB_POINTS, port_control_points, route_curve, stub_entry
 from slpr_planner.polish import polish_route
 from slpr_planner.rl import rewards
@@ -200,7 +200,6 @@ class QpsoPlanner:
     def create_plan(self, task, environment, *, cancel_checker=lambda: False,
                     progress=None) -> Route:
         started = time.perf_counter()
-        check_ports(task, environment)
         rng = np.random.default_rng(self.seed)
         layout = environment.layout
         rules = environment.manufacturing(task)
@@ -271,7 +270,6 @@ class QpsoPlanner:
             if shaped.success and (incumbent is None or shaped.metrics.length < incumbent.metrics.length):
                 incumbent = shaped
         if incumbent is not None:
-            incumbent.metrics.time_s = time.perf_counter() - started
             return incumbent
         if first is None:
             first = judge(order[0])

@@ -13,7 +13,7 @@ from __future__ import annotations
 import time
 
 from slpr_planner.planners.base import (NoValidRouteFound, PlanningCancelled, PlannerTimedOut,
-                                        check_ports, register_planner)
+                                        register_planner)
 from slpr_planner.route import Route
 
 
@@ -45,7 +45,6 @@ class SacPlanner:
         from slpr_planner.rl.sac import SAC, SACTrainer
 
         started = time.perf_counter()
-        check_ports(task, environment)
         torch.set_num_threads(self.sac_config.torch_threads)
         table = environment.table(task.diameter)
         routing_task = RoutingTask.for_environment(environment, task)
@@ -80,7 +79,6 @@ class SacPlanner:
             raise error(f"SAC: no training episode and not the final policy reached the target "
                         f"within {self.config.env.max_steps} steps ({episodes} episodes in "
                         f"{time.perf_counter() - started:.0f} s)")
-        chosen.metrics.time_s = time.perf_counter() - started
         return chosen
 
 
