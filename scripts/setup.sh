@@ -37,10 +37,16 @@ if ! stamp_ok requirements "$req_hash"; then
 fi
 
 # slpr_msgs: a rosidl package built with plain CMake against the venv (the venv is the ament prefix).
+# Its build folder lies inside the venv: ros_ws/build is colcon's, and a CMake cache there with the
+# venv as install prefix would make a later `colcon build` install slpr_msgs into the venv.
+# Clones set up before that move still have such a cache: drop it.
+if grep -qsxF "CMAKE_INSTALL_PREFIX:PATH=$VENV" ros_ws/build/slpr_msgs/CMakeCache.txt; then
+  rm -rf ros_ws/build/slpr_msgs ros_ws/build/slpr_msgs.log
+fi
 msgs_hash=$(cat src/slpr_msgs/CMakeLists.txt src/slpr_msgs/package.xml src/slpr_msgs/msg/* src/slpr_msgs/action/* | sha256sum | cut -c1-16)
 if ! stamp_ok slpr_msgs "$msgs_hash" || ! "$PY" -c 'import slpr_msgs.msg' 2>/dev/null; then
   say "building slpr_msgs (rosidl) into .venv/"
-  build=$ROOT/ros_ws/build/slpr_msgs
+  build=$VENV/.slpr-build/slpr_msgs
   rm -rf "$build"; mkdir -p "$build"
   export CMAKE_PREFIX_PATH=$VENV AMENT_PREFIX_PATH=$VENV PATH=$VENV/bin:$PATH
   cmake -S src/slpr_msgs -B "$build" -DCMAKE_INSTALL_PREFIX="$VENV" -DBUILD_TESTING=OFF \
