@@ -138,16 +138,16 @@ def test_route_block_reject_and_reroute(tmp_path, env_server):
         assert feedback and feedback[-1].total_episodes == EPISODES
         assert max(f.episode for f in feedback) <= EPISODES
 
-        # Bad goals get a failed result with the reason; the planner stays up.
+        # Bad goals get a failed result with the code; the planner stays up.
         nan_goal = task_to_msg(scene.task("free-short"))
         nan_goal.start.position.x = math.nan
         in_obstacle = task_to_msg(scene.task("around-block"))
         in_obstacle.target.position.z = 0.2  # the centre of obstacle `block`
-        for bad_task, expected in ((nan_goal, "finite"), (in_obstacle, "target")):
+        for bad_task, expected in ((nan_goal, PipeRoute.BAD_GOAL), (in_obstacle, PipeRoute.TARGET_INVALID)):
             failed, _ = graph.route_via_action(bad_task)
-            assert not failed.success and expected in failed.message, failed.message
+            assert not failed.success and failed.error_code == expected, (failed.error_code, failed.message)
         unknown, _ = graph.route_via_action(scene.task("free-short"), method="no-such-method")
-        assert not unknown.success and unknown.message.startswith("UnknownMethod"), unknown.message
+        assert not unknown.success and unknown.error_code == PipeRoute.UNKNOWN_METHOD, unknown.message
 
         # Invalid updates: each rejected with a reason, the version does not move, nodes stay up.
         registered = route.environment_version  # the env_server's version once it holds the routed pipe
@@ -403,10 +403,10 @@ def test_planner_refuses_tables_that_differ_from_the_env_servers(tmp_path):
         route, _ = graph.route_via_action(load_scene(TWO_PIPES).task("axial"), method="bent")
         assert graph.wait(lambda: graph.latest("crossing") is not None, 20.0, env_server, planner)
         assert env_server.poll() is None and planner.poll() is None
-    assert not route.success and route.message.startswith("refused"), route.message
-    assert "table" in route.message and "same scene file" in route.message, route.message
+    assert not route.success and route.error_code == PipeRoute.ENVIRONMENT_NOT_READY, route.message
     announced = graph.latest("crossing")  # the layout it would not route says why on /slpr/routes
-    assert not announced.success and announced.message == route.message
+    assert not announced.success and announced.error_code == PipeRoute.ENVIRONMENT_NOT_READY
+    assert announced.message == route.message
 
 
 def test_cancel_a_long_training_goal(tmp_path, env_server):
@@ -427,7 +427,8 @@ def test_cancel_a_long_training_goal(tmp_path, env_server):
         assert spin_until(executor, result.done, 30.0), "training did not stop after the cancel"
         assert result.result().status == GoalStatus.STATUS_CANCELED
         route = result.result().result.route
-        assert not route.success and "cancel" in route.message.lower(), route.message
+        assert not route.success and route.error_code == PipeRoute.CANCELLED, route.message
+        assert result.result().result.error_code == RoutePipe.Result.CANCELLED
         assert feedback[-1].episode < 1_000_000
         assert planner.poll() is None
 

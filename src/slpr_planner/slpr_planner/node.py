@@ -8,6 +8,11 @@ newest is applied. The env_server owns the environment: the mirror is built with
 settings its state carries, every table is compared with the one it published (a mismatch
 refuses planning), and each pipe the planner routes is sent to it as an ObstacleUpdate and
 waited for before the next pipe is planned.
+
+Goals are checked on arrival (`goals.checked_goal`): one out of bounds is accepted and aborted at
+once with its code, never queued. Only a successful goal changes the latched topics. On its first
+state the planner restores every route saved in model_dir (whatever route_on_start says),
+re-checks it and republishes or re-routes it before it plans any goal.
 """
 
 from __future__ import annotations
@@ -36,7 +41,10 @@ from slpr_env_server.node_main import run_node
 from slpr_env_server.node import DEFAULT_SCENE, TOPIC_OBSTACLES, TOPIC_TABLE, TOPIC_UPDATES
 from slpr_env_server.scene import load_scene
 from slpr_planner import messages
+from slpr_planner.error_codes import ErrorCode, PlannerConfigError
+from slpr_planner.goals import RouteGoal, checked_goal
 from slpr_planner.layout import LayoutError, LayoutProgress, routing_order
+from slpr_planner.planners import available_methods, get_planner
 from slpr_planner.route import Route
 from slpr_planner.routing_service import KEPT_STAGES, EnvironmentChange, RoutingService, holds
 
@@ -57,13 +65,16 @@ def latched(depth: int) -> QoSProfile:
                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
+def option_prefix(method: str) -> str:
+    """The parameter namespace of a method's settings (ROS names take no '-': ompl-rrtstar -> ompl_rrtstar)."""
+    return method.replace("-", "_")
+
+
 @dataclass
 class RouteJob:
     """One RoutePipe goal on its way through the worker; `done` is set once `result` is."""
 
-    task: object
-    method: str
-    episodes: int | None
+    goal: RouteGoal
     goal_handle: object
     done: threading.Event
     result: Route | None = None
@@ -99,7 +110,7 @@ class PlannerNode(Node):
         self.service = RoutingService(
             environment, method=method, model_dir=Path(model_dir) if model_dir else None,
             episodes=episodes or None, finetune_episodes=finetune, seed=seed, recording=self.recording,
-            register_pipes=register_pipes, order=order)
+            register_pipes=register_pipes, order=order, method_options=self._method_options())
         self.start_tasks = [self.scene.task(t) for t in tasks if t] or list(self.scene.tasks)
 
         self.routes_pub = self.create_publisher(PipeRoute, TOPIC_ROUTES, latched(100))
@@ -116,6 +127,7 @@ class PlannerNode(Node):
         self.refusal = ""  # why planning is refused (the tables differ from the env_server's); empty = none
         self.announced = ""  # the refusal last published as the start tasks' routes
         self.goals_in_flight = 0
+        self.refused: dict[int, tuple[object, ErrorCode, str]] = {}  # id(goal) -> (goal, code, why), until executed
         group = ReentrantCallbackGroup()
         self.create_subscription(ObstacleSet, TOPIC_OBSTACLES, self._on_state, latched(1), callback_group=group)
         self.create_subscription(PotentialTable, TOPIC_TABLE, self._on_table, latched(10), callback_group=group)
@@ -128,6 +140,24 @@ class PlannerNode(Node):
 
     def _param(self, name: str, default, description: str):
         return self.declare_parameter(name, default, ParameterDescriptor(description=description)).value
+
+    def _method_options(self) -> dict[str, dict]:
+        """Every method's settings given as `<method>.<option>` parameters (e.g. `bsrrt.budget_s:=5.0`,
+        `ompl_rrtstar.budget_s`, `slpr.config:=configs/slpr-paper.yaml`), checked against the method."""
+        options: dict[str, dict] = {}
+        for method in available_methods():
+            prefix = f"{option_prefix(method)}."
+            for name, override in self._parameter_overrides.items():  # what -p / a params file set
+                if name.startswith(prefix):
+                    value = self.declare_parameter(name, override.value, ParameterDescriptor(
+                        description=f"setting {name[len(prefix):]} of method {method}", dynamic_typing=True)).value
+                    options.setdefault(method, {})[name[len(prefix):]] = value
+            if method in options:
+                try:
+                    get_planner(method, **options[method])
+                except (PlannerConfigError, TypeError, ValueError) as error:
+                    raise SceneError("planner parameter", f"{prefix}*", str(error)) from None
+        return options
 
     def _open_recording(self, path: str, environment: EngineEnvironment):
         if not path:
@@ -149,8 +179,16 @@ class PlannerNode(Node):
             self.tables[round(msg.diameter * MM_PER_M, 6)] = msg
 
     def _on_goal(self, goal) -> GoalResponse:
-        """Each goal in flight holds an executor thread until its plan is done: keep some free
-        for cancel requests, environment states and new goals."""
+        """Check the goal at the door. One out of bounds is accepted only to be aborted at once with
+        its code (a rejection carries no reason). Each goal in flight holds an executor thread
+        until its plan is done: keep some free for cancel requests, environment states and new goals."""
+        try:
+            checked_goal(goal, self.scene, self.service.method)
+        except Exception as error:  # typed errors carry their code; anything else is a bug: INTERNAL
+            code = getattr(error, "code", ErrorCode.INTERNAL)
+            with self.state_lock:
+                self.refused[id(goal)] = (goal, code, f"{type(error).__name__}: {error}")
+            return GoalResponse.ACCEPT
         with self.state_lock:
             if self.goals_in_flight >= MAX_GOALS_IN_FLIGHT:
                 self.get_logger().warning(f"goal for {goal.task.id!r} rejected: {MAX_GOALS_IN_FLIGHT} goals in flight")
@@ -159,6 +197,16 @@ class PlannerNode(Node):
         return GoalResponse.ACCEPT
 
     def _execute(self, goal_handle) -> RoutePipe.Result:
+        with self.state_lock:
+            refused = self.refused.pop(id(goal_handle.request), None)
+        if refused is not None:
+            _, code, why = refused
+            goal = goal_handle.request
+            self.get_logger().warning(f"goal refused ({code.name}): {why}"[:500])
+            goal_handle.abort()
+            return RoutePipe.Result(error_code=int(code), error_msg=why, route=PipeRoute(
+                task_id=goal.task.id[:64], method=goal.method[:64], success=False, message=why, error_code=int(code),
+                environment_version=int(self.service.version)))
         try:
             return self._execute_goal(goal_handle)
         finally:
@@ -166,23 +214,16 @@ class PlannerNode(Node):
                 self.goals_in_flight -= 1
 
     def _execute_goal(self, goal_handle) -> RoutePipe.Result:
-        goal = goal_handle.request
-        try:
-            task = messages.task_from_msg(goal.task)
-        except SceneError as error:
-            goal_handle.abort()
-            return self._result(Route(task=goal.task.id, method=goal.method or self.service.method,
-                                      scene=self.scene.name, diameter=max(goal.task.diameter * MM_PER_M, 0.0),
-                                      success=False, message=str(error)), self.service.version)
-        job = RouteJob(task, goal.method or self.service.method, goal.episodes or None, goal_handle, threading.Event())
+        job = RouteJob(checked_goal(goal_handle.request, self.scene, self.service.method), goal_handle,
+                       threading.Event())
         self.jobs.put(job)
         while not job.done.wait(0.1):
             if not rclpy.ok(context=self.context):
                 break
         route = job.result
-        if route is None:
+        if route is None:  # shut down while waiting
             goal_handle.abort()
-            return RoutePipe.Result()
+            return RoutePipe.Result(error_code=int(ErrorCode.INTERNAL), error_msg="the planner shut down")
         if goal_handle.is_cancel_requested:
             goal_handle.canceled()
         elif route.success:
@@ -193,7 +234,8 @@ class PlannerNode(Node):
 
     def _result(self, route: Route, version: int) -> RoutePipe.Result:
         stamp = self.get_clock().now().to_msg()
-        return RoutePipe.Result(route=messages.route_to_msg(route, version, self.frame_id, stamp))
+        return RoutePipe.Result(route=messages.route_to_msg(route, version, self.frame_id, stamp),
+                                error_code=int(route.code), error_msg="" if route.success else route.message)
 
     # ----- worker side: plan --------------------------------------------------------------
     def _work(self) -> None:
@@ -210,9 +252,8 @@ class PlannerNode(Node):
             except Exception as error:  # the node must stay up whatever a plan does
                 self.get_logger().error(f"{type(error).__name__}: {error}")
                 if isinstance(job, RouteJob):
-                    job.result = Route(task=job.task.id, method=job.method, scene=self.scene.name,
-                                       diameter=job.task.diameter, success=False,
-                                       message=f"internal error: {type(error).__name__}: {error}")
+                    job.result = self._failed(job.goal, f"internal error: {type(error).__name__}: {error}",
+                                              ErrorCode.INTERNAL)
             finally:
                 if isinstance(job, RouteJob):
                     job.done.set()
@@ -232,11 +273,15 @@ class PlannerNode(Node):
             self.get_logger().warning(f"no environment state from env_server after {timeout_s:.0f} s: "
                                       "planning on the scene file's obstacles")
 
+    def _failed(self, goal: RouteGoal, message: str, code: ErrorCode) -> Route:
+        return Route(task=goal.task.id, method=goal.method, scene=self.scene.name, diameter=goal.task.diameter,
+                     success=False, message=message, error_code=code.name)
+
     def _route(self, job: RouteJob) -> None:
         self._await_first_state()
+        goal = job.goal
         if self.refusal:
-            job.result = Route(task=job.task.id, method=job.method, scene=self.scene.name,
-                               diameter=job.task.diameter, success=False, message=f"refused: {self.refusal}")
+            job.result = self._failed(goal, f"refused: {self.refusal}", ErrorCode.ENVIRONMENT_NOT_READY)
             return
         handle = job.goal_handle
 
@@ -246,16 +291,18 @@ class PlannerNode(Node):
                 best_return=float(progress.best_return),
                 best_length=float(progress.best_clean_length_mm or 0.0) / MM_PER_M))
 
-        job.result = self.service.route(job.task, method=job.method, episodes=job.episodes,
-                                        training_progress=feedback,
+        job.result = self.service.route(goal.task, method=goal.method, episodes=goal.episodes,
+                                        fresh_start=goal.fresh_start, training_progress=feedback,
                                         cancel_checker=lambda: handle.is_cancel_requested)
-        self.service.hold_pipe(job.task.id)
+        job.version = self.service.version
+        if not job.result.success:  # the latched topics keep what they had; the result and the log say why
+            self.get_logger().warning(f"goal for {goal.task.id} ({goal.method}) failed ({job.result.code.name}): "
+                                      f"{job.result.message}")
+            return
+        self.service.hold_pipe(goal.task.id)
         self._push_pipes()
         job.version = self.service.version
-        remembered = self.service.routes.get(job.task.id)
-        # The latched topics keep the task's valid route when a goal for it failed or was cancelled;
-        # the failure itself goes back as the action's result.
-        self.publish(job.result if job.result.success or remembered is None else remembered)
+        self.publish(job.result)
 
     # ----- the environment state ----------------------------------------------------------
     def _apply_state(self) -> None:
@@ -343,18 +390,33 @@ class PlannerNode(Node):
             self.announced = self.refusal  # say on the topics why the layout is not routed
             for task in self.start_tasks:
                 self.publish(Route(task=task.id, method=self.service.method, scene=self.scene.name,
-                                   diameter=task.diameter, success=False, message=f"refused: {self.refusal}"))
+                                   diameter=task.diameter, success=False, message=f"refused: {self.refusal}",
+                                   error_code=ErrorCode.ENVIRONMENT_NOT_READY.name))
         if not self.synced_once or self.refusal:
             return
         if not self.started:
             self.started = True
             self.pending = None  # the first layout is planned on this very state
-            if self.route_on_start:
-                self._route_start_tasks()
+            tasks = self._restart_tasks()
+            if tasks:
+                self._route_start_tasks(tasks)
         self._react()
 
-    def _route_start_tasks(self) -> None:
-        result = self.service.route_layout(self.start_tasks, progress=self._on_layout_step)
+    def _restart_tasks(self) -> list:
+        """The start tasks (route_on_start) and every task with a route saved in model_dir: a planner
+        restarted with any parameters restores, re-checks and republishes (or re-routes) them."""
+        tasks = list(self.start_tasks) if self.route_on_start else []
+        saved, problems = self.service.saved_tasks()
+        for problem in problems:
+            self.get_logger().warning(problem)
+        known = {task.id for task in tasks}
+        restored = [task for task in saved if task.id not in known]
+        if restored:
+            self.get_logger().info(f"restoring the saved routes of {', '.join(t.id for t in restored)}")
+        return tasks + restored
+
+    def _route_start_tasks(self, tasks: list) -> None:
+        result = self.service.route_layout(tasks, progress=self._on_layout_step)
         self._push_pipes()
         self.pending = self.pending or EnvironmentChange(self.service.version)  # judge all on the final layout
         if result is None:

@@ -34,7 +34,8 @@ from slpr_planner.evaluation import judged_route
 from slpr_planner.exact_check import mesh_signed_distance
 from slpr_planner.layout import (CENTRELINE_STEP_MM, SHORTER_BY_MM, LayoutProgress, LayoutResult, recheck_layout,
                                  route_layout, routing_order)
-from slpr_planner.planners import RoutingError, get_planner, run_planner
+from slpr_planner.error_codes import PlannerConfigError
+from slpr_planner.planners import accepts, get_planner, run_planner
 from slpr_planner.route import Route, RouteFileError
 
 ROUTE_FILE = "route.json"
@@ -123,7 +124,7 @@ class _ServiceRouter:
         except Exception as error:  # one planner's crash fails its task, not the whole layout
             return Route(task=task.id, method=self.service.methods.get(task.id, self.method),
                          scene=environment.scene.name, diameter=task.diameter, success=False,
-                         message=f"internal error: {type(error).__name__}: {error}")
+                         message=f"internal error: {type(error).__name__}: {error}", error_code="INTERNAL")
 
 
 class RoutingService:
@@ -136,10 +137,11 @@ class RoutingService:
     def __init__(self, environment: EngineEnvironment, *, method: str = "slpr", model_dir: Path | None = None,
                  episodes: int | None = None, finetune_episodes: int = 100, seed: int = 0,
                  influence_mm: float = 100.0, recording=None, register_pipes: bool = True,
-                 order: list[str] | None = None) -> None:
+                 order: list[str] | None = None, method_options: dict[str, dict] | None = None) -> None:
         self.environment = environment
         self.recording = recording  # a rerun RecordingStream for the training curves, or None
         self.method = method
+        self.method_options = dict(method_options or {})  # method -> its settings (ROS `<method>.<option>`)
         self.model_dir = None if model_dir is None else Path(model_dir)
         self.episodes = episodes
         self.finetune_episodes = finetune_episodes
@@ -262,42 +264,54 @@ class RoutingService:
     def _plan(self, task: TaskSpec, method: str, *, episodes: int | None = None, from_model: Path | None = None,
               save_model: bool = True, progress: Callable | None = None, training_progress: Callable | None = None,
               cancel_checker: Callable[[], bool] = lambda: False) -> Route:
-        """One plan of `task` with its own pipe lifted (every other pipe is an obstacle); not remembered."""
-        options: dict = {}
-        if method == "slpr":
-            options = {"seed": self.seed, "recording": self.recording, "training_progress": training_progress}
-            if episodes is not None or self.episodes is not None:
-                options["episodes"] = episodes if episodes is not None else self.episodes
-            if from_model is not None:
-                options["from_model"] = str(from_model)
-            task_dir = self.task_dir(task.id)
-            if task_dir is not None and save_model:
-                options["save_model"] = str(task_dir)
+        """One plan of `task` with its own pipe lifted (every other pipe is an obstacle); not remembered.
+
+        The method gets its configured settings plus each of this service's that it takes (seed,
+        episodes, recording, training feedback, the model to start from and where to save it):
+        no method is special-cased."""
+        task_dir = self.task_dir(task.id)
+        offered = {"seed": self.seed, "recording": self.recording, "training_progress": training_progress,
+                   "episodes": episodes if episodes is not None else self.episodes,
+                   "from_model": None if from_model is None else str(from_model),
+                   "save_model": str(task_dir) if task_dir is not None and save_model else None}
+        options = dict(self.method_options.get(method, {}))
+        options.update({k: v for k, v in offered.items() if v is not None and accepts(method, k)})
         try:
             planner = get_planner(method, **options)
-        except RoutingError as error:  # unknown method or bad options: the caller's mistake
+        except PlannerConfigError as error:  # unknown method or bad settings: the caller's mistake
             return Route(task=task.id, method=method, scene=self.environment.scene.name, diameter=task.diameter,
-                         success=False, message=f"{type(error).__name__}: {error}")
-        self.tasks[task.id] = task
-        self.methods[task.id] = method
+                         success=False, message=f"{type(error).__name__}: {error}", error_code=error.code.name)
         with self._without_own_pipe(task.id):
             return run_planner(planner, task, self.environment, cancel_checker=cancel_checker, progress=progress)
 
     def route(self, task: TaskSpec, *, method: str | None = None, episodes: int | None = None,
-              from_model: Path | None = None, progress: Callable | None = None,
+              fresh_start: bool = False, progress: Callable | None = None,
               training_progress: Callable | None = None,
               cancel_checker: Callable[[], bool] = lambda: False) -> Route:
-        """Plan `task` now, keeping clear of every other pipe; a successful route is remembered (and
-        saved with its model); the node then sends its pipe (`hold_pipe`, `pipe_updates`).
+        """Plan `task` now (a goal), keeping clear of every other pipe. A task with a saved model is
+        fine-tuned from it (`episodes`, default finetune_episodes) unless fresh_start; a fine-tune
+        that fails trains anew. A successful route is remembered and saved with its model (the node
+        then sends its pipe: `hold_pipe`, `pipe_updates`); a failed one changes nothing: the task
+        keeps its valid route, and a task not known before is not remembered.
 
         progress(message, fraction) as for every planner; training_progress(TrainingProgress)
-        after each PPO update (slpr only: the action feedback).
+        after each training update (methods that take it: the action feedback).
         """
-        route = self._plan(task, method or self.method, episodes=episodes, from_model=from_model, progress=progress,
+        method = method or self.method
+        fine_tune = not fresh_start and self._can_fine_tune(task.id, method)
+        route = self._plan(task, method, episodes=(episodes or self.finetune_episodes) if fine_tune else episodes,
+                           from_model=self.task_dir(task.id) if fine_tune else None, progress=progress,
                            training_progress=training_progress, cancel_checker=cancel_checker)
-        if task.id in self.tasks:  # not for a goal whose method could not even be loaded
+        if fine_tune and not route.success and not cancel_checker():
+            route = self._plan(task, method, episodes=episodes, progress=progress,
+                               training_progress=training_progress, cancel_checker=cancel_checker)
+        if route.success:
+            self.methods[task.id] = method
             self._remember(task, route, keep_valid=True)
         return route
+
+    def _can_fine_tune(self, task_id: str, method: str) -> bool:
+        return accepts(method, "from_model") and self.has_model(task_id)
 
     def route_layout(self, tasks: list[TaskSpec], progress: Callable[[LayoutProgress], None] | None = None
                      ) -> LayoutResult | None:
@@ -333,7 +347,7 @@ class RoutingService:
         if restored is not None:
             return restored
         method = self.methods.get(task.id, self.method)
-        fine_tune = method == "slpr" and self.has_model(task.id)
+        fine_tune = self._can_fine_tune(task.id, method)
         kept = self._stage in KEPT_STAGES
         route = self._plan(task, method, episodes=self.finetune_episodes if fine_tune else None,
                            from_model=self.task_dir(task.id) if fine_tune else None, save_model=kept)
@@ -363,6 +377,23 @@ class RoutingService:
         task_dir.mkdir(parents=True, exist_ok=True)
         route.to_json(task_dir / ROUTE_FILE)
         (task_dir / TASK_FILE).write_text(json.dumps(task.model_dump(mode="json"), indent=2) + "\n")
+
+    def saved_tasks(self) -> tuple[list[TaskSpec], list[str]]:
+        """The tasks of this scene with a route saved in model_dir (a restarted planner restores them
+        whatever its parameters), and one sentence per saved task that could not be read."""
+        if self.model_dir is None or not self.model_dir.is_dir():
+            return [], []
+        tasks, problems = [], []
+        for task_file in sorted(self.model_dir.glob(f"*/{TASK_FILE}")):
+            try:
+                task = TaskSpec.model_validate_json(task_file.read_text())
+                saved = Route.from_json(task_file.parent / ROUTE_FILE)
+            except (OSError, ValueError) as error:  # RouteFileError and pydantic's errors are ValueErrors
+                problems.append(f"{task_file.parent}: not restored: {error}")
+                continue
+            if saved.scene == self.environment.scene.name and task.id == task_file.parent.name:
+                tasks.append(task)
+        return tasks, problems
 
     def has_model(self, task_id: str) -> bool:
         task_dir = self.task_dir(task_id)
@@ -490,7 +521,8 @@ class RoutingService:
                     self._remember(task, Route(task=task.id, method=self.methods.get(task.id, self.method),
                                                scene=self.environment.scene.name, diameter=task.diameter,
                                                success=False, message=f"internal error: {type(error).__name__}: "
-                                                                      f"{error}"), keep_valid=False)
+                                                                      f"{error}", error_code="INTERNAL"),
+                                   keep_valid=False)
                     self.hold_pipe(task.id)
                 problems.append(f"{decision.task_id}: re-routing failed: {type(error).__name__}: {error}")
         return problems
@@ -504,7 +536,7 @@ class RoutingService:
             return current
         still_valid = current if decision.still_valid else None
         method = self.methods.get(task.id, self.method)
-        fine_tune = method == "slpr" and self.has_model(task.id)
+        fine_tune = self._can_fine_tune(task.id, method)
         route = self._plan(task, method, episodes=self.finetune_episodes if fine_tune else None,
                            from_model=self.task_dir(task.id) if fine_tune else None, progress=progress)
         if still_valid is not None and (not route.success

@@ -3,5 +3,5 @@ from slpr_planner.planners import bent, bsrrt, ompl_planners, qpso, sac, slpr, s
 from slpr_planner.planners.base import (BadGoal, EnvironmentNotReady, GoalOccupied,  # noqa: F401
                                         NoValidRouteFound, Planner, PlannerConfigError,
                                         PlannerTimedOut, PlanningCancelled, RoutingError,
-                                        StartOccupied, UnknownMethod, UnknownTask, available_methods,
+                                        StartOccupied, UnknownMethod, UnknownTask, accepts, available_methods,
                                         get_planner, register_planner, run_planner)

@@ -52,6 +52,12 @@ def available_methods() -> list[str]:
     return sorted(_FACTORIES)
 
 
+def accepts(name: str, option: str) -> bool:
+    """Whether method `name` takes setting `option` (so callers offer settings, never special-case a method)."""
+    parameters = inspect.signature(_FACTORIES[name]).parameters
+    return option in parameters or any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values())
+
+
 def get_planner(name: str, **config) -> Planner:
     """The planner registered as name, configured with config; UnknownMethod if none."""
     if name not in _FACTORIES:
