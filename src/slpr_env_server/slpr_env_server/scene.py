@@ -15,7 +15,8 @@ from typing import Annotated, Literal
 import numpy as np
 import trimesh
 import yaml
-from pydantic import AfterValidator, BaseModel, ConfigDict, PrivateAttr, ValidationError, model_validator
+from pydantic import (AfterValidator, BaseModel, BeforeValidator, ConfigDict, NonNegativeInt, PrivateAttr,
+                      ValidationError, model_validator)
 
 from slpr_env_server import shapes
 from slpr_env_server.errors import SceneError
@@ -54,7 +55,7 @@ Direction3 = Annotated[Vector3, AfterValidator(_unit3)]
 Polynomial = Annotated[list[float], AfterValidator(_nonempty_coefficients)]
 
 TARGET_PATTERN = re.compile(r"^(obstacles|attractive|casing|nacelle|layout|pipes|obstacle:.+)$")
-GEOMETRY_KINDS = ("mesh", "box", "cylinder", "sphere")
+GEOMETRY_KINDS = ("mesh", "step", "box", "cylinder", "sphere")
 
 
 class _Strict(BaseModel):
@@ -90,12 +91,29 @@ class SphereSpec(_Strict):
     radius: Positive
 
 
-class ObstacleSpec(_Strict):
-    """An external component: exactly one geometry (mesh file, box, cylinder or sphere)."""
+class StepSpec(_Strict):
+    """A STEP file (path relative to the scene file), tessellated at ``tolerance_mm`` (see
+    shapes.load_step_solids). ``solid`` picks one solid (file order, from 0): load_scene sets it
+    when it splits a file into one obstacle per solid."""
 
-    id: str
+    file: str
+    tolerance_mm: Positive = shapes.STEP_TOLERANCE_MM
+    solid: NonNegativeInt | None = None
+
+
+def _step_file(value):
+    return {"file": value} if isinstance(value, str) else value  # `step: file.step` is short for {file: ...}
+
+
+class ObstacleSpec(_Strict):
+    """An external component: exactly one geometry (mesh file, STEP file, box, cylinder or sphere).
+
+    ``id`` may be left out for a STEP obstacle only (its ids come from the file, see ``solids``)."""
+
+    id: str = ""
     attractive: bool = False
     mesh: str | None = None
+    step: Annotated[StepSpec, BeforeValidator(_step_file)] | None = None
     box: BoxSpec | None = None
     cylinder: CylinderSpec | None = None
     sphere: SphereSpec | None = None
@@ -106,9 +124,27 @@ class ObstacleSpec(_Strict):
         given = [kind for kind in GEOMETRY_KINDS if getattr(self, kind) is not None]
         if len(given) != 1:
             raise ValueError(f"needs exactly one of {', '.join(GEOMETRY_KINDS)}, got {given or 'none'}")
-        if not self.id.strip():
+        if not self.id.strip() and self.step is None:
             raise ValueError("id must not be empty")
         return self
+
+    def solids(self, base_dir: Path | str = ".") -> list[ObstacleSpec]:
+        """A STEP obstacle as one obstacle per solid of its file; any other obstacle as itself.
+
+        Ids: a single solid takes ``id`` (else its part name, else the file stem); several take
+        their part names (else ``<stem>-<k>``, k from 1), under ``<id>/`` when ``id`` is given.
+        ValueError with the reason when the file cannot be read."""
+        if self.step is None or self.step.solid is not None:
+            return [self]
+        named = shapes.load_step_solids(Path(base_dir) / self.step.file, self.step.tolerance_mm)
+        stem = Path(self.step.file).stem
+        if len(named) == 1:
+            ids = [self.id or named[0][0] or stem]
+        else:
+            prefix = f"{self.id}/" if self.id else ""
+            ids = [prefix + (name or f"{stem}-{k}") for k, (name, _) in enumerate(named, 1)]
+        return [self.model_copy(update={"id": obstacle_id, "step": self.step.model_copy(update={"solid": k})})
+                for k, obstacle_id in enumerate(ids)]
 
     @classmethod
     def from_trimesh(cls, obstacle_id: str, mesh: trimesh.Trimesh, attractive: bool = False) -> ObstacleSpec:
@@ -127,6 +163,14 @@ class ObstacleSpec(_Strict):
             mesh = self._inline_mesh.copy()
         elif self.mesh is not None:
             mesh = shapes.load_mesh_file(Path(base_dir) / self.mesh)
+        elif self.step is not None:
+            solids = shapes.load_step_solids(Path(base_dir) / self.step.file, self.step.tolerance_mm)
+            if self.step.solid is None and len(solids) != 1:
+                raise ValueError(f"{self.step.file} holds {len(solids)} solids: give solid, or load it in a scene "
+                                 "(one obstacle per solid)")
+            if (self.step.solid or 0) >= len(solids):
+                raise ValueError(f"{self.step.file} holds {len(solids)} solids, no solid {self.step.solid}")
+            mesh = solids[self.step.solid or 0][1]
         elif self.box is not None:
             mesh = shapes.box_mesh(self.box.center, self.box.size, self.box.rotation_deg)
         elif self.cylinder is not None:
@@ -291,7 +335,8 @@ def describe(raw: dict, loc: tuple) -> str:
     """The objects a key path runs through, by the names the user gave them:
     ('scenarios', 0, 'add', 1, 'mesh') -> "scenario 'new-obstacle', obstacle 'bracket-new' (meshes/b.stl)".
 
-    Entries without a usable id are left out (the key path still locates them)."""
+    Entries without a usable id are left out (the key path still locates them), except those
+    named by their file (a STEP obstacle without id)."""
     names, node, parent = [], raw, None
     for part in loc:
         try:
@@ -300,14 +345,14 @@ def describe(raw: dict, loc: tuple) -> str:
             break
         if isinstance(part, int) and parent in _LIST_KINDS and isinstance(node, dict):
             name = node.get("name" if parent == "rules" else "id")
+            source_file = node.get("mesh") or node.get("step")
+            if isinstance(source_file, dict):
+                source_file = source_file.get("file")
+            in_file = f" ({source_file})" if isinstance(source_file, str) else ""
             if isinstance(name, str) and name.strip():
-                text = f"{_LIST_KINDS[parent]} {name!r}"
-                source_file = node.get("mesh") or node.get("step")
-                if isinstance(source_file, dict):
-                    source_file = source_file.get("file")
-                if isinstance(source_file, str):
-                    text += f" ({source_file})"
-                names.append(text)
+                names.append(f"{_LIST_KINDS[parent]} {name!r}{in_file}")
+            elif in_file:  # a STEP obstacle's ids come from its file
+                names.append(f"{_LIST_KINDS[parent]} from {source_file}")
         parent = part
     return ", ".join(names)
 
@@ -354,23 +399,49 @@ def scene_from_dict(raw: dict, path: Path) -> Scene:
     except ValidationError as error:
         raise _translate(error, str(path), raw) from None
     scene._path = path
-    _check_semantics(scene, raw)
-    return scene
+    return _check_semantics(scene, raw)
 
 
-def _check_semantics(scene: Scene, raw: dict) -> None:
+def _split_steps(
+    specs: list[ObstacleSpec], base_dir: Path, raw: dict, source: str, key: str
+) -> tuple[list[ObstacleSpec], list[str]]:
+    """The obstacles with every STEP file split into one obstacle per solid, and the key of each
+    in the scene file (a file's solids share its entry's key)."""
+    out, keys = [], []
+    for j, spec in enumerate(specs):
+        try:
+            parts = spec.solids(base_dir)
+        except ValueError as error:
+            raise _error(raw, source, f"{key}[{j}].step", str(error)) from None
+        out += parts
+        keys += [f"{key}[{j}]"] * len(parts)
+    return out, keys
+
+
+def _check_semantics(scene: Scene, raw: dict) -> Scene:
+    """The validated scene with STEP files split into solids; SceneError for what the schema cannot see."""
     source = str(scene.path)
     try:
         layout = scene.layout.space()
     except ValueError as error:
         raise SceneError(source, "layout", str(error)) from None
 
-    _check_unique([o.id for o in scene.obstacles], raw, source, "obstacles")
-    _check_unique([t.id for t in scene.tasks], raw, source, "tasks")
-    _check_unique([s.id for s in scene.scenarios], raw, source, "scenarios")
+    obstacles, obstacle_keys = _split_steps(scene.obstacles, scene.base_dir, raw, source, "obstacles")
+    scenarios, scenario_keys = [], []
+    for i, scenario in enumerate(scene.scenarios):
+        add, add_keys = _split_steps(scenario.add, scene.base_dir, raw, source, f"scenarios[{i}].add")
+        modify, modify_keys = _split_steps(scenario.modify, scene.base_dir, raw, source, f"scenarios[{i}].modify")
+        scenarios.append(scenario.model_copy(update={"add": add, "modify": modify}))
+        scenario_keys.append((add_keys, modify_keys))
+    scene = scene.model_copy(update={"obstacles": obstacles, "scenarios": scenarios})
+    scene._meshes = {}
 
-    for i, obstacle in enumerate(scene.obstacles):
-        scene._meshes[obstacle.id] = _mesh_or_error(obstacle, scene.base_dir, raw, source, f"obstacles[{i}]")
+    _check_unique([o.id for o in scene.obstacles], obstacle_keys, raw, source)
+    for key, items in (("tasks", scene.tasks), ("scenarios", scene.scenarios)):
+        _check_unique([item.id for item in items], [f"{key}[{i}]" for i in range(len(items))], raw, source)
+
+    for obstacle, key in zip(scene.obstacles, obstacle_keys):
+        scene._meshes[obstacle.id] = _mesh_or_error(obstacle, scene.base_dir, raw, source, key)
 
     ids = set(scene._meshes)
     for i, rule in enumerate(scene.rules):
@@ -385,24 +456,25 @@ def _check_semantics(scene: Scene, raw: dict) -> None:
     _check_port_clashes(scene, source)
 
     task_ids = {t.id for t in scene.tasks}
-    for i, scenario in enumerate(scene.scenarios):
+    for i, (scenario, (add_keys, modify_keys)) in enumerate(zip(scene.scenarios, scenario_keys)):
         key = f"scenarios[{i}]"
         if scenario.task is not None and scenario.task not in task_ids:
             raise _error(raw, source, f"{key}.task", f"no task {scenario.task!r}")
         current = set(ids)
-        for j, spec in enumerate(scenario.add):
+        for spec, spec_key in zip(scenario.add, add_keys):
             if spec.id in current:
-                raise _error(raw, source, f"{key}.add[{j}].id", f"obstacle {spec.id!r} already exists")
-            _mesh_or_error(spec, scene.base_dir, raw, source, f"{key}.add[{j}]")
+                raise _error(raw, source, f"{spec_key}.id", f"obstacle {spec.id!r} already exists")
+            _mesh_or_error(spec, scene.base_dir, raw, source, spec_key)
             current.add(spec.id)
-        for j, spec in enumerate(scenario.modify):
+        for spec, spec_key in zip(scenario.modify, modify_keys):
             if spec.id not in current:
-                raise _error(raw, source, f"{key}.modify[{j}].id", f"no obstacle {spec.id!r} to modify")
-            _mesh_or_error(spec, scene.base_dir, raw, source, f"{key}.modify[{j}]")
+                raise _error(raw, source, f"{spec_key}.id", f"no obstacle {spec.id!r} to modify")
+            _mesh_or_error(spec, scene.base_dir, raw, source, spec_key)
         for j, obstacle_id in enumerate(scenario.remove):
             if obstacle_id not in current:
                 raise _error(raw, source, f"{key}.remove[{j}]", f"no obstacle {obstacle_id!r} to remove")
             current.discard(obstacle_id)  # so removing it twice is an error here, not half-way through applying
+    return scene
 
 
 def _port_straights(scene: Scene) -> list[tuple[int, str, str, np.ndarray, float]]:
@@ -446,11 +518,11 @@ def _check_port_clashes(scene: Scene, source: str) -> None:
                     subject=f"task {id_b!r}")
 
 
-def _check_unique(ids: list[str], raw: dict, source: str, key: str) -> None:
+def _check_unique(ids: list[str], keys: list[str], raw: dict, source: str) -> None:
     seen: set[str] = set()
-    for i, item in enumerate(ids):
+    for item, key in zip(ids, keys):
         if item in seen:
-            raise _error(raw, source, f"{key}[{i}].id", f"duplicate id {item!r}")
+            raise _error(raw, source, f"{key}.id", f"duplicate id {item!r}")
         seen.add(item)
 
 
@@ -458,7 +530,8 @@ def _mesh_or_error(spec: ObstacleSpec, base_dir: Path, raw: dict, source: str, k
     try:
         return spec.to_mesh(base_dir)
     except ValueError as error:
-        raise _error(raw, source, f"{key}.{spec.kind}", str(error)) from None
+        reason = f"solid {spec.id!r}: {error}" if spec.step is not None and spec.step.solid is not None else str(error)
+        raise _error(raw, source, f"{key}.{spec.kind}", reason) from None
 
 
 def _check_port(
@@ -470,11 +543,11 @@ def _check_port(
     inside_layout = layout.contains(stub)
     for name, ok, point in zip(names, inside_layout, stub):
         if not ok:
-            raise _error(raw, source, f"{key}.point", f"port {name} {point.round(1).tolist()} is outside the layout space")
+            raise _error(raw, source, f"{key}.point",
+                         f"port {name} {point.round(1).tolist()} is outside the layout space")
     for obstacle_id, mesh in meshes.items():
         inside = mesh.contains(stub)
         for name, hit, point in zip(names, inside, stub):
             if hit:
-                raise _error(
-                    raw, source, f"{key}.point", f"port {name} {point.round(1).tolist()} is inside obstacle {obstacle_id!r}"
-                )
+                raise _error(raw, source, f"{key}.point",
+                             f"port {name} {point.round(1).tolist()} is inside obstacle {obstacle_id!r}")

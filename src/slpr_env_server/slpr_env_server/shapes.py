@@ -1,4 +1,4 @@
-"""Obstacle geometry as triangle meshes: primitives (box, cylinder, sphere) and mesh files.
+"""Obstacle geometry as triangle meshes: primitives (box, cylinder, sphere), mesh files and STEP files.
 
 All meshes are in the Cartesian engine frame, millimetres, watertight (the volume fill and
 inside tests of the environment need a closed surface).
@@ -6,6 +6,8 @@ inside tests of the environment need a closed surface).
 
 from __future__ import annotations
 
+from collections import Counter
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +17,8 @@ from scipy.spatial.transform import Rotation
 CYLINDER_SECTIONS = 48
 SPHERE_SUBDIVISIONS = 3
 MAX_VERTICES = 200_000  # beyond this a mesh is refused (memory and build time), see check_mesh
+STEP_TOLERANCE_MM = 0.1  # default chord tolerance of a STEP tessellation: no mesh point is farther from the CAD surface
+STEP_ANGULAR_DEFLECTION_RAD = 0.25  # also bounds the angle between neighbouring facets (finer on large, gentle curves)
 
 
 def box_mesh(center, size, rotation_deg=(0.0, 0.0, 0.0)) -> trimesh.Trimesh:
@@ -64,3 +68,122 @@ def check_mesh(mesh: trimesh.Trimesh) -> None:
         raise ValueError("mesh is not watertight (a closed surface is needed to tell inside from outside)")
     if mesh.area <= 0.0 or abs(mesh.volume) <= 0.0:
         raise ValueError("mesh is degenerate (zero area or volume)")
+
+
+def load_step_solids(path: Path, tolerance_mm: float = STEP_TOLERANCE_MM) -> list[tuple[str | None, trimesh.Trimesh]]:
+    """Every solid of a STEP file or assembly, in file order, as (name, mesh in mm of the engine frame).
+
+    OCCT reads the file's declared length unit and converts to millimetres; assembly placements are
+    applied. A solid is named after its part (repeated names get ``-1``, ``-2``, ...), None when the
+    file names none. Tessellated with BRepMesh at ``tolerance_mm`` (linear deflection) and
+    STEP_ANGULAR_DEFLECTION_RAD. Raises ValueError with a user-facing reason."""
+    if not path.is_file():
+        raise ValueError(f"STEP file not found: {path}")
+    solids = _step_solids(str(path.resolve()), path.stat().st_mtime_ns, float(tolerance_mm))
+    return [(name, mesh.copy()) for name, mesh in solids]
+
+
+@lru_cache(maxsize=8)
+def _step_solids(path: str, _mtime_ns: int, tolerance_mm: float) -> tuple[tuple[str | None, trimesh.Trimesh], ...]:
+    """load_step_solids, cached: an assembly is read once for all of its solids (the mtime renews it)."""
+    from OCP.IFSelect import IFSelect_RetDone
+    from OCP.STEPCAFControl import STEPCAFControl_Reader
+    from OCP.TCollection import TCollection_ExtendedString
+    from OCP.TDocStd import TDocStd_Document
+    from OCP.TopLoc import TopLoc_Location
+    from OCP.XCAFDoc import XCAFDoc_DocumentTool
+    from OCP.collections import Sequence_TDF_Label
+
+    document = TDocStd_Document(TCollection_ExtendedString("XmlOcaf"))
+    reader = STEPCAFControl_Reader()
+    reader.SetNameMode(True)
+    if reader.ReadFile(path) != IFSelect_RetDone or not reader.Transfer(document):
+        raise ValueError(f"cannot read STEP file {path}")
+    tool = XCAFDoc_DocumentTool.ShapeTool_s(document.Main())
+    roots = Sequence_TDF_Label()
+    tool.GetFreeShapes(roots)
+    found: list[tuple[str | None, object]] = []
+    for i in range(1, roots.Length() + 1):
+        _collect_solids(roots.Value(i), TopLoc_Location(), None, found)
+    if not found:
+        raise ValueError(f"STEP file {path} holds no solid (surfaces alone cannot tell inside from outside)")
+    counts = Counter(name for name, _ in found)
+    seen: Counter = Counter()
+    named = []
+    for name, solid in found:
+        if name is not None and counts[name] > 1:
+            seen[name] += 1
+            name = f"{name}-{seen[name]}"
+        named.append((name, _tessellate(solid, tolerance_mm)))
+    return tuple(named)
+
+
+_UNNAMED = {"SOLID", "COMPOUND", "COMPSOLID", "SHELL", "SHAPE"}
+
+
+def _label_name(label) -> str | None:
+    from OCP.TDataStd import TDataStd_Name
+
+    attribute = TDataStd_Name()
+    if not label.FindAttribute(TDataStd_Name.GetID_s(), attribute):
+        return None
+    name = attribute.Get().ToExtString().strip()
+    # "=>[0:1:1:2]" is OCCT's name of a reference, SOLID etc. what it writes for an unnamed part
+    return None if not name or name.startswith("=>") or name in _UNNAMED else name
+
+
+def _collect_solids(label, location, name: str | None, found: list) -> None:
+    """Walk an XCAF assembly tree, appending (part name, placed solid) for every solid."""
+    from OCP.TDF import TDF_Label
+    from OCP.TopAbs import TopAbs_SOLID
+    from OCP.TopExp import TopExp_Explorer
+    from OCP.TopoDS import TopoDS
+    from OCP.XCAFDoc import XCAFDoc_ShapeTool
+    from OCP.collections import Sequence_TDF_Label
+
+    if XCAFDoc_ShapeTool.IsAssembly_s(label):
+        components = Sequence_TDF_Label()
+        XCAFDoc_ShapeTool.GetComponents_s(label, components)
+        for i in range(1, components.Length() + 1):
+            component, part = components.Value(i), TDF_Label()
+            XCAFDoc_ShapeTool.GetReferredShape_s(component, part)
+            placed = location.Multiplied(XCAFDoc_ShapeTool.GetLocation_s(component))
+            _collect_solids(part, placed, _label_name(part) or _label_name(component), found)
+        return
+    name = name or _label_name(label)
+    explorer = TopExp_Explorer(XCAFDoc_ShapeTool.GetShape_s(label).Moved(location), TopAbs_SOLID)
+    while explorer.More():
+        found.append((name, TopoDS.Solid(explorer.Current())))
+        explorer.Next()
+
+
+def _tessellate(solid, tolerance_mm: float) -> trimesh.Trimesh:
+    """Triangles of a solid's faces, outward (reversed faces flipped), shared edge nodes merged."""
+    from OCP.BRep import BRep_Tool
+    from OCP.BRepMesh import BRepMesh_IncrementalMesh
+    from OCP.TopAbs import TopAbs_FACE, TopAbs_REVERSED
+    from OCP.TopExp import TopExp_Explorer
+    from OCP.TopLoc import TopLoc_Location
+    from OCP.TopoDS import TopoDS
+
+    BRepMesh_IncrementalMesh(solid, tolerance_mm, False, STEP_ANGULAR_DEFLECTION_RAD, True)
+    vertices, faces, offset = [], [], 0
+    explorer = TopExp_Explorer(solid, TopAbs_FACE)
+    while explorer.More():
+        face, location = TopoDS.Face(explorer.Current()), TopLoc_Location()
+        triangulation = BRep_Tool.Triangulation_s(face, location)
+        explorer.Next()
+        if triangulation is None:
+            continue
+        transform = location.Transformation()
+        nodes = np.array([[p.X(), p.Y(), p.Z()] for p in (
+            triangulation.Node(i).Transformed(transform) for i in range(1, triangulation.NbNodes() + 1))])
+        triangles = np.array([triangulation.Triangle(i).Get() for i in range(1, triangulation.NbTriangles() + 1)]) - 1
+        if face.Orientation() == TopAbs_REVERSED:
+            triangles = triangles[:, ::-1]
+        vertices.append(nodes)
+        faces.append(triangles + offset)
+        offset += len(nodes)
+    if not faces:
+        return trimesh.Trimesh()
+    return trimesh.Trimesh(np.concatenate(vertices), np.concatenate(faces))  # merges the shared edge nodes
