@@ -34,3 +34,67 @@ def test_recording_contains_scene_entities(tmp_path):
     assert expected <= entities
     timelines = {name for chunk in chunks if str(chunk.entity_path) == "/engine/potential" for name in chunk.timeline_names}
     assert "env_version" in timelines
+
+
+def _straight_route(environment, task):
+    """A straight centreline port to port, judged like any method's route (through the block for around-block)."""
+    from slpr_planner.evaluation import judged_route
+    from slpr_planner.nurbs import NurbsCurve
+
+    curve = NurbsCurve(1, [0, 0, 1, 1], [task.start.point, task.target.point], [1, 1])
+    return judged_route(environment, task, curve, "straight")
+
+
+def _values(chunk, suffix: str) -> list:
+    """Every value of the chunk's component column ending in suffix, rows flattened."""
+    batch = chunk.to_record_batch()
+    name = next(n for n in batch.schema.names if n.endswith(suffix))
+    return [value for row in batch.column(name).to_pylist() for value in row or []]
+
+
+def test_planner_recording_explains_itself(tmp_path):
+    """What the planner node writes (open_recording, log_scene, log_route per route at env_version):
+    a default blueprint opening on the 3D engine view and env_version, a static scene, one tube per
+    pipe in its own colour, red marks where a route breaks a rule."""
+    from slpr_env_server.recording import open_recording
+    from slpr_planner.recording import log_route
+
+    environment = EngineEnvironment.from_scene(load_scene(SMALL))
+    path = tmp_path / "planner.rrd"
+    rec = open_recording("slpr_planner", path)
+    log_scene(rec, environment)
+    rec.set_time("env_version", sequence=environment.version)
+    routes = [_straight_route(environment, task) for task in environment.scene.tasks]
+    for route in routes:
+        log_route(rec, route, environment)
+    rec.flush()
+    rec.disconnect()
+
+    reader = RrdReader(path)
+    (blueprint_store,) = reader.blueprints()
+    parts = list(reader.stream(store=blueprint_store))
+    time_panel = next(c for c in parts if str(c.entity_path) == "/time_panel")
+    assert _values(time_panel, "TimePanelBlueprint:timeline") == ["env_version"]
+    names = {name for c in parts if str(c.entity_path).startswith("/view/")
+             and any(n.endswith("display_name") for n in c.to_record_batch().schema.names)
+             for name in _values(c, "ViewBlueprint:display_name")}
+    assert "Engine" in names and "free-short: return" in names and "walled-in: length (mm)" in names
+
+    chunks = list(reader.stream())
+    static = {str(c.entity_path) for c in chunks if c.is_static}
+    tasks = [t.id for t in environment.scene.tasks]
+    assert {"/engine/casing", "/engine/nacelle", "/legend"} <= static
+    assert {f"/engine/ports/{t}" for t in tasks} | {f"/engine/labels/{t}" for t in tasks} <= static
+    assert "/engine/obstacles/block" not in static  # obstacles change with env_version
+
+    tubes = {str(c.entity_path): _values(c, "LineStrips3D:colors")[0] for c in chunks
+             if str(c.entity_path).endswith("/tube")}
+    assert sorted(tubes) == sorted(f"/routes/{t}/straight/tube" for t in tasks)
+    assert len(set(tubes.values())) == len(tasks)
+    labels = {str(c.entity_path) for c in chunks if any("labels" in n for n in c.to_record_batch().schema.names)}
+    assert labels == {f"/engine/labels/{t}" for t in tasks} | {f"/routes/{t}/straight/closest" for t in tasks}
+    blocked = next(r for r in routes if r.task == "around-block")
+    assert not blocked.success
+    marks = {str(c.entity_path) for c in chunks if str(c.entity_path).endswith("/violations") and not c.is_empty
+             and any(n.endswith("Points3D:positions") for n in c.to_record_batch().schema.names)}
+    assert "/routes/around-block/straight/violations" in marks

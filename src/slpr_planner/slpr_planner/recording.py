@@ -1,35 +1,41 @@
-"""Rerun logging of routes: the pipe as a tube and its 5 mm samples coloured by potential.
+"""Rerun logging of routes: the pipe as a tube in its task's colour, trouble marked in red.
 
-Entities: routes/<task>/<method>/tube (LineStrips3D, radius = pipe radius, mm) and
-routes/<task>/<method>/samples (Points3D, blue = low potential / attractive, red = high).
+Entities (mm): routes/<task>/<method>/tube (LineStrips3D, radius = pipe radius, the task's colour
+from ``slpr_env_server.recording.pipe_color`` unless ``color`` is given), .../violations (Points3D,
+red: the 5 mm samples the potential table calls violations and each broken rule's worst place;
+cleared when there are none) and .../closest (Points3D, red: the axis sample with the smallest
+clearance to an obstacle or the layout boundary, its clearance in the label, shown on selection).
+The task id is labelled once per task, at its start port (``log_scene``), not on the tube.
 """
 from __future__ import annotations
 
 import numpy as np
 import rerun as rr
 
+from slpr_env_server.recording import VIOLATION_COLOR, pipe_color
 from slpr_planner.evaluation import SAMPLE_STEP_MM
+from slpr_planner.exact_check import axis_clearance
 from slpr_planner.route import Route
 
-_LOW, _HIGH = np.array([40, 90, 230]), np.array([230, 40, 40])
 
-
-def potential_colors(potentials: np.ndarray) -> np.ndarray:
-    """RGB uint8 (N, 3) on a blue-red ramp over the range of the given potentials."""
-    span = np.ptp(potentials)
-    t = np.zeros_like(potentials) if span == 0 else (potentials - potentials.min()) / span
-    return (_LOW + t[:, None] * (_HIGH - _LOW)).astype(np.uint8)
-
-
-def log_route(rec: rr.RecordingStream, route: Route, environment) -> None:
-    """Log one route (nothing when it has no curve)."""
+def log_route(rec: rr.RecordingStream, route: Route, environment,
+              color: tuple[int, int, int] | None = None) -> None:
+    """Log one route (nothing when it has no curve) at the recording's current time."""
     if route.curve is None:
         return
     base = f"routes/{route.task}/{route.method}"
     samples = route.curve.sample_by_arc_length(SAMPLE_STEP_MM)
-    potentials = environment.table(route.diameter).query(samples)
-    color = [60, 200, 90] if route.success else [230, 60, 60]
-    rec.log(f"{base}/tube", rr.LineStrips3D([samples], radii=[route.diameter / 2], colors=[color],
-                                            labels=[f"{route.task} {route.method}"]))
-    rec.log(f"{base}/samples", rr.Points3D(samples, colors=potential_colors(potentials),
-                                           radii=route.diameter / 8))
+    if color is None:
+        color = pipe_color([task.id for task in environment.scene.tasks], route.task)
+    rec.log(f"{base}/tube", rr.LineStrips3D([samples], radii=[route.diameter / 2], colors=[color]))
+    violating = samples[environment.table(route.diameter).violations(samples)]
+    bad = np.concatenate([violating, np.reshape([v.point for v in route.violations], (-1, 3))])
+    if len(bad):
+        rec.log(f"{base}/violations", rr.Points3D(bad, radii=0.6 * route.diameter, colors=[VIOLATION_COLOR]))
+    else:
+        rec.log(f"{base}/violations", rr.Clear(recursive=False))
+    # 5 mm samples, not the exact check's 1 mm: a marker, logged on every publication.
+    closest = axis_clearance(environment, samples, route.diameter)
+    rec.log(f"{base}/closest", rr.Points3D(
+        [closest.location], radii=0.3 * route.diameter, colors=[VIOLATION_COLOR], show_labels=False,
+        labels=[f"{route.task}: {closest.min_clearance:.1f} mm clearance to {closest.nearest}"]))

@@ -22,15 +22,19 @@ def _representative(routes: list[Route]) -> Route | None:
 
 
 def _write(path: Path, environment, groups: dict[tuple[str, str], list[Route]]) -> Path:
-    from slpr_env_server.recording import log_scene, open_recording
+    from slpr_env_server.recording import PIPE_PALETTE, log_legend, log_scene, open_recording
     from slpr_planner.recording import log_route
 
     rec = open_recording("slpr-bench", path)
-    log_scene(rec, environment)
+    log_scene(rec, environment, training=False)
+    # Several methods share a task here: a colour per method tells them apart (and replaces the pipe legend).
+    labels = list(dict.fromkeys(label for _, label in groups))
+    colors = {label: PIPE_PALETTE[i % len(PIPE_PALETTE)] for i, label in enumerate(labels)}
+    log_legend(rec, "Methods", colors, "Routes at routes/<task>/<method>; red: violations and closest approaches.")
     for (_, label), routes in groups.items():
         route = _representative(routes)
         if route is not None:  # entity path from the bench label (slpr-fine-tuned, ...)
-            log_route(rec, replace(route, method=label), environment)
+            log_route(rec, replace(route, method=label), environment, color=colors[label])
     rec.flush()
     return path
 
