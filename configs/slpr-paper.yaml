@@ -10,6 +10,7 @@ env:
   arrival_mm: 100.0       # d_max (Table 1)
   sample_mm: 5.0          # Delta l (Table 1)
   dense_samples: 64       # parameter samples per segment for the arc-length estimate
+  bend_margin: 0.0        # the paper steps freely (no bend-radius rule in the paper)
 reward:                   # mu_1..mu_6 of Eq. 22 (mu_6: bend, beyond the paper)
   progress: 0.01          # Table 1
   length: 0.002           # Table 1

@@ -111,7 +111,7 @@ def test_route_json_round_trip_and_clear_errors(environment, tmp_path):
     route.to_json(path)
     data = json.loads(path.read_text())
     assert set(data) == {"task", "method", "scene", "scenario", "success", "message",
-                         "diameter", "curve", "metrics", "violations"}
+                         "diameter", "curve", "metrics", "violations", "error_code"}
     assert len(data["curve"]["knots"]) == len(data["curve"]["control_points"]) + 3 + 1
     back = Route.from_json(path)
     np.testing.assert_allclose(back.curve.evaluate([0.3, 0.7]), route.curve.evaluate([0.3, 0.7]))

@@ -46,10 +46,10 @@ def test_free_line_gives_the_straight_distance(environment):
 
 
 def test_obstacle_on_the_line_raises_the_bound(repo):
-    # pipe-5 of the default scene: its straight line crosses the fuel pump (test-small's block is
-    # too small against 19 mm cells for the bound's shrunken obstacles to cut the line)
+    # pipe-1 of the default scene: its straight line runs through the casing (test-small's block
+    # is too small against 19 mm cells for the bound's shrunken obstacles to cut the line)
     environment = EngineEnvironment.from_scene(load_scene(repo / "configs/scenes/engine-default.yaml"))
-    task = environment.scene.task("pipe-5")
+    task = environment.scene.task("pipe-1")
     assert length_lower_bound(environment, task) > _straight(task) + 20.0
 
 

@@ -99,10 +99,10 @@ tasks:
 - id: pipe-5
   diameter: 19.0
   start:
-    point: [428.68, 247.5, 250]
+    point: [428.68, 247.5, 100]
     direction: *id001
   target:
-    point: [447.21, 258.19, 560]
+    point: [447.21, 258.19, 700]
     direction: *id002
 - id: pipe-6
   diameter: 19.0
@@ -115,10 +115,10 @@ tasks:
 - id: pipe-7
   diameter: 19.0
   start:
-    point: [-408.28, -235.72, 90]
+    point: [-420.02, -242.5, 20]
     direction: *id001
   target:
-    point: [-436.57, -252.05, 420]
+    point: [-436.57, -252.05, 560]
     direction: *id002
 - id: pipe-8
   diameter: 19.0

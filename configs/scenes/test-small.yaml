@@ -51,5 +51,5 @@ scenarios:
     add: [{id: wall, box: {center: [360.0, 0.0, 200.0], size: [60.0, 120.0, 20.0]}}]
   - id: moved-block
     task: around-block
-    modify: [{id: block, box: {center: [0.0, 380.0, 150.0], size: [80.0, 80.0, 60.0]}}]
+    modify: [{id: block, box: {center: [-20.0, 380.0, 220.0], size: [80.0, 80.0, 60.0]}}]
     remove: [post]

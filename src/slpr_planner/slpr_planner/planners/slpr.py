@@ -10,11 +10,14 @@ written with ``save_model``) plus a small ``episodes``; ``episodes=0`` applies t
 """
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 from slpr_planner.planners.base import (NoValidRouteFound, PlanningCancelled, check_ports,
                                         register_planner)
 from slpr_planner.route import Route
+
+SHAPE_TRIES = 3  # clean training routes the shaping polish tries when none meets every rule
 
 
 class SlprPlanner:
@@ -70,28 +73,47 @@ class SlprPlanner:
         result = train_route(environment, task, self.config, self.seed, total, self.from_model,
                              report, cancel_checker)
         self.last_result = result
-        if self.save_model is not None and not cancel_checker() and result.chosen is not None \
-                and result.chosen.success:
-            # Only a model that produced a valid route replaces what is there: a failed or
-            # cancelled fine-tune must not overwrite the model the next fine-tune starts from.
-            result.checkpoint.save(self.save_model)
         if self.training_csv is not None:
             result.curve.to_csv(self.training_csv)
         if self.recording is not None:
             result.curve.log_to_rerun(self.recording, f"train/{task.id}")
         if cancel_checker():
             raise PlanningCancelled(f"routing of {task.id} cancelled")
-        if result.chosen is None:
+        starts = self._starts(result)
+        if not starts:
             raise NoValidRouteFound(
                 f"no training episode and not the final policy reached the target within "
                 f"{self.config.env.max_steps} steps ({result.episodes} episodes)")
+        started = time.perf_counter()
         route = result.chosen
-        if route.success and self.config.polish.enabled:
-            points, weights = result.chosen_free
-            route = polish_route(environment, task, points, weights, self.config.polish,
-                                 self.config.env).route
-        route.metrics.time_s = result.train_time_s + result.verify_time_s
+        if self.config.polish.enabled:
+            for points, weights in starts:
+                polished = polish_route(environment, task, points, weights, self.config.polish,
+                                        self.config.env).route
+                if route is None or polished.success:
+                    route = polished
+                if route.success:
+                    break
+        elif route is None:
+            raise NoValidRouteFound(f"no clean training route of {task.id} passed the rules "
+                                    f"(polishing is off)")
+        if self.save_model is not None and route.success:
+            # Only a model that produced a valid route replaces what is there: a failed or
+            # cancelled fine-tune must not overwrite the model the next fine-tune starts from.
+            result.checkpoint.save(self.save_model)
+        route.metrics.time_s = result.train_time_s + result.verify_time_s + \
+            time.perf_counter() - started
         return route
+
+    @staticmethod
+    def _starts(result) -> list[tuple]:
+        """Free (points, weights) to polish, best first: the chosen route when it is valid;
+        otherwise the shortest clean training routes and the policy's (the shaping polish may
+        make one of them meet the bend rule)."""
+        if result.chosen is not None and result.chosen.success:
+            return [result.chosen_free]
+        starts = [(c.free_points, c.free_weights) for c in result.candidates[:SHAPE_TRIES]]
+        return starts + ([result.chosen_free] if result.chosen_free is not None else [])
 
 
 register_planner("slpr", SlprPlanner)

@@ -35,6 +35,7 @@ from slpr_planner.rl.ppo import PPO, Trainer
 from slpr_planner.route import Route
 
 CHECKPOINT_FILE = "model.pt"
+SHARP_RANK_MM = 1e9  # ranks every too-sharp arrival after every clean one
 METADATA_FILE = "model.json"
 
 
@@ -62,7 +63,8 @@ class TrainingProgress:
 @dataclass
 class TrainingCurve:
     """Per completed episode: return, running max return, success (arrived), clean success
-    (arrived with zero table violations), route length (mm; open curve if not arrived)."""
+    (arrived with zero table violations and bendable, `EpisodeEnds.clean`), route length (mm;
+    open curve if not arrived)."""
 
     returns: list[float] = field(default_factory=list)
     running_max: list[float] = field(default_factory=list)
@@ -184,6 +186,7 @@ class TrainResult:
     final: Route | None
     chosen: Route | None
     chosen_free: tuple[np.ndarray, np.ndarray] | None
+    candidates: list[Candidate]   # the tracked clean training routes, shortest first
     curve: TrainingCurve
     checkpoint: Checkpoint
     episodes: int
@@ -198,8 +201,9 @@ class TrainResult:
 
 class CleanRouteTracker:
     """Episode bookkeeping shared by the RL methods: the training curve (up to ``target``
-    episodes) and the ``capacity`` shortest distinct clean routes (arrived, zero table
-    violations). ``record`` takes every environment step's result (``.ends``)."""
+    episodes) and the ``capacity`` best distinct arrivals with zero table violations: clean ones
+    (the bend rule held too) shortest first, then the ones that only bend too sharply (the
+    shaping polish may mend those). ``record`` takes every environment step's result (``.ends``)."""
 
     def __init__(self, target: int, capacity: int) -> None:
         self.target = target
@@ -214,24 +218,26 @@ class CleanRouteTracker:
         if ends.env.size == 0:
             return
         keep = slice(0, max(self.target - len(self.curve), 0))
-        clean = ends.arrived & (ends.violations == 0)
+        clean = ends.clean
         first_episode = len(self.curve)
         self.curve.append(ends.returns[keep], ends.arrived[keep], clean[keep], ends.length_mm[keep])
         kept_envs = set(ends.env[keep].tolist())
         lengths = dict(zip(ends.env.tolist(), ends.length_mm.tolist()))
-        for env_index, points, weights in ends.routes:
+        for env_index, points, weights, bendable in ends.routes:
             length = round(lengths[env_index], 6)
             if env_index not in kept_envs or length in self._seen:
                 continue
+            rank = length if bendable else length + SHARP_RANK_MM
             candidate = Candidate(length, points, weights, first_episode)
             if len(self._heap) < self.capacity:
-                heapq.heappush(self._heap, (-length, first_episode, candidate))
-            elif length < -self._heap[0][0]:
-                heapq.heapreplace(self._heap, (-length, first_episode, candidate))
+                heapq.heappush(self._heap, (-rank, first_episode, candidate))
+            elif rank < -self._heap[0][0]:
+                heapq.heapreplace(self._heap, (-rank, first_episode, candidate))
             else:
                 continue
             self._seen.add(length)
-            self.best_length = length if self.best_length is None else min(self.best_length, length)
+            if bendable:
+                self.best_length = length if self.best_length is None else min(self.best_length, length)
 
     def shortest_first(self) -> list[Candidate]:
         return [c for _, _, c in sorted(self._heap, key=lambda item: -item[0])]
@@ -309,7 +315,8 @@ def train_route(
     trained = (init_from.episodes if init_from is not None else 0) + len(curve)
     checkpoint = Checkpoint(ppo.state_dict(), env.scales, environment.scene.name, task.id,
                             int(table.version), config, seed, trained)
-    return TrainResult(best_clean, final, chosen, chosen_free, curve, checkpoint, len(curve),
+    return TrainResult(best_clean, final, chosen, chosen_free, tracker.shortest_first(), curve,
+                       checkpoint, len(curve),
                        trainer.steps, train_time, verify_time)
 
 

@@ -24,6 +24,9 @@ trained across the tasks of an engine (goal-conditioned by construction).
 
 Action (Eq. 16), 4 floats clipped to [-1, 1]: step = action[:3] * max_step_mm, weight = w_min *
 (w_max / w_min) ** ((action[3] + 1) / 2) (log-uniform, so action 0 is the geometric-mean weight).
+Beyond the paper (``EnvConfig.bend_margin``): the step is then turned toward the previous
+control polygon leg (the port axis for the first step) just enough that the curve's curvature
+at their joint stays within the bend-radius rule, so the policy can only draw bendable shapes.
 """
 from __future__ import annotations
 
@@ -94,17 +97,19 @@ class EpisodeEnds:
     env: (E,) environment index; returns: (E,) undiscounted return; arrived: (E,) bool (terminated
     at the target; the others were truncated at the step limit); violations: (E,) table violation
     samples of the whole route; length_mm: (E,) route length (closed route if arrived, else the open
-    curve); steps: (E,); routes: for each clean arrival (arrived, zero violations), (env, free
-    points (k, 3), free weights (k,)).
+    curve); steps: (E,); clean: (E,) arrived with zero violations and no bend sharper than the
+    bend-radius rule (on the dense samples); routes: for each arrival with zero violations, (env,
+    free points (k, 3), free weights (k,), whether it is clean: the bend rule held too).
     """
 
     env: np.ndarray
     returns: np.ndarray
     arrived: np.ndarray
     violations: np.ndarray
+    clean: np.ndarray
     length_mm: np.ndarray
     steps: np.ndarray
-    routes: list[tuple[int, np.ndarray, np.ndarray]]
+    routes: list[tuple[int, np.ndarray, np.ndarray, bool]]
 
 
 @dataclass
@@ -154,6 +159,19 @@ def segment_basis(start_key: int, end_key: int | None, samples: int) -> np.ndarr
     return basis
 
 
+_TURN_FRACTIONS = np.linspace(1.0, 0.0, 7)  # of a step's turn, tried from the whole turn down
+
+
+def max_discrete_curvature(dense: np.ndarray) -> np.ndarray:
+    """Largest curvature (1/mm) of the circles through three consecutive points of each dense
+    polyline (..., K, 3) -> (...)."""
+    a, b = dense[..., 1:-1, :] - dense[..., :-2, :], dense[..., 2:, :] - dense[..., 1:-1, :]
+    chord = np.linalg.norm(dense[..., 2:, :] - dense[..., :-2, :], axis=-1)
+    denominator = np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1) * chord
+    kappa = 2.0 * np.linalg.norm(np.cross(a, b), axis=-1) / np.maximum(denominator, 1e-12)
+    return kappa.max(axis=-1)
+
+
 def segment_parameters(j: int, n: int | None, samples: int) -> np.ndarray:
     """The parameters (in knot units, U_i = i - 3) at which ``segment_basis`` samples segment j."""
     m = np.inf if n is None else float(n - 3)
@@ -190,6 +208,7 @@ class BatchedRoutingEnv:
         self.end = np.stack([self.tasks[i].end for i in assign])  # (N, 3, 3)
         self.goal = self.end[:, 0]  # P_{t-2}, (N, 3)
         self.min_bend_radius = np.array([self.tasks[i].min_bend_radius_mm for i in assign])
+        self._turn_radius = config.bend_margin * self.min_bend_radius  # 0: free steps
         # The start stub's straight span (ports.py): its length is in every route's arc length.
         self.stub_length = STRAIGHT_PER_SPACING * np.linalg.norm(self.start[:, 1] - self.start[:, 0], axis=1)
         capacity = 2 * STUB_POINTS + config.max_steps
@@ -200,6 +219,7 @@ class BatchedRoutingEnv:
         self.arc_mm = np.zeros(num_envs)
         self.returns = np.zeros(num_envs)
         self.violations = np.zeros(num_envs, dtype=np.int64)
+        self.sharpest = np.zeros(num_envs)  # largest dense-sample curvature so far, 1/mm
         k = config.dense_samples
         self._open_basis = np.stack([segment_basis(s, None, k) for s in range(4)])  # (4, K, 4)
         self._rows = np.arange(num_envs)
@@ -217,6 +237,7 @@ class BatchedRoutingEnv:
         self.arc_mm[idx] = self.stub_length[idx]
         self.returns[idx] = 0.0
         self.violations[idx] = 0
+        self.sharpest[idx] = 0.0
         if mask is None or not hasattr(self, "_obs"):
             return self.observe()
         obs = self._obs.copy()
@@ -252,6 +273,8 @@ class BatchedRoutingEnv:
         n_env, rows, cfg = self.num_envs, self._rows, self.config
         delta, weight = self.action_to_step(actions)
         previous = self.points[rows, self.count - 1]
+        if cfg.bend_margin > 0.0:
+            delta = self._bendable(delta, weight)
         new = previous + delta
         d_before = np.linalg.norm(self.goal - previous, axis=1)
         d_after = np.linalg.norm(self.goal - new, axis=1)
@@ -267,23 +290,13 @@ class BatchedRoutingEnv:
             self.weights[closing, self.count[closing] + k] = 1.0
         self.count[closing] += STUB_POINTS
 
-        # Rows to evaluate: the newest open segment of every episode, then one closing segment per
-        # end stub point of each arriving episode. j = index of the segment's first control point.
+        # Rows: the newest open segment of every episode, then one closing segment per end stub
+        # point of each arriving episode. j = index of the segment's first control point.
         j_open = open_count - 4
-        owner = np.concatenate([rows, np.repeat(closing, STUB_POINTS)])
-        j = np.concatenate([j_open, (j_open[closing, None] + np.arange(1, STUB_POINTS + 1)).ravel()])
-        basis = np.empty((owner.size, cfg.dense_samples, 4))
-        basis[:n_env] = self._open_basis[np.minimum(j_open, 3)]
-        if closing.size:
-            n_closed = self.count[closing]
-            j_close = j[n_env:].reshape(-1, STUB_POINTS)
-            for c in range(STUB_POINTS):
-                end_key = np.minimum(n_closed - 4 - j_close[:, c], 3)  # ..., 2, 1, 0
-                start_key = np.minimum(j_close[:, c], 3)
-                for s in np.unique(start_key):
-                    sel = np.flatnonzero(start_key == s)
-                    basis[n_env + STUB_POINTS * sel + c] = segment_basis(int(s), int(end_key[sel[0]]),
-                                                               cfg.dense_samples)
+        close_owner, close_j, close_basis = self._closing_rows(closing, open_count)
+        owner = np.concatenate([rows, close_owner])
+        j = np.concatenate([j_open, close_j])
+        basis = np.concatenate([self._open_basis[np.minimum(j_open, 3)], close_basis])
         dense = self._evaluate(basis, owner, j)  # (M, K, 3)
         self.last_segments = (owner, j, dense)  # which segment each row is: tests compare with route_curve
         chord = np.linalg.norm(np.diff(dense, axis=1), axis=2)  # (M, K-1)
@@ -311,12 +324,64 @@ class BatchedRoutingEnv:
             potentials, sample_owner, n_env, float(self.table.max_potential))
         terms[:, 4] = rewards.arrival(d_after, cfg.arrival_mm)
         terms[:, 5] = rewards.bend_excess(dense, owner, n_env, self.min_bend_radius)
+        np.maximum.at(self.sharpest, owner, max_discrete_curvature(dense))
         reward = rewards.total_reward(terms, self.reward_weights)
         self.returns += reward
 
         truncated = ~arrived & (self.steps >= cfg.max_steps)
         ends = self._episode_ends(arrived, truncated, open_count)
         return StepResult(self.observe(), reward, terms, arrived, truncated, ends)
+
+    def _closing_rows(self, closing: np.ndarray, open_count: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(owner, j, basis (R, K, 4)) of the closing segments of episodes `closing` whose end stub
+        follows control point open_count - 1: one segment per end stub point, in order."""
+        k = self.config.dense_samples
+        owner = np.repeat(closing, STUB_POINTS)
+        j_close = (open_count[closing] - 4)[:, None] + np.arange(1, STUB_POINTS + 1)  # (C, S)
+        basis = np.empty((owner.size, k, 4))
+        n_closed = open_count[closing] + STUB_POINTS
+        for c in range(STUB_POINTS):
+            end_key = np.minimum(n_closed - 4 - j_close[:, c], 3)  # ..., 2, 1, 0
+            start_key = np.minimum(j_close[:, c], 3)
+            for s in np.unique(start_key):
+                sel = np.flatnonzero(start_key == s)
+                basis[STUB_POINTS * sel + c] = segment_basis(int(s), int(end_key[sel[0]]), k)
+        return owner, j_close.ravel(), basis
+
+    def _bendable(self, delta: np.ndarray, weight: np.ndarray) -> np.ndarray:
+        """The steps (N, 3), each turned from the previous polygon leg toward its own direction
+        by the largest fraction of its turn (`_TURN_FRACTIONS`) whose new open segment keeps its
+        curvature within 1 / (bend_margin x the bend-radius rule); straight on if none does."""
+        rows, count = self._rows, self.count
+        previous = self.points[rows, count - 1]
+        leg = previous - self.points[rows, count - 2]
+        length = np.linalg.norm(delta, axis=1)
+        d = leg / np.maximum(np.linalg.norm(leg, axis=1), 1e-12)[:, None]
+        e = delta / np.maximum(length, 1e-12)[:, None]
+        cos = np.clip(np.einsum("ij,ij->i", d, e), -1.0, 1.0)
+        side = e - cos[:, None] * d
+        side_norm = np.linalg.norm(side, axis=1)
+        fallback = np.cross(d, np.eye(3)[np.argmin(np.abs(d), axis=1)])
+        side = np.where(side_norm[:, None] > 1e-9, side / np.maximum(side_norm, 1e-12)[:, None],
+                        fallback / np.linalg.norm(fallback, axis=1, keepdims=True))
+        turn = np.arccos(cos)[:, None] * _TURN_FRACTIONS[None, :]  # (N, F)
+        candidates = length[:, None, None] * (np.cos(turn)[..., None] * d[:, None] +
+                                              np.sin(turn)[..., None] * side[:, None])  # (N, F, 3)
+        # the new open segment over the last three points and each candidate (batched_env docs)
+        window = self.points[rows[:, None], (count - 3)[:, None] + np.arange(3)]  # (N, 3, 3)
+        w = np.concatenate([self.weights[rows[:, None], (count - 3)[:, None] + np.arange(3)],
+                            weight[:, None]], axis=1)  # (N, 4)
+        basis = self._open_basis[np.minimum(count - 3, 3)] * w[:, None, :]  # (N, K, 4)
+        fixed = np.einsum("nkc,ncd->nkd", basis[..., :3], window)  # (N, K, 3)
+        points = (fixed[:, None] + basis[:, None, :, 3:] * (previous[:, None] + candidates)[:, :, None]) \
+            / basis.sum(axis=2)[:, None, :, None]  # (N, F, K, 3)
+        fits = max_discrete_curvature(points) * self._turn_radius[:, None] <= 1.0  # (N, F)
+        choice = np.where(fits.any(axis=1), np.argmax(fits, axis=1), len(_TURN_FRACTIONS) - 1)
+        out = candidates[rows, choice]
+        free = (self._turn_radius <= 0.0) | (length < 1e-9) | (np.linalg.norm(leg, axis=1) < 1e-9)
+        out[free] = delta[free]
+        return out
 
     def _evaluate(self, basis: np.ndarray, owner: np.ndarray, j: np.ndarray) -> np.ndarray:
         """Points (M, K, 3) of segments j of episodes owner, from basis (M, K, 4)."""
@@ -356,17 +421,20 @@ class BatchedRoutingEnv:
 
     def _episode_ends(self, arrived, truncated, open_count) -> EpisodeEnds:
         ended = np.flatnonzero(arrived | truncated)
-        clean = ended[arrived[ended] & (self.violations[ended] == 0)]
+        table_clean = arrived[ended] & (self.violations[ended] == 0)
+        bendable = self.sharpest[ended] * self.min_bend_radius[ended] <= 1.0
+        is_clean = table_clean & bendable
         routes = [
             (int(e), self.points[e, STUB_POINTS:open_count[e]].copy(),
-             self.weights[e, STUB_POINTS:open_count[e]].copy())
-            for e in clean
+             self.weights[e, STUB_POINTS:open_count[e]].copy(), bool(b))
+            for e, b in zip(ended[table_clean], bendable[table_clean])
         ]
         return EpisodeEnds(
             env=ended,
             returns=self.returns[ended].copy(),
             arrived=arrived[ended],
             violations=self.violations[ended].copy(),
+            clean=is_clean,
             length_mm=self.arc_mm[ended].copy(),
             steps=self.steps[ended].copy(),
             routes=routes,

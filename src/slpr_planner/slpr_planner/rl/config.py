@@ -54,6 +54,10 @@ class EnvConfig:
     sample_mm: Delta l, arc-length sampling interval of the potential (Table 1: 5 mm).
     dense_samples: parameter samples per curve segment for the chord-length arc-length estimate
       from which the Delta l samples are interpolated (64: chord error < 0.01% on 100 mm segments).
+    bend_margin: beyond the paper: each step is turned toward the previous control polygon leg
+      just enough that the curvature at their joint (``batched_env.joint_curvature``) stays below
+      1 / (bend_margin x the bend-radius rule), so every route the policy draws can be bent (the
+      joint estimate is approximate, hence the margin); 0 keeps the paper's free steps.
     """
 
     max_steps: int = 30
@@ -62,6 +66,7 @@ class EnvConfig:
     arrival_mm: float = 100.0
     sample_mm: float = 5.0
     dense_samples: int = 64
+    bend_margin: float = 1.25
 
 
 @dataclass(frozen=True)
