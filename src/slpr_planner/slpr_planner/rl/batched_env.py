@@ -159,7 +159,8 @@ def segment_basis(start_key: int, end_key: int | None, samples: int) -> np.ndarr
     return basis
 
 
-_TURN_FRACTIONS = np.linspace(1.0, 0.0, 7)  # of a step's turn, tried from the whole turn down
+_TURN_FRACTIONS = np.linspace(1.0, 0.0, 6)  # of a step's turn, tried from the whole turn down
+_CHECK_SAMPLES = 16  # per segment for the turn check: ~6 mm apart on 100 mm segments
 
 
 def max_discrete_curvature(dense: np.ndarray) -> np.ndarray:
@@ -222,6 +223,7 @@ class BatchedRoutingEnv:
         self.sharpest = np.zeros(num_envs)  # largest dense-sample curvature so far, 1/mm
         k = config.dense_samples
         self._open_basis = np.stack([segment_basis(s, None, k) for s in range(4)])  # (4, K, 4)
+        self._check_basis = np.stack([segment_basis(s, None, _CHECK_SAMPLES) for s in range(4)])
         self._rows = np.arange(num_envs)
         self._window = np.arange(4)
 
@@ -372,7 +374,7 @@ class BatchedRoutingEnv:
         window = self.points[rows[:, None], (count - 3)[:, None] + np.arange(3)]  # (N, 3, 3)
         w = np.concatenate([self.weights[rows[:, None], (count - 3)[:, None] + np.arange(3)],
                             weight[:, None]], axis=1)  # (N, 4)
-        basis = self._open_basis[np.minimum(count - 3, 3)] * w[:, None, :]  # (N, K, 4)
+        basis = self._check_basis[np.minimum(count - 3, 3)] * w[:, None, :]  # (N, K, 4)
         fixed = np.einsum("nkc,ncd->nkd", basis[..., :3], window)  # (N, K, 3)
         points = (fixed[:, None] + basis[:, None, :, 3:] * (previous[:, None] + candidates)[:, :, None]) \
             / basis.sum(axis=2)[:, None, :, None]  # (N, F, K, 3)
