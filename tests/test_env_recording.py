@@ -45,11 +45,11 @@ def _straight_route(environment, task):
     return judged_route(environment, task, curve, "straight")
 
 
-def _values(chunk, suffix: str) -> list:
-    """Every value of the chunk's component column ending in suffix, rows flattened."""
-    batch = chunk.to_record_batch()
-    name = next(n for n in batch.schema.names if n.endswith(suffix))
-    return [value for row in batch.column(name).to_pylist() for value in row or []]
+def _values(chunks, suffix: str) -> list:
+    """Every value of the chunks' component columns ending in suffix, rows flattened."""
+    return [value for chunk in chunks for batch in [chunk.to_record_batch()]
+            for name in batch.schema.names if name.endswith(suffix)
+            for row in batch.column(name).to_pylist() for value in row or []]
 
 
 def test_planner_recording_explains_itself(tmp_path):
@@ -73,11 +73,9 @@ def test_planner_recording_explains_itself(tmp_path):
     reader = RrdReader(path)
     (blueprint_store,) = reader.blueprints()
     parts = list(reader.stream(store=blueprint_store))
-    time_panel = next(c for c in parts if str(c.entity_path) == "/time_panel")
+    time_panel = [c for c in parts if str(c.entity_path) == "/time_panel"]
     assert _values(time_panel, "TimePanelBlueprint:timeline") == ["env_version"]
-    names = {name for c in parts if str(c.entity_path).startswith("/view/")
-             and any(n.endswith("display_name") for n in c.to_record_batch().schema.names)
-             for name in _values(c, "ViewBlueprint:display_name")}
+    names = set(_values([c for c in parts if str(c.entity_path).startswith("/view/")], "ViewBlueprint:display_name"))
     assert "Engine" in names and "free-short: return" in names and "walled-in: length (mm)" in names
 
     chunks = list(reader.stream())
@@ -87,7 +85,7 @@ def test_planner_recording_explains_itself(tmp_path):
     assert {f"/engine/ports/{t}" for t in tasks} | {f"/engine/labels/{t}" for t in tasks} <= static
     assert "/engine/obstacles/block" not in static  # obstacles change with env_version
 
-    tubes = {str(c.entity_path): _values(c, "LineStrips3D:colors")[0] for c in chunks
+    tubes = {str(c.entity_path): _values([c], "LineStrips3D:colors")[0] for c in chunks
              if str(c.entity_path).endswith("/tube")}
     assert sorted(tubes) == sorted(f"/routes/{t}/straight/tube" for t in tasks)
     assert len(set(tubes.values())) == len(tasks)

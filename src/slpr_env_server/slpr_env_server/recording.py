@@ -29,17 +29,16 @@ SURFACE_THETA_STEPS = 96
 NACELLE_RINGS = 7  # the nacelle as rings and generatrices: it encloses everything, a surface would hide it
 NACELLE_GENERATRICES = 16
 # Red is kept for trouble (rule violations, closest approaches); obstacles are neutral so pipes stand out.
-CASING_COLOR = (150, 150, 160, 120)  # see-through: pipes on the far side stay visible
+CASING_COLOR = (150, 150, 160, 70)  # see-through: pipes on the far side stay visible
 NACELLE_COLOR = (120, 160, 200, 90)
 OBSTACLE_COLOR = (165, 150, 135, 255)
 ATTRACTIVE_COLOR = (120, 175, 125, 255)
 PIPE_COLOR = (90, 90, 220, 255)
 VIOLATION_COLOR = (235, 20, 20, 255)
-# Distinct, saturated, neither red nor green (Tableau and Kelly colours); pipe i of a scene gets colour i.
+# Distinct on the dark background, neither red nor green (mostly Kelly's colours); pipe i of a scene gets colour i.
 PIPE_PALETTE = (
-    (31, 119, 180), (255, 127, 14), (148, 103, 189), (23, 190, 207), (227, 119, 194), (188, 189, 34),
-    (140, 86, 75), (0, 83, 138), (255, 200, 0), (106, 61, 154), (0, 128, 128), (246, 118, 142), (128, 128, 0),
-    (70, 200, 255), (193, 0, 194), (255, 170, 110),
+    (0, 103, 165), (243, 132, 0), (135, 86, 146), (23, 190, 207), (230, 143, 172), (243, 195, 0), (140, 86, 50),
+    (161, 202, 241), (220, 0, 220), (245, 245, 245), (30, 40, 140), (0, 128, 128), (249, 150, 121), (128, 128, 0),
 )
 TRAINING_PLOTS = (  # (title, series under train/<task>/) of the SLPR agent's curves (rl/agent.py)
     ("return", ("return", "running_max_return")),
@@ -57,10 +56,10 @@ def pipe_color(task_ids: Sequence[str], task_id: str) -> tuple[int, int, int]:
 
 def engine_camera(layout: LayoutSpace) -> rrb.EyeControls3D:
     """A camera that frames the whole nacelle: from +x, a little above (+y) and ahead (-z) of the
-    engine's middle, y up, far enough for the bounding sphere to fit a 55 degree field of view."""
+    engine's middle, y up, at a distance that fits the nacelle into the view (tried with the viewer)."""
     z_mid = 0.5 * (layout.z_min + layout.z_max)
     radius = float(layout.nacelle_radius(np.linspace(layout.z_min, layout.z_max, 50)).max())
-    distance = 2.3 * float(np.hypot(radius, 0.5 * (layout.z_max - layout.z_min)))
+    distance = 1.9 * float(np.hypot(radius, 0.5 * (layout.z_max - layout.z_min)))
     direction = np.array([1.0, 0.45, -0.5]) / np.linalg.norm([1.0, 0.45, -0.5])
     return rrb.EyeControls3D(position=np.array([0.0, 0.0, z_mid]) + distance * direction,
                              look_target=(0.0, 0.0, z_mid), eye_up=(0.0, 1.0, 0.0))
@@ -86,7 +85,7 @@ def blueprint(layout: LayoutSpace, task_ids: Sequence[str], training: bool = Tru
         ))
     return rrb.Blueprint(
         rrb.Tabs(*tabs, active_tab=0),
-        rrb.TimePanel(timeline="env_version", state="collapsed"),
+        rrb.TimePanel(timeline="env_version", state="collapsed", play_state="following"),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
     )

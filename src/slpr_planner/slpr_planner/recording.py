@@ -3,7 +3,7 @@
 Entities (mm): routes/<task>/<method>/tube (LineStrips3D, radius = pipe radius, the task's colour
 from ``slpr_env_server.recording.pipe_color`` unless ``color`` is given), .../violations (Points3D,
 red: the 5 mm samples the potential table calls violations and each broken rule's worst place;
-cleared when there are none) and .../closest (Points3D, red: the axis sample with the smallest
+cleared when there are none; a failed search without a curve clears all three) and .../closest (Points3D, red: the axis sample with the smallest
 clearance to an obstacle or the layout boundary, its clearance in the label, shown on selection).
 The task id is labelled once per task, at its start port (``log_scene``), not on the tube.
 """
@@ -20,10 +20,12 @@ from slpr_planner.route import Route
 
 def log_route(rec: rr.RecordingStream, route: Route, environment,
               color: tuple[int, int, int] | None = None) -> None:
-    """Log one route (nothing when it has no curve) at the recording's current time."""
-    if route.curve is None:
-        return
+    """Log one route at the recording's current time; a route without a curve (a failed search)
+    clears what an earlier route of its task and method left."""
     base = f"routes/{route.task}/{route.method}"
+    if route.curve is None:
+        rec.log(base, rr.Clear(recursive=True))
+        return
     samples = route.curve.sample_by_arc_length(SAMPLE_STEP_MM)
     if color is None:
         color = pipe_color([task.id for task in environment.scene.tasks], route.task)
