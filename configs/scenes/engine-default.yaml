@@ -118,7 +118,7 @@ tasks:
     point: [-420.02, -242.5, 20]
     direction: *id001
   target:
-    point: [-436.57, -252.05, 560]
+    point: [-436.57, -252.05, 600]
     direction: *id002
 - id: pipe-8
   diameter: 19.0
