@@ -168,3 +168,20 @@ def test_step_errors_name_the_obstacle_and_the_file(tmp_path):
     path = _scene(tmp_path, lambda raw: raw["obstacles"].append({"step": "post.step"}))  # id from the part: a clash
     with pytest.raises(SceneError, match=r"obstacle from post.step at obstacles\[7\]\.id: duplicate id 'post'"):
         load_scene(path)
+
+
+def test_a_scenario_adds_the_solids_of_a_step_file(tmp_path):
+    from OCP.BRepBuilderAPI import BRepBuilderAPI_Transform
+    from OCP.gp import gp_Trsf, gp_Vec
+
+    move = gp_Trsf()
+    move.SetTranslation(gp_Vec(330.0, -60.0, 190.0))  # the wall of scenario "blocked", moved in the part itself
+    placed = BRepBuilderAPI_Transform(_box((0, 0, 0), (60, 120, 20)), move).Shape()
+    _write_step(tmp_path / "wall.step", [("wall", placed, (0, 0, 0))])
+
+    def edit(raw):
+        raw["scenarios"][0]["add"] = [{"step": "wall.step"}]  # id from the part's name
+
+    environment = EngineEnvironment.from_scene(load_scene(_scene(tmp_path, edit)))
+    assert environment.apply_scenario("blocked") == ["wall"]
+    np.testing.assert_allclose(environment.obstacle_mesh("wall").bounds, [[330, -60, 190], [390, 60, 210]], atol=1e-6)
