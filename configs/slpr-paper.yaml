@@ -2,6 +2,7 @@
 # defaults (configs/slpr.yaml). Only the values the paper gives differ from the defaults.
 episodes: 5000            # completed training episodes (Table 1)
 candidates: 8             # shortest clean training routes kept for the exact check
+patience: 0               # the paper trains all episodes
 env:
   max_steps: 20           # Table 1
   max_step_mm: 100.0      # bound of each of dx, dy, dz (action * 100 mm), as in the prototype;

@@ -3,6 +3,8 @@
 # deviation is justified next to it. The paper's exact values: configs/slpr-paper.yaml.
 episodes: 5000            # completed training episodes (Table 1)
 candidates: 8             # shortest clean training routes kept for the exact check
+patience: 1500            # beyond the paper: stop once a clean route exists and none shorter came
+                          # for this many episodes (0: always all episodes)
 env:
   max_steps: 30           # Table 1: 20. Measured trap: a 1.7 m route (about ten full steps) failed
                           # to arrive on 2 of 6 seeds with 20 steps (early policies almost never

@@ -129,3 +129,15 @@ def test_shipped_config_files(tmp_path):
     bad.write_text("ppo: {gama: 0.9}\n")
     with pytest.raises(ConfigError, match=r"bad.yaml: ppo: unknown key 'gama'"):
         load_config(bad)
+
+
+def test_training_stops_once_no_shorter_clean_route_comes(scene):
+    from dataclasses import replace
+
+    environment = EngineEnvironment.from_scene(scene)
+    config = replace(AgentConfig(), patience=150)
+    result = train_route(environment, scene.task("free-short"), config, seed=0, episodes=3000)
+    assert result.chosen is not None and result.chosen.success
+    assert 150 <= result.episodes < 3000  # settled long before the budget
+    clean_at = [i for i, c in enumerate(result.curve.clean_success) if c]
+    assert clean_at and result.episodes - clean_at[0] >= 150

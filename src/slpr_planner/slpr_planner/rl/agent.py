@@ -210,6 +210,7 @@ class CleanRouteTracker:
         self.capacity = capacity
         self.curve = TrainingCurve()
         self.best_length: float | None = None
+        self.improved_at = 0  # episodes recorded when best_length last fell
         self._heap: list[tuple[float, int, Candidate]] = []  # max-heap by length (negated)
         self._seen: set[float] = set()
 
@@ -236,8 +237,8 @@ class CleanRouteTracker:
             else:
                 continue
             self._seen.add(length)
-            if bendable:
-                self.best_length = length if self.best_length is None else min(self.best_length, length)
+            if bendable and (self.best_length is None or length < self.best_length):
+                self.best_length, self.improved_at = length, len(self.curve)
 
     def shortest_first(self) -> list[Candidate]:
         return [c for _, _, c in sorted(self._heap, key=lambda item: -item[0])]
@@ -297,7 +298,9 @@ def train_route(
     def stop() -> bool:
         if cancel_checker():
             raise PlanningCancelled(f"training of {task.id} cancelled after {len(curve)} episodes")
-        return len(curve) >= target
+        settled = config.patience > 0 and tracker.best_length is not None and \
+            len(curve) - tracker.improved_at >= config.patience
+        return len(curve) >= target or settled
 
     trainer = Trainer(ppo, env)
     report = None if progress is None else (

@@ -127,11 +127,14 @@ class AgentConfig:
     """Everything a routing run needs: training budget, MDP, reward, PPO, polishing.
 
     episodes: completed training episodes (Table 1: 5000). candidates: shortest clean routes seen in
-    training kept for the exact check (verified shortest first until one passes).
+    training kept for the exact check (verified shortest first until one passes). patience: beyond
+    the paper, training stops early once a clean route exists and none shorter came for this many
+    episodes (0: always all episodes).
     """
 
     episodes: int = 5000
     candidates: int = 8
+    patience: int = 1500
     env: EnvConfig = field(default_factory=EnvConfig)
     reward: RewardWeights = field(default_factory=RewardWeights)
     ppo: PPOConfig = field(default_factory=PPOConfig)
@@ -152,10 +155,10 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> AgentConfi
     for key, value in data.items():
         if key in _SECTIONS:
             top[key] = _build(_SECTIONS[key], value, f"{source}: {key}")
-        elif key in ("episodes", "candidates"):
+        elif key in ("episodes", "candidates", "patience"):
             top[key] = _coerce(int, value, f"{source}: {key}")
         else:
-            known = ", ".join(["episodes", "candidates", *_SECTIONS])
+            known = ", ".join(["episodes", "candidates", "patience", *_SECTIONS])
             raise ConfigError(f"{source}: unknown key '{key}' (known: {known})")
     config = AgentConfig(**top)
     _validate(config, source)
