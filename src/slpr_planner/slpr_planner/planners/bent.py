@@ -287,7 +287,7 @@ class BentPlanner:
         then geometric steps of at most `RADIUS_RATIO` down to the smallest (default the rule's
         `bend-radius`)."""
         preferred = self.bend_radius or max(PREFERRED_RADIUS_D * diameter, rule_radius)
-        smallest = min(self.min_bend_radius or rule_radius, preferred)
+        smallest = min(self.min_bend_radius or rule_radius or preferred, preferred)  # rule 0: one die
         steps = int(np.ceil(np.log(smallest / preferred) / np.log(RADIUS_RATIO) - 1e-9))
         return [float(r) for r in np.geomspace(preferred, smallest, steps + 1)]
 
