@@ -10,10 +10,22 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import rclpy
+from geometry_msgs.msg import Point
+from rclpy.action import ActionClient
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from shape_msgs.msg import SolidPrimitive
+from slpr_msgs.action import RoutePipe
+from slpr_msgs.msg import EnvironmentEvent, Obstacle, ObstacleUpdate, PipeRoute, PipeTask
+
+from slpr_planner.messages import task_to_msg
 
 PEERS = Path(__file__).resolve().parent / "peers"
+SMALL_SCENE = Path(__file__).resolve().parents[1] / "configs" / "scenes" / "test-small.yaml"
+EPISODES = 300  # a few seconds of PPO on the small scene
+FINETUNE_EPISODES = 150
+LATCHED = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 @contextmanager
@@ -65,3 +77,78 @@ def process(args: list[str], **kwargs) -> Iterator[subprocess.Popen]:
 def peer(script: str, *args: str) -> list[str]:
     """Command line for one of the test-side peer scripts in tests/peers/."""
     return [sys.executable, str(PEERS / script), *args]
+
+
+def node_command(executable: str, **params) -> list[str]:
+    args = [executable, "--ros-args"]
+    for name, value in params.items():
+        args += ["-p", f"{name}:={value}"]
+    return args
+
+
+def planner_command(tmp: Path, **extra) -> list[str]:
+    """The planner on the small scene, saving its models and recording under tmp."""
+    params = {"scene": SMALL_SCENE, "model_dir": tmp / "models", "rrd": tmp / "planner.rrd", "episodes": EPISODES,
+              "finetune_episodes": FINETUNE_EPISODES}
+    return node_command("planner", **(params | extra))
+
+
+class Graph:
+    """The test's view of the graph: routes and events received, updates published."""
+
+    def __init__(self, node, executor):
+        self.node, self.executor = node, executor
+        self.client = None
+        self.routes: list[PipeRoute] = []
+        self.events: list[EnvironmentEvent] = []
+        node.create_subscription(PipeRoute, "/slpr/routes", lambda m: self.routes.append(m), LATCHED)
+        node.create_subscription(EnvironmentEvent, "/slpr/environment_events", lambda m: self.events.append(m), 1000)
+        self.updates = node.create_publisher(ObstacleUpdate, "/slpr/obstacle_updates", 1000)
+
+    def wait(self, done, timeout_s: float, *children) -> bool:
+        def finished():
+            for child in children:
+                assert child.poll() is None, f"{child.args[0]} died:\n{child.stdout.read()}"
+            return done()
+        return spin_until(self.executor, finished, timeout_s)
+
+    def user_events(self) -> list[EnvironmentEvent]:
+        """The events of updates other than the planner's own pipe registrations."""
+        return [e for e in self.events if not any(i.startswith("pipe:") for i in e.changed_ids)]
+
+    def latest(self, task_id: str) -> PipeRoute | None:
+        mine = [r for r in self.routes if r.task_id == task_id]
+        return mine[-1] if mine else None
+
+    def route_via_action(self, task, timeout_s: float = 120.0, method: str = "slpr", episodes: int = EPISODES,
+                         fresh_start: bool = False):
+        """Send a RoutePipe goal (a TaskSpec, or a PipeTask message as is); (route, feedback)."""
+        task_msg = task if isinstance(task, PipeTask) else task_to_msg(task)
+        result, feedback = self.send_goal(RoutePipe.Goal(task=task_msg, method=method, episodes=episodes,
+                                                         fresh_start=fresh_start), timeout_s)
+        assert result.error_code == result.route.error_code
+        return result.route, feedback
+
+    def send_goal(self, goal, timeout_s: float = 120.0):
+        """Send a RoutePipe goal as is; (RoutePipe.Result, feedback)."""
+        if self.client is None:
+            self.client = ActionClient(self.node, RoutePipe, "/slpr/route_pipe")
+            assert self.client.wait_for_server(timeout_sec=60.0), "planner's action server never came up"
+        feedback: list = []
+        for _ in range(3):  # a request sent while discovery is still matching endpoints can be lost
+            sent = self.client.send_goal_async(goal, feedback_callback=lambda f: feedback.append(f.feedback))
+            if spin_until(self.executor, sent.done, 20.0):
+                break
+        assert sent.done() and sent.result().accepted, "the planner did not accept the goal"
+        result = sent.result().get_result_async()
+        assert spin_until(self.executor, result.done, timeout_s)
+        return result.result().result, feedback
+
+
+def box_update(operation: int, obstacle_id: str, center_m, size_m) -> ObstacleUpdate:
+    update = ObstacleUpdate(operation=operation)
+    update.obstacle = Obstacle(id=obstacle_id, geometry=Obstacle.PRIMITIVE,
+                               primitive=SolidPrimitive(type=SolidPrimitive.BOX, dimensions=list(size_m)))
+    update.obstacle.pose.position = Point(x=center_m[0], y=center_m[1], z=center_m[2])
+    update.obstacle.pose.orientation.w = 1.0
+    return update

@@ -13,75 +13,17 @@ import numpy as np
 import pytest
 from geometry_msgs.msg import Point
 from rclpy.action import ActionClient
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-from shape_msgs.msg import Mesh, MeshTriangle, SolidPrimitive
+from shape_msgs.msg import Mesh, MeshTriangle
 from slpr_msgs.action import RoutePipe
-from slpr_msgs.msg import EnvironmentEvent, Obstacle, ObstacleUpdate, PipeRoute, PipeTask
+from slpr_msgs.msg import Obstacle, ObstacleUpdate, PipeRoute
 
-from ros_support import process, ros_node, spin_until
+from ros_support import (EPISODES, LATCHED, SMALL_SCENE, Graph, box_update, node_command, planner_command,
+                          process, ros_node, spin_until)
 from slpr_env_server.messages import scenario_updates
 from slpr_env_server.scene import load_scene
 from slpr_planner.messages import task_to_msg
 
-SCENE = Path(__file__).resolve().parents[1] / "configs" / "scenes" / "test-small.yaml"
-EPISODES = 300
-LATCHED = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
-
-
-def node_command(executable: str, **params) -> list[str]:
-    args = [executable, "--ros-args"]
-    for name, value in params.items():
-        args += ["-p", f"{name}:={value}"]
-    return args
-
-
-def planner_command(tmp: Path, **extra) -> list[str]:
-    params = {"scene": SCENE, "model_dir": tmp / "models", "rrd": tmp / "planner.rrd", "episodes": EPISODES,
-              "finetune_episodes": 150}
-    return node_command("planner", **(params | extra))
-
-
-class Graph:
-    """The test's view of the graph: routes and events received, updates published."""
-
-    def __init__(self, node, executor):
-        self.node, self.executor = node, executor
-        self.routes: list[PipeRoute] = []
-        self.events: list[EnvironmentEvent] = []
-        node.create_subscription(PipeRoute, "/slpr/routes", lambda m: self.routes.append(m), LATCHED)
-        node.create_subscription(EnvironmentEvent, "/slpr/environment_events", lambda m: self.events.append(m), 100)
-        self.updates = node.create_publisher(ObstacleUpdate, "/slpr/obstacle_updates", 100)
-
-    def wait(self, done, timeout_s: float, *children) -> bool:
-        def finished():
-            for child in children:
-                assert child.poll() is None, f"{child.args[0]} died:\n{child.stdout.read()}"
-            return done()
-        return spin_until(self.executor, finished, timeout_s)
-
-    def user_events(self) -> list[EnvironmentEvent]:
-        """The events of updates other than the planner's own pipe registrations."""
-        return [e for e in self.events if not any(i.startswith("pipe:") for i in e.changed_ids)]
-
-    def latest(self, task_id: str) -> PipeRoute | None:
-        mine = [r for r in self.routes if r.task_id == task_id]
-        return mine[-1] if mine else None
-
-    def route_via_action(self, task, timeout_s: float = 120.0, method: str = "slpr"):
-        """Send a RoutePipe goal (a TaskSpec, or a PipeTask message as is); (route, feedback)."""
-        client = ActionClient(self.node, RoutePipe, "/slpr/route_pipe")
-        assert client.wait_for_server(timeout_sec=60.0), "planner's action server never came up"
-        feedback: list = []
-        task_msg = task if isinstance(task, PipeTask) else task_to_msg(task)
-        goal = RoutePipe.Goal(task=task_msg, method=method, episodes=EPISODES)
-        for _ in range(3):  # a request sent while discovery is still matching endpoints can be lost
-            sent = client.send_goal_async(goal, feedback_callback=lambda f: feedback.append(f.feedback))
-            if spin_until(self.executor, sent.done, 20.0):
-                break
-        assert sent.done() and sent.result().accepted, "the planner did not accept the goal"
-        result = sent.result().get_result_async()
-        assert spin_until(self.executor, result.done, timeout_s)
-        return result.result().result.route, feedback
+SCENE = SMALL_SCENE
 
 
 def mesh_update(operation: int, obstacle_id: str, vertices, triangles) -> ObstacleUpdate:
@@ -90,15 +32,6 @@ def mesh_update(operation: int, obstacle_id: str, vertices, triangles) -> Obstac
     update.obstacle = Obstacle(id=obstacle_id, geometry=Obstacle.MESH, mesh=Mesh(
         vertices=[Point(x=float(x), y=float(y), z=float(z)) for x, y, z in vertices],
         triangles=[MeshTriangle(vertex_indices=list(t)) for t in triangles]))
-    return update
-
-
-def box_update(operation: int, obstacle_id: str, center_m, size_m) -> ObstacleUpdate:
-    update = ObstacleUpdate(operation=operation)
-    update.obstacle = Obstacle(id=obstacle_id, geometry=Obstacle.PRIMITIVE,
-                               primitive=SolidPrimitive(type=SolidPrimitive.BOX, dimensions=list(size_m)))
-    update.obstacle.pose.position = Point(x=center_m[0], y=center_m[1], z=center_m[2])
-    update.obstacle.pose.orientation.w = 1.0
     return update
 
 

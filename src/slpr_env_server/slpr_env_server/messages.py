@@ -2,6 +2,10 @@
 
 Everything a ROS peer can get wrong in an obstacle message is caught here and raised as a
 ``SceneError`` whose sentence names the field, so the node can answer with a rejection event.
+
+Size limits of an update (each refused with a rejection event, before any geometry is built):
+an id of at most MAX_ID_CHARS characters, a mesh of at most MAX_VERTICES vertices and
+MAX_TRIANGLES triangles, a pipe centreline of at most MAX_CENTERLINE_POINTS points.
 """
 
 from __future__ import annotations
@@ -17,12 +21,16 @@ from scipy.spatial.transform import Rotation
 from shape_msgs.msg import Mesh, MeshTriangle, SolidPrimitive
 from slpr_msgs.msg import Obstacle, ObstacleSet, ObstacleUpdate, PotentialTable
 
+from slpr_env_server.changes import Change
 from slpr_env_server.errors import SceneError
 from slpr_env_server.potential_table import PotentialTable as Table
 from slpr_env_server.scene import ObstacleSpec, format_loc
 from slpr_env_server.shapes import MAX_VERTICES
 
 MM_PER_M = 1000.0
+MAX_ID_CHARS = 128  # obstacle and pipe ids (a planner's pipe is `pipe:<task id of at most 64>`)
+MAX_TRIANGLES = 2 * MAX_VERTICES  # a closed mesh has about twice as many triangles as vertices
+MAX_CENTERLINE_POINTS = 20_000  # a 10 m pipe sampled every 0.5 mm
 OPERATIONS = {ObstacleUpdate.ADD: "ADD", ObstacleUpdate.MODIFY: "MODIFY", ObstacleUpdate.REMOVE: "REMOVE"}
 SOURCE = "/slpr/obstacle_updates"
 
@@ -74,6 +82,9 @@ def _primitive_spec(msg: Obstacle, key: str) -> dict:
 def _mesh_mm(mesh: Mesh, key: str) -> trimesh.Trimesh:
     if len(mesh.vertices) == 0 or len(mesh.triangles) == 0:
         raise _reject(f"{key}.mesh", "mesh is empty (no vertices or triangles)")
+    if len(mesh.triangles) > MAX_TRIANGLES:
+        raise _reject(f"{key}.mesh", f"mesh has {len(mesh.triangles)} triangles, more than the limit of "
+                                     f"{MAX_TRIANGLES}; decimate it")
     if len(mesh.vertices) > MAX_VERTICES:
         raise _reject(f"{key}.mesh", f"mesh has {len(mesh.vertices)} vertices, more than the limit of "
                                      f"{MAX_VERTICES}; decimate it")
@@ -110,8 +121,8 @@ def pipe_from_msg(msg: Obstacle, key: str = "obstacle") -> tuple[np.ndarray, flo
     """(centreline (N,3) mm, outer diameter mm) of a PIPE obstacle; SceneError naming the field."""
     if not msg.id.strip():
         raise _reject(f"{key}.id", "must not be empty")
-    if len(msg.centerline) < 2:
-        raise _reject(f"{key}.centerline", f"needs at least 2 points, got {len(msg.centerline)}")
+    if not 2 <= len(msg.centerline) <= MAX_CENTERLINE_POINTS:
+        raise _reject(f"{key}.centerline", f"needs 2 to {MAX_CENTERLINE_POINTS} points, got {len(msg.centerline)}")
     centerline = _finite(np.array([[p.x, p.y, p.z] for p in msg.centerline], dtype=float), f"{key}.centerline")
     if not (math.isfinite(msg.diameter) and msg.diameter > 0.0):
         raise _reject(f"{key}.diameter", f"must be a positive number of metres, got {msg.diameter}")
@@ -123,6 +134,20 @@ def pipe_to_msg(pipe_id: str, centerline: np.ndarray, diameter: float) -> Obstac
     points = np.asarray(centerline, dtype=float) / MM_PER_M
     return Obstacle(id=pipe_id, geometry=Obstacle.PIPE, diameter=float(diameter) / MM_PER_M,
                     centerline=[Point(x=float(x), y=float(y), z=float(z)) for x, y, z in points])
+
+
+def change_from_msg(update: ObstacleUpdate) -> Change:
+    """The Change (mm) an ObstacleUpdate (m) asks for; SceneError naming the field when it is unusable."""
+    operation = check_operation(update)
+    obstacle = update.obstacle
+    if not obstacle.id.strip() or len(obstacle.id) > MAX_ID_CHARS:
+        shown = obstacle.id if len(obstacle.id) <= 40 else f"{obstacle.id[:40]}..."
+        raise _reject("obstacle.id", f"must be 1 to {MAX_ID_CHARS} characters, got {len(obstacle.id)} ({shown!r})")
+    if operation == "REMOVE":
+        return Change(operation, obstacle.id)
+    if obstacle.geometry == Obstacle.PIPE:
+        return Change(operation, obstacle.id, pipe=pipe_from_msg(obstacle))
+    return Change(operation, obstacle.id, obstacle=obstacle_from_msg(obstacle))
 
 
 def check_operation(update: ObstacleUpdate) -> str:

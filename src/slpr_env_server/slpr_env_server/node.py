@@ -7,6 +7,10 @@ EnvironmentEvent; a rejected one leaves the environment exactly as it was. The s
 scene name and the table cell size, and each table the SHA-256 of its repulsive grid, so a planner
 builds the same tables and can prove it (it is the one owner of the environment, routed pipes
 included: planners register their pipes here as PIPE updates).
+
+Every accepted change is journaled (`journal.py`, in `state_dir`, by default next to the recording)
+and replayed on restart: a restarted server holds the same obstacles and pipes at the same version
+and counts on from there.
 """
 
 from __future__ import annotations
@@ -18,11 +22,13 @@ from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-from slpr_msgs.msg import EnvironmentEvent, Obstacle, ObstacleSet, ObstacleUpdate, PotentialTable
+from slpr_msgs.msg import EnvironmentEvent, ObstacleSet, ObstacleUpdate, PotentialTable
 
 from slpr_env_server import messages
+from slpr_env_server.changes import Change, apply_change
 from slpr_env_server.environment import EngineEnvironment
 from slpr_env_server.errors import SceneError
+from slpr_env_server.journal import Journal
 from slpr_env_server.node_main import run_node
 from slpr_env_server.scene import load_scene
 
@@ -31,6 +37,9 @@ TOPIC_UPDATES = "/slpr/obstacle_updates"
 TOPIC_EVENTS = "/slpr/environment_events"
 TOPIC_TABLE = "/slpr/potential_table"
 TOPIC_OBSTACLES = "/slpr/obstacles"
+# Updates queued between two batches, and events kept for slow readers: a reliable KEEP_LAST writer
+# overwrites samples not yet acknowledged, so a burst larger than either depth loses events.
+UPDATE_DEPTH = 1000
 
 
 def latched(depth: int) -> QoSProfile:
@@ -50,18 +59,22 @@ class EnvServer(Node):
             description="updates arriving within this period are applied and published as one batch"))
         self.declare_parameter("scenario", "", ParameterDescriptor(
             description="set to a scenario id of the scene file to apply it (at start or at run time)"))
+        self.declare_parameter("state_dir", "", ParameterDescriptor(
+            description="directory of the journal of accepted changes, replayed on restart; empty = next to "
+                        "the recording (<rrd>.state/), or none without a recording"))
         self.frame_id = self.get_parameter("frame_id").value
         scene = load_scene(self.get_parameter("scene").value)
         cell_size = self.get_parameter("cell_size").value or None
         self.environment = EngineEnvironment.from_scene(scene, cell_size=cell_size)
         self.diameters = sorted({task.diameter for task in scene.tasks})
+        self.journal = self._open_journal(self.get_parameter("state_dir").value, self.get_parameter("rrd").value)
         self.recording = self._open_recording(self.get_parameter("rrd").value)
 
         self.table_pub = self.create_publisher(PotentialTable, TOPIC_TABLE, latched(max(1, len(self.diameters))))
         self.obstacles_pub = self.create_publisher(ObstacleSet, TOPIC_OBSTACLES, latched(1))
-        self.event_pub = self.create_publisher(EnvironmentEvent, TOPIC_EVENTS, 100)
+        self.event_pub = self.create_publisher(EnvironmentEvent, TOPIC_EVENTS, UPDATE_DEPTH)
         self.pending: deque[ObstacleUpdate] = deque()
-        self.create_subscription(ObstacleUpdate, TOPIC_UPDATES, self._on_update, 1000)
+        self.create_subscription(ObstacleUpdate, TOPIC_UPDATES, self._on_update, UPDATE_DEPTH)
         self.create_timer(self.get_parameter("coalesce_s").value, self.apply_pending)
         self.add_on_set_parameters_callback(self._on_parameters)
 
@@ -70,6 +83,20 @@ class EnvServer(Node):
         self.get_logger().info(
             f"scene {scene.name!r}: {len(self.environment.obstacle_ids())} obstacles, tables for diameters "
             f"{self.diameters} mm, version {self.environment.version}")
+
+    def _open_journal(self, state_dir: str, rrd: str) -> Journal | None:
+        """Replay the journal onto the scene's environment (before any table is built)."""
+        if not state_dir and rrd:
+            state_dir = str(Path(rrd).with_suffix(".state"))
+        if not state_dir:
+            return None
+        journal = Journal(state_dir)
+        replay = journal.replay(self.environment)
+        for problem in replay.problems:
+            self.get_logger().warning(f"{problem}: starting at the next version, {replay.version}")
+        if replay.applied or replay.version:
+            self.get_logger().info(f"replayed {replay.applied} changes from {journal.path}: version {replay.version}")
+        return journal
 
     def _open_recording(self, path: str):
         if not path:
@@ -84,17 +111,23 @@ class EnvServer(Node):
         self.pending.append(update)
 
     def apply_pending(self) -> None:
-        """Apply every queued update in arrival order, then publish the final state once."""
+        """Apply every queued update in arrival order, journal the accepted ones durably, then answer
+        each with an event and publish the final state once."""
         if not self.pending:
             return
-        changed: list[str] = []
+        answers: list[tuple[str, bool, str, int]] = []  # (id, accepted, why not, version after it)
         while self.pending:
             update = self.pending.popleft()
             ok, message = self._apply(update)
-            if ok:
-                changed.append(update.obstacle.id)
-            event = EnvironmentEvent(version=self.environment.version, changed_ids=[update.obstacle.id],
-                                     accepted=ok, message=message)
+            answers.append((update.obstacle.id, ok, message, self.environment.version))
+        changed = [obstacle_id for obstacle_id, ok, _, _ in answers if ok]
+        if changed and self.journal is not None:
+            self.journal.sync()  # durable before any event or state announces it
+        for obstacle_id, ok, message, version in answers:
+            # An id over the limit is echoed cut to it: a burst of large samples among small ones is
+            # where the middleware loses events (measured; see README, issue 11).
+            event = EnvironmentEvent(version=version, changed_ids=[obstacle_id[:messages.MAX_ID_CHARS]], accepted=ok,
+                                     message=message)
             event.header.frame_id, event.header.stamp = self.frame_id, self.get_clock().now().to_msg()
             self.event_pub.publish(event)
         if changed:
@@ -103,31 +136,17 @@ class EnvServer(Node):
     def _apply(self, update: ObstacleUpdate) -> tuple[bool, str]:
         env, obstacle = self.environment, update.obstacle
         try:
-            operation = messages.check_operation(update)
-            if operation == "REMOVE":
-                if obstacle.id in env.pipe_ids():
-                    env.remove_pipe(obstacle.id)
-                else:
-                    env.remove_obstacle(obstacle.id)
-            elif obstacle.geometry == Obstacle.PIPE:
-                centerline, diameter = messages.pipe_from_msg(obstacle)
-                if operation == "ADD":
-                    env.add_pipe(obstacle.id, centerline, diameter)
-                else:
-                    env.modify_pipe(obstacle.id, centerline, diameter)
-            else:
-                spec = messages.obstacle_from_msg(obstacle)
-                if operation == "ADD":
-                    env.add_obstacle(spec)
-                else:
-                    env.modify_obstacle(spec)
+            change = messages.change_from_msg(update)
+            apply_change(env, change)
         except SceneError as error:
             self.get_logger().warning(f"rejected update of {obstacle.id!r}: {error}")
             return False, str(error)
         except Exception as error:  # e.g. out of memory on absurd geometry: reject, stay up
             self.get_logger().error(f"rejected update of {obstacle.id!r}: {type(error).__name__}: {error}")
             return False, f"{TOPIC_UPDATES}: {obstacle.id!r}: could not be applied: {type(error).__name__}: {error}"
-        self.get_logger().info(f"{operation} {obstacle.id!r}: version {env.version}")
+        if self.journal is not None:
+            self.journal.record(change, env.version, env)
+        self.get_logger().info(f"{change.operation} {obstacle.id!r}: version {env.version}")
         return True, ""
 
     def _apply_scenario(self, scenario_id: str) -> tuple[list[str], str]:
@@ -137,6 +156,14 @@ class EnvServer(Node):
         except SceneError as error:
             self.get_logger().warning(f"scenario {scenario_id!r} refused: {error}")
             return [], str(error)
+        if self.journal is not None:
+            scenario = self.environment.scene.scenario(scenario_id)
+            first = self.environment.version - len(changed)
+            for i, change in enumerate([Change("ADD", spec.id, obstacle=spec) for spec in scenario.add]
+                                       + [Change("MODIFY", spec.id, obstacle=spec) for spec in scenario.modify]
+                                       + [Change("REMOVE", i) for i in scenario.remove], start=1):
+                self.journal.record(change, first + i, self.environment)
+            self.journal.sync()
         event = EnvironmentEvent(version=self.environment.version, changed_ids=changed, accepted=True)
         event.header.frame_id, event.header.stamp = self.frame_id, self.get_clock().now().to_msg()
         self.event_pub.publish(event)
