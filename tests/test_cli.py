@@ -26,6 +26,10 @@ tasks:
     diameter: 19.0
     start: {point: [0.0, 560.0, 100.0], direction: [0.0, 0.0, 1.0]}
     target: {point: [0.0, 560.0, 500.0], direction: [0.0, 0.0, -1.0]}
+  - id: crossing
+    diameter: 19.0
+    start: {point: [-480.0, -150.0, 250.0], direction: [0.0, 1.0, 0.0]}
+    target: {point: [-480.0, 150.0, 250.0], direction: [0.0, -1.0, 0.0]}
 """
 
 
@@ -69,6 +73,29 @@ def test_evaluate_a_hand_written_route(scene, tmp_path, capsys):
     assert metrics["min_bend_radius"] is None
     assert metrics["min_clearance"] == pytest.approx(80.0 - 9.5, abs=1e-6)
     assert metrics["mean_potential"] == 0.0 and metrics["success"]
+
+
+def _line(task: str, a: list[float], b: list[float]) -> dict:
+    return {"task": task, "method": "by-hand", "scene": "cli-scene", "success": True, "diameter": 19.0,
+            "metrics": {}, "curve": {"degree": 1, "knots": [0, 0, 1, 1], "control_points": [a, b],
+                                     "weights": [1, 1]}}
+
+
+def test_evaluate_reports_rule_by_rule_with_place_and_amount(scene, tmp_path, capsys):
+    clear, crossing = tmp_path / "clear.json", tmp_path / "crossing.json"
+    clear.write_text(json.dumps(_line("clear", [-480, 0, 100], [-480, 0, 400])))
+    crossing.write_text(json.dumps(_line("crossing", [-480, -150, 250], [-480, 150, 250])))
+    assert main(["evaluate", "--scene", str(scene), str(crossing)]) == 0  # alone it is valid
+    capsys.readouterr()
+    assert main(["evaluate", "--scene", str(scene), str(crossing), "--pipes", str(clear)]) == 1
+    captured = capsys.readouterr()
+    report = json.loads(captured.out)
+    rules = {v["rule"]: v for v in report["violations"]}
+    assert set(rules) == {"interference"} and report["failed_rules"] == ["interference"]
+    hit = rules["interference"]
+    assert hit["detail"] == "pipe:clear" and hit["amount"] == pytest.approx(19.0, abs=0.6)
+    assert hit["arc_length"] == pytest.approx(150.0, abs=1.0) and hit["point"][1] == pytest.approx(0.0, abs=1.0)
+    assert "interference (pipe:clear) broken by" in captured.err and "INVALID" in captured.err
 
 
 @pytest.mark.parametrize("argv, needle", [

@@ -4,7 +4,8 @@
              [--rrd FILE.rrd] [--param KEY=VALUE ...]
              [--episodes N] [--config FILE] [--set KEY=VALUE ...] [--save-model DIR]
              [--from-model DIR] [--training-csv FILE]          (methods that train: slpr)
-  slpr evaluate --scene FILE ROUTE.json [--scenario ID] [--out FILE.json]
+  slpr evaluate --scene FILE ROUTE.json [--scenario ID] [--pipes ROUTE.json ...] [--out FILE.json]
+             (rule by rule: which rule, where (arc length, point), by how much; exit 1 if any fails)
   slpr export ROUTE.json [--scene FILE] --format stl|glb|step|csv [--out FILE]
   slpr demo [--scene FILE] [--out DIR] [--tasks ID ...] [--episodes N] [--finetune-episodes N]
   slpr bench --scene FILE [--methods M ...] [--tasks ID ...] [--scenarios [ID ...]] [--seeds N]
@@ -98,12 +99,20 @@ def _summary(route) -> str:
     if route.metrics is None:
         return f"{route.task} {route.method}: FAILED: {route.message}"
     m = route.metrics
-    bend = "none" if m.min_bend_radius == float("inf") else f"{m.min_bend_radius:.1f} mm"
-    verdict = "success" if route.success else f"FAILED: {route.message}"
-    return (f"{route.task} {route.method}: {verdict}\n  length {m.length:.1f} mm, mean potential "
-            f"{m.mean_potential:.3f}, violation points {m.violation_points}, free control points "
-            f"{m.control_points}, min bend radius {bend}, min clearance {m.min_clearance:.2f} mm, "
-            f"time {m.time_s:.2f} s")
+    bend = "none" if m.min_bend_radius == float("inf") else \
+        f"{m.min_bend_radius:.1f} mm ({m.min_bend_radius_d:.2f} D)"
+    pipe = "" if m.closest_pipe is None else \
+        f", closest pipe {m.closest_pipe} at {m.closest_pipe_clearance:.1f} mm"
+    verdict = "valid: every rule holds" if route.success else \
+        f"INVALID: {len(route.violations)} rule violation(s)" if route.violations else \
+        f"FAILED: {route.message}"
+    lines = [f"{route.task} {route.method}: {verdict}",
+             f"  length {m.length:.1f} mm, min bend radius {bend}, port straights "
+             f"{m.start_straight:.1f} / {m.target_straight:.1f} mm, min clearance "
+             f"{m.min_clearance:.2f} mm{pipe}, free control points {m.control_points}, table "
+             f"violation points {m.violation_points}, time {m.time_s:.2f} s"]
+    lines += [f"  - {v.describe()}" for v in route.violations]
+    return "\n".join(lines)
 
 
 def _write_recording(rec, route, environment) -> None:
@@ -167,16 +176,33 @@ def cmd_evaluate(args) -> int:
     if abs(task.diameter - original.diameter) > 1e-9:
         raise CliError(f"{args.route}: diameter {original.diameter} mm differs from task "
                        f"'{task.id}' in {args.scene} ({task.diameter} mm)")
+    _register_pipes(environment, args.pipes, skip=task.id)
     route = judged_route(environment, task, original.curve, original.method,
                          scenario=args.scenario,
                          time_s=original.metrics.time_s if original.metrics else 0.0,
                          raw_length=original.metrics.raw_length if original.metrics else None)
     if args.out:
         route.to_json(args.out)
-    print(json.dumps(route.to_dict()["metrics"] | {"success": route.success,
-                                                   "message": route.message}, indent=2))
+    data = route.to_dict()
+    print(json.dumps(data["metrics"] | {"success": route.success, "message": route.message,
+                                        "violations": data["violations"]}, indent=2))
     print(_summary(route), file=sys.stderr)
     return 0 if route.success else 1
+
+
+def _register_pipes(environment, paths: list[str], skip: str) -> None:
+    """Register the routes in paths (route JSON files of other tasks) as pipes, so the judged route
+    is checked against them (the `pipes` rules); a route of task skip itself is left out."""
+    from slpr_env_server.pipes import pipe_id
+    from slpr_planner.route import Route
+
+    for path in paths:
+        other = Route.from_json(path)
+        if other.task == skip:
+            continue
+        if other.curve is None:
+            raise CliError(f"{path}: the route of {other.task} has no curve to register as a pipe")
+        environment.add_pipe(pipe_id(other.task), other.curve.sample_by_arc_length(1.0), other.diameter)
 
 
 def cmd_export(args) -> int:
@@ -322,6 +348,9 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--scene", required=True, help="scene YAML file")
     evaluate.add_argument("--scenario", help="design-change scenario id to apply first")
     evaluate.add_argument("--out", help="write the re-evaluated route JSON here")
+    evaluate.add_argument("--pipes", nargs="+", default=[], metavar="ROUTE.json",
+                          help="other tasks' routes: judge the route against them as routed pipes "
+                               "(e.g. DIR/*.json of slpr layout)")
     evaluate.set_defaults(run=cmd_evaluate)
     export = sub.add_parser("export", help="export a route as a CAD file or a bending program")
     export.add_argument("route", help="route JSON file")
