@@ -104,6 +104,7 @@ def test_killed_planner_restarted_without_route_on_start_republishes_its_routes(
     assert restored.success and restored.error_code == PipeRoute.NONE, restored.message
     assert restored.length == pytest.approx(trained.length, abs=1e-9)
     assert "restored the saved route" in log and "episode" not in log, log
+    print(f"republished {elapsed:.1f} s after the restart")
     assert elapsed < 10.0, f"republished {elapsed:.1f} s after the restart"
 
 
@@ -276,3 +277,18 @@ def test_hostile_goals_and_updates(tmp_path):
     print(f"slowest refused goal {slowest:.3f} s, planner grew {grown_mb:.1f} MB from {started_mb:.0f} MB")
     assert slowest < 1.0, f"the slowest refused goal was answered after {slowest:.2f} s"
     assert grown_mb < 50.0, f"the planner grew by {grown_mb:.0f} MB"
+
+
+def test_method_settings_are_ros_parameters(tmp_path):
+    """`<method>.<option>` parameters reach the method (here bent's die radius); one it does not take
+    stops the planner at start with exit code 2 and the sentence."""
+    with process(planner_command(tmp_path / "bad", **{"bent.no_such_option": 1.0})) as bad:
+        out, _ = bad.communicate(timeout=60)
+    assert bad.returncode == 2 and "bent" in out, out
+    settings = {"bent.bend_radius": 200.0, "bent.min_bend_radius": 200.0}
+    with process(node_command("env_server", scene=SMALL_SCENE)) as env_server, \
+            process(planner_command(tmp_path, **settings)) as planner, ros_node("user") as (node, executor):
+        graph = Graph(node, executor)
+        result, _ = graph.send_goal(RoutePipe.Goal(task=PipeTask(id="around-block"), method="bent"))
+        assert env_server.poll() is None and planner.poll() is None
+    assert result.error_code == RoutePipe.Result.NO_VALID_ROUTE, result.error_msg  # no 200 mm die fits there

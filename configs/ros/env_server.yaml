@@ -8,3 +8,5 @@ env_server:
     rrd: ""               # Rerun recording; empty = none
     coalesce_s: 0.05      # updates arriving within this period are applied and published as one batch
     scenario: ""          # set (here or at run time) to a scenario id of the scene to apply it
+    state_dir: results/env_server   # journal of every accepted change, replayed on restart (same obstacles,
+                                    # same version); "" = next to rrd (<rrd>.state/), or none without rrd

@@ -13,3 +13,11 @@ planner:
     finetune_episodes: 100  # after a change (Section 5.4)
     seed: 0
     frame_id: engine
+    # Settings of one method as <method>.<option> ('-' in a method's name becomes '_'), checked at
+    # start against the method's options; the service's own (seed, episodes, model) are added to them.
+    # bsrrt:
+    #   budget_s: 15.0
+    # ompl_rrtstar:
+    #   budget_s: 10.0
+    # slpr:
+    #   config: configs/slpr-paper.yaml

@@ -34,6 +34,7 @@ from scipy.spatial import cKDTree
 from slpr_env_server.messages import scenario_updates
 from slpr_env_server.pipes import PIPE_PREFIX
 from slpr_env_server.scene import load_scene
+from slpr_planner.error_codes import ErrorCode
 from slpr_planner.nurbs import NurbsCurve
 
 MM_PER_M = 1000.0
@@ -57,6 +58,7 @@ class RouteRow:
     planning_s: float
     wall_s: float
     message: str
+    error_code: str  # the ErrorCode name PipeRoute carries; NONE when valid
 
 
 class DemoClient:
@@ -151,7 +153,8 @@ def _rows(client: DemoClient, stage: str, version: int, tasks: list[str], since:
         rows.append(RouteRow(stage, version, task, msg.success, msg.length * MM_PER_M, msg.violation_points,
                              max(len(msg.control_points) - 6, 0), msg.min_clearance * MM_PER_M,
                              msg.min_bend_radius_d, msg.closest_pipe, msg.closest_pipe_clearance * MM_PER_M,
-                             ", ".join(msg.failed_rules), msg.planning_time, wall, msg.message))
+                             ", ".join(msg.failed_rules), msg.planning_time, wall, msg.message,
+                             ErrorCode(msg.error_code).name))
     return rows
 
 
@@ -162,10 +165,10 @@ def _bend(row: RouteRow) -> str:
 
 
 def _failed(row: RouteRow) -> str:
-    """The rules a failed route breaks; for a search that ended without a route, its error's name."""
+    """The rules a failed route breaks; for a search that ended without a route, its error code."""
     if row.success or row.failed_rules:
         return row.failed_rules
-    return row.message.split(":", 1)[0] if ":" in row.message else "no route"
+    return row.error_code
 
 
 def _closest(row: RouteRow) -> str:

@@ -46,7 +46,8 @@ from slpr_planner.goals import RouteGoal, checked_goal
 from slpr_planner.layout import LayoutError, LayoutProgress, routing_order
 from slpr_planner.planners import available_methods, get_planner
 from slpr_planner.route import Route
-from slpr_planner.routing_service import KEPT_STAGES, EnvironmentChange, RoutingService, holds
+from slpr_planner.mirror import EnvironmentChange, holds
+from slpr_planner.routing_service import KEPT_STAGES, RoutingService
 
 TOPIC_ROUTES = "/slpr/routes"
 TOPIC_MARKERS = "/slpr/route_markers"

@@ -1,0 +1,198 @@
+"""The planner's read-only mirror of the env_server's environment, and the pipes it sends there.
+
+The env_server owns the environment; the planner holds a copy of the state it last published
+(obstacles and registered pipes, tables built with the env_server's settings) and changes it only
+by applying those states (`sync`, through `changes.apply_change`, the one add/modify/remove
+dispatch) or by placing its own routed pipes ahead of the env_server (`hold_pipe`), which it then
+sends as updates (`pipe_updates`) and waits for. So the mirror is never more than one confirmed
+update ahead of what the env_server published.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+
+import numpy as np
+import trimesh
+
+from slpr_env_server.changes import Change, apply_change
+from slpr_env_server.environment import EngineEnvironment
+from slpr_env_server.pipes import pipe_id
+from slpr_env_server.scene import ObstacleSpec
+
+MESH_MATCH_MM = 1e-6  # vertices closer than this count as the same mesh (m <-> mm round trips)
+
+
+@dataclass
+class EnvironmentChange:
+    """What synchronisations changed: ids, and the geometry removed or replaced (for 'could shorten')."""
+
+    version: int
+    changed_ids: list[str] = field(default_factory=list)
+    previous_meshes: dict[str, trimesh.Trimesh] = field(default_factory=dict)
+    previous_pipes: dict[str, tuple[np.ndarray, float]] = field(default_factory=dict)  # centreline mm, diameter mm
+
+    def __bool__(self) -> bool:
+        return bool(self.changed_ids)
+
+    def merge(self, later: EnvironmentChange) -> EnvironmentChange:
+        """This change followed by `later`: the geometry before the first of them is what was removed."""
+        merged = EnvironmentChange(later.version, self.changed_ids + [i for i in later.changed_ids
+                                                                       if i not in self.changed_ids],
+                                   dict(self.previous_meshes), dict(self.previous_pipes))
+        for key, mesh in later.previous_meshes.items():
+            merged.previous_meshes.setdefault(key, mesh)
+        for key, pipe in later.previous_pipes.items():
+            merged.previous_pipes.setdefault(key, pipe)
+        return merged
+
+
+@dataclass
+class PipeUpdate:
+    """One change the env_server must apply so that it holds this planner's pipes as the mirror does."""
+
+    operation: str  # ADD, MODIFY or REMOVE
+    pipe_id: str
+    centerline: np.ndarray | None = None  # (N,3) mm; None for REMOVE
+    diameter: float = 0.0  # mm
+
+
+def _same_mesh(a: trimesh.Trimesh, b: trimesh.Trimesh) -> bool:
+    return (a.vertices.shape == b.vertices.shape and a.faces.shape == b.faces.shape
+            and bool(np.array_equal(a.faces, b.faces))
+            and bool(np.allclose(a.vertices, b.vertices, atol=MESH_MATCH_MM, rtol=0.0)))
+
+
+def same_centerline(a: np.ndarray | None, b: np.ndarray | None) -> bool:
+    """Whether two pipe centrelines (mm) are the same up to m <-> mm round trips."""
+    if a is None or b is None:
+        return a is None and b is None
+    return a.shape == b.shape and bool(np.allclose(a, b, atol=MESH_MATCH_MM, rtol=0.0))
+
+
+def holds(pipes: dict[str, tuple[np.ndarray, float]], updates: list[PipeUpdate]) -> bool:
+    """Whether a state's registered pipes (id -> (centreline mm, diameter mm)) include every update."""
+    return all(u.pipe_id not in pipes if u.operation == "REMOVE"
+               else u.pipe_id in pipes and same_centerline(pipes[u.pipe_id][0], u.centerline) for u in updates)
+
+
+def _same_pipe(pipe, centerline: np.ndarray, diameter: float) -> bool:
+    return abs(pipe.diameter - diameter) < MESH_MATCH_MM and same_centerline(pipe.centerline, np.asarray(centerline))
+
+
+class EnvironmentMirror:
+    """The env_server's last published state, plus this planner's pipes not yet confirmed.
+
+    register_pipes False: the planner holds and sends no pipes (every task routed alone).
+    """
+
+    def __init__(self, environment: EngineEnvironment, *, register_pipes: bool = True) -> None:
+        self.environment = environment
+        self.register_pipes = register_pipes
+        self.version = 0  # the env_server's version this mirror matches
+        self.server_pipes: dict[str, np.ndarray] = {}  # the centreline the env_server holds (or was sent) per pipe id
+        self.sent: dict[str, np.ndarray] = {}  # the centreline this planner last sent per pipe id
+
+    def adopt_cell_size(self, cell_size: float | None) -> bool:
+        """Build tables as the env_server does (mm; None = each table's cell is its diameter).
+        A different setting rebuilds the mirror from the scene; the next sync refills it. True if rebuilt."""
+        if cell_size == self.environment.cell_size:
+            return False
+        self.environment = EngineEnvironment.from_scene(self.environment.scene, cell_size=cell_size)
+        return True
+
+    def sync(self, obstacles: dict[str, tuple[trimesh.Trimesh, bool]], version: int,
+             pipes: dict[str, tuple[np.ndarray, float]] | None = None) -> EnvironmentChange:
+        """Make the environment hold exactly `obstacles` (id -> (mesh mm, attractive)) and registered
+        `pipes` (id -> (centreline mm, diameter mm)), as one published state."""
+        env = self.environment
+        pipes = pipes or {}
+        change = EnvironmentChange(version=version)
+
+        def apply(operation: str, key: str, **geometry) -> None:
+            apply_change(env, Change(operation, key, **geometry))
+            change.changed_ids.append(key)
+
+        for key, (centerline, diameter) in pipes.items():
+            if key not in env.pipe_ids():
+                apply("ADD", key, pipe=(centerline, diameter))
+            elif not _same_pipe(env.pipe(key), centerline, diameter):
+                change.previous_pipes[key] = (env.pipe(key).centerline, env.pipe(key).diameter)
+                apply("MODIFY", key, pipe=(centerline, diameter))
+        for key in env.pipe_ids():
+            if key not in pipes:
+                change.previous_pipes[key] = (env.pipe(key).centerline, env.pipe(key).diameter)
+                apply("REMOVE", key)
+        for obstacle_id in env.obstacle_ids():
+            if obstacle_id not in obstacles:
+                change.previous_meshes[obstacle_id] = env.obstacle_mesh(obstacle_id)
+                apply("REMOVE", obstacle_id)
+        for obstacle_id, (mesh, attractive) in obstacles.items():
+            spec = ObstacleSpec.from_trimesh(obstacle_id, mesh, attractive=attractive)
+            if obstacle_id not in env.obstacle_ids():
+                apply("ADD", obstacle_id, obstacle=spec)
+            elif not (_same_mesh(env.obstacle_mesh(obstacle_id), mesh)
+                      and env.obstacle(obstacle_id).attractive == attractive):
+                change.previous_meshes[obstacle_id] = env.obstacle_mesh(obstacle_id)
+                apply("MODIFY", obstacle_id, obstacle=spec)
+        self.server_pipes = {key: centerline for key, (centerline, _) in pipes.items()}
+        self.version = version
+        return change
+
+    def pipe_updates(self, task_ids) -> list[PipeUpdate]:
+        """What the env_server must apply to hold the pipes of `task_ids` as the mirror holds them.
+
+        A pipe is sent only when the mirror's differs both from what the env_server holds and from
+        what this planner last sent, and removed only when this planner registered it: a pipe of
+        this planner's task that another planner sent is never fought over, so two planners never
+        update each other in a loop. Each update counts as sent once returned.
+        """
+        if not self.register_pipes:
+            return []
+        updates = []
+        held = set(self.environment.pipe_ids())
+        for task_id in task_ids:
+            key = pipe_id(task_id)
+            server, sent = self.server_pipes.get(key), self.sent.get(key)
+            if key in held:
+                centerline = self.environment.pipe(key).centerline
+                if not (same_centerline(server, centerline) or same_centerline(sent, centerline)):
+                    updates.append(PipeUpdate("ADD" if server is None else "MODIFY", key, centerline,
+                                              self.environment.pipe(key).diameter))
+                    self.sent[key] = self.server_pipes[key] = centerline
+            elif sent is not None:
+                del self.sent[key]
+                if server is not None:
+                    updates.append(PipeUpdate("REMOVE", key))
+                    del self.server_pipes[key]
+        return updates
+
+    def hold_pipe(self, task_id: str, centerline: np.ndarray | None, diameter: float = 0.0) -> None:
+        """Make the mirror hold task_id's pipe (centreline (N,3) mm, diameter mm), or none for None."""
+        if not self.register_pipes:
+            return
+        key = pipe_id(task_id)
+        held = key in self.environment.pipe_ids()
+        if centerline is None:
+            if held:
+                self.environment.remove_pipe(key)
+        elif not held:
+            self.environment.add_pipe(key, centerline, diameter)
+        elif not _same_pipe(self.environment.pipe(key), centerline, diameter):
+            self.environment.modify_pipe(key, centerline, diameter)
+
+    @contextmanager
+    def without_own_pipe(self, task_id: str) -> Iterator[None]:
+        """A task's own registered pipe is not an obstacle to itself: lift it while planning or judging."""
+        key = pipe_id(task_id)
+        if key not in self.environment.pipe_ids():
+            yield
+            return
+        pipe = self.environment.pipe(key)
+        self.environment.remove_pipe(key)
+        try:
+            yield
+        finally:
+            self.environment.add_pipe(key, pipe.centerline, pipe.diameter)
