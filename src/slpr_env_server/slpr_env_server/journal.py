@@ -10,7 +10,7 @@ state cannot be the journaled one (the scene file changed, or a change no longer
 server starts at the next version instead, and says why.
 
 Lines are flushed and fsync'ed once per applied batch (`sync`), so what an EnvironmentEvent
-announced survives a crash of the process; a torn last line (killed mid-write) is ignored.
+announced survives a crash of the process; a torn last line (killed mid-write) is cut off.
 """
 
 from __future__ import annotations
@@ -91,13 +91,11 @@ class Journal:
         and record this start."""
         result = Replay()
         last_version, last_sha = 0, None
-        lines = self.path.read_text().splitlines() if self.path.is_file() else []
-        for number, line in enumerate(lines, start=1):
+        for number, line in enumerate(self._complete_lines(), start=1):
             try:
                 entry = json.loads(line)
             except json.JSONDecodeError:
-                if number < len(lines):  # only a torn last line is expected (killed mid-write)
-                    result.problems.append(f"{self.path}:{number}: not JSON, skipped")
+                result.problems.append(f"{self.path}:{number}: not JSON, skipped")
                 continue
             if entry.get("kind") == "start":
                 if entry.get("scene") != environment.scene.name:
@@ -122,6 +120,18 @@ class Journal:
                      "scene_sha256": scene_sha256(environment), "version": environment.version})
         self.sync()
         return result
+
+    def _complete_lines(self) -> list[str]:
+        """The journal's lines; a torn last line (killed mid-write) is cut off the file, so that what
+        is appended next starts on a line of its own."""
+        if not self.path.is_file():
+            return []
+        data = self.path.read_bytes()
+        complete = data[:data.rfind(b"\n") + 1]
+        if len(complete) < len(data):
+            with self.path.open("r+b") as journal:
+                journal.truncate(len(complete))
+        return complete.decode().splitlines()
 
     def record(self, change: Change, version: int, environment: EngineEnvironment) -> None:
         """Append an accepted change (call `sync` once per batch)."""

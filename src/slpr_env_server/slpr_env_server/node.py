@@ -176,7 +176,7 @@ class EnvServer(Node):
                 if reason:
                     return SetParametersResult(successful=False, reason=reason)
                 self.publish_state(changed)
-            elif param.name in ("scene", "cell_size", "frame_id"):
+            elif param.name in ("scene", "cell_size", "frame_id", "state_dir"):
                 return SetParametersResult(successful=False, reason=f"{param.name} is read at start only")
         return SetParametersResult(successful=True)
 
