@@ -3,9 +3,9 @@
 `RoutingService` composes three small parts: the environment mirror (`mirror.EnvironmentMirror`:
 the env_server's published state plus this planner's pipes), the route store
 (`route_store.RouteStore`: each task's route and model on disk) and the re-route policy
-(`reroute_policy.ReroutePolicy`: what a change means for a route); it does the routing. Initial routing is one layout (`slpr_planner.layout`: documented
-order, each valid route registered as pipe `pipe:<task>` before the next is planned, rip-up and
-re-route when a task finds no valid route). The mirror holds this planner's pipes first; the node
+(`reroute_policy.ReroutePolicy`: what a change means for a route); it does the routing. Initial
+routing is one layout (`slpr_planner.layout`: documented order, each valid route registered as pipe
+`pipe:<task>` before the next is planned, rip-up and re-route when a task finds no valid route). The mirror holds this planner's pipes first; the node
 sends them to the env_server (`pipe_updates`) and waits until its state holds them, so the mirror
 is never more than one confirmed update ahead of what the env_server published.
 
@@ -27,12 +27,12 @@ import trimesh
 
 from slpr_env_server.environment import EngineEnvironment
 from slpr_env_server.scene import TaskSpec
+from slpr_planner.error_codes import PlannerConfigError
 from slpr_planner.evaluation import judged_route
 from slpr_planner.layout import (CENTRELINE_STEP_MM, SHORTER_BY_MM, LayoutProgress, LayoutResult, recheck_layout,
                                  route_layout, routing_order)
-from slpr_planner.error_codes import PlannerConfigError
-from slpr_planner.planners import accepts, get_planner, run_planner
 from slpr_planner.mirror import EnvironmentChange, EnvironmentMirror, PipeUpdate
+from slpr_planner.planners import accepts, get_planner, run_planner
 from slpr_planner.reroute_policy import RerouteDecision, ReroutePolicy
 from slpr_planner.route import Route
 from slpr_planner.route_store import RouteStore
@@ -42,7 +42,7 @@ KEPT_STAGES = ("layout", "rip-up", "re-route", "recheck")  # layout steps whose 
 
 @dataclass
 class _ServiceRouter:
-    """layout.Router over this service: a saved route restored when still valid, slpr fine-tuned from its model."""
+    """layout.Router over this service: a saved route restored when still valid, a saved model fine-tuned."""
 
     service: RoutingService
     method: str
