@@ -35,6 +35,9 @@ def test_codes_of_the_skeleton_and_the_judgement(environment, tmp_path):
 
     cancelled = run_planner(get_planner("bent"), task, environment, cancel_checker=lambda: True)
     assert not cancelled.success and cancelled.code == ErrorCode.CANCELLED
+    # The runner's own deadline reaches any method as a cancel and fails the route as TIMED_OUT.
+    late = run_planner(get_planner("bent"), task, environment, budget_s=1e-9)
+    assert not late.success and late.code == ErrorCode.TIMED_OUT
 
     timed = run_planner(get_planner("bsrrt", budget_s=0.01, seed=0), environment.scene.task("walled-in"),
                         environment)

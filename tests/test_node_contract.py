@@ -281,14 +281,20 @@ def test_hostile_goals_and_updates(tmp_path):
 
 def test_method_settings_are_ros_parameters(tmp_path):
     """`<method>.<option>` parameters reach the method (here bent's die radius); one it does not take
-    stops the planner at start with exit code 2 and the sentence."""
+    stops the planner at start with exit code 2 and the sentence; goal_budget_s ends a goal as TIMED_OUT."""
     with process(planner_command(tmp_path / "bad", **{"bent.no_such_option": 1.0})) as bad:
         out, _ = bad.communicate(timeout=60)
     assert bad.returncode == 2 and "bent" in out, out
-    settings = {"bent.bend_radius": 200.0, "bent.min_bend_radius": 200.0}
+    paper = Path(__file__).resolve().parents[1] / "configs" / "slpr-paper.yaml"  # no early stop: runs to the budget
+    settings = {"bent.bend_radius": 200.0, "bent.min_bend_radius": 200.0, "slpr.config": paper, "goal_budget_s": 5.0}
     with process(node_command("env_server", scene=SMALL_SCENE)) as env_server, \
             process(planner_command(tmp_path, **settings)) as planner, ros_node("user") as (node, executor):
         graph = Graph(node, executor)
         result, _ = graph.send_goal(RoutePipe.Goal(task=PipeTask(id="around-block"), method="bent"))
+        sent = time.monotonic()
+        endless, feedback = graph.send_goal(RoutePipe.Goal(task=PipeTask(id="free-short"), episodes=1_000_000))
+        took = time.monotonic() - sent
         assert env_server.poll() is None and planner.poll() is None
     assert result.error_code == RoutePipe.Result.NO_VALID_ROUTE, result.error_msg  # no 200 mm die fits there
+    assert endless.error_code == RoutePipe.Result.TIMED_OUT and feedback, endless.error_msg  # goal_budget_s
+    assert took < 15.0 and feedback[-1].episode < 1_000_000

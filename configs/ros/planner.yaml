@@ -11,6 +11,7 @@ planner:
     order: [""]             # tasks routed first, in this order; the rest larger diameter, then longer, first
     episodes: 0             # training episodes for a new route; 0 = configs/slpr.yaml's
     finetune_episodes: 100  # after a change (Section 5.4)
+    goal_budget_s: 0.0      # wall-clock limit of one RoutePipe goal's plan (then TIMED_OUT); 0 = none
     seed: 0
     frame_id: engine
     # Settings of one method as <method>.<option> ('-' in a method's name becomes '_'), checked at

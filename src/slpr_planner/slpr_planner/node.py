@@ -93,6 +93,9 @@ class PlannerNode(Node):
         self.route_on_start = p("route_on_start", False, "route every task of the scene once the first state arrives")
         finetune = p("finetune_episodes", 100, "episodes of fine-tuning after a change")
         episodes = p("episodes", 0, "training episodes for a new route; 0 = the method's default")
+        budget = p("goal_budget_s", 0.0, "wall-clock limit of one goal's plan (it then fails as TIMED_OUT); "
+                                         "0 = none")
+        self.goal_budget_s = budget if budget > 0.0 else None
         tasks = p("tasks", [""], "subset of the scene's tasks to route on start; empty = all")
         self.frame_id = p("frame_id", "engine", "frame of every message")
         seed = p("seed", 0, "random seed of the training runs")
@@ -294,7 +297,7 @@ class PlannerNode(Node):
 
         job.result = self.service.route(goal.task, method=goal.method, episodes=goal.episodes,
                                         fresh_start=goal.fresh_start, training_progress=feedback,
-                                        cancel_checker=lambda: handle.is_cancel_requested)
+                                        cancel_checker=lambda: handle.is_cancel_requested, budget_s=self.goal_budget_s)
         job.version = self.service.version
         if not job.result.success:  # the latched topics keep what they had; the result and the log say why
             self.get_logger().warning(f"goal for {goal.task.id} ({goal.method}) failed ({job.result.code.name}): "

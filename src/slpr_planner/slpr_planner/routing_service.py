@@ -18,6 +18,7 @@ route is only ever kept as a success after that judgement passed on the current 
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,7 +28,7 @@ import trimesh
 
 from slpr_env_server.environment import EngineEnvironment
 from slpr_env_server.scene import TaskSpec
-from slpr_planner.error_codes import PlannerConfigError
+from slpr_planner.error_codes import ErrorCode, PlannerConfigError
 from slpr_planner.evaluation import judged_route
 from slpr_planner.layout import (CENTRELINE_STEP_MM, SHORTER_BY_MM, LayoutProgress, LayoutResult, recheck_layout,
                                  route_layout, routing_order)
@@ -130,7 +131,7 @@ class RoutingService:
 
     def _plan(self, task: TaskSpec, method: str, *, episodes: int | None = None, from_model: Path | None = None,
               save_model: bool = True, progress: Callable | None = None, training_progress: Callable | None = None,
-              cancel_checker: Callable[[], bool] = lambda: False) -> Route:
+              cancel_checker: Callable[[], bool] = lambda: False, budget_s: float | None = None) -> Route:
         """One plan of `task` with its own pipe lifted (every other pipe is an obstacle); not remembered.
 
         The method gets its configured settings plus each of this service's that it takes (seed,
@@ -149,15 +150,16 @@ class RoutingService:
             return Route(task=task.id, method=method, scene=self.environment.scene.name, diameter=task.diameter,
                          success=False, message=f"{type(error).__name__}: {error}", error_code=error.code.name)
         with self.mirror.without_own_pipe(task.id):
-            return run_planner(planner, task, self.environment, cancel_checker=cancel_checker, progress=progress)
+            return run_planner(planner, task, self.environment, cancel_checker=cancel_checker, progress=progress,
+                               budget_s=budget_s)
 
     def route(self, task: TaskSpec, *, method: str | None = None, episodes: int | None = None,
               fresh_start: bool = False, progress: Callable | None = None,
               training_progress: Callable | None = None,
-              cancel_checker: Callable[[], bool] = lambda: False) -> Route:
-        """Plan `task` now (a goal), keeping clear of every other pipe. A task with a saved model is
-        fine-tuned from it (`episodes`, default finetune_episodes) unless fresh_start; a fine-tune
-        that fails trains anew. A successful route is remembered and saved with its model (the node
+              cancel_checker: Callable[[], bool] = lambda: False, budget_s: float | None = None) -> Route:
+        """Plan `task` now (a goal, within budget_s seconds when given), keeping clear of every other
+        pipe. A task with a saved model is fine-tuned from it (`episodes`, default finetune_episodes)
+        unless fresh_start; a fine-tune that fails (not cancelled, not out of time) trains anew. A successful route is remembered and saved with its model (the node
         then sends its pipe: `hold_pipe`, `pipe_updates`); a failed one changes nothing: the task
         keeps its valid route, and a task not known before is not remembered.
 
@@ -166,12 +168,14 @@ class RoutingService:
         """
         method = method or self.method
         fine_tune = not fresh_start and self._can_fine_tune(task.id, method)
+        started = time.perf_counter()
         route = self._plan(task, method, episodes=(episodes or self.finetune_episodes) if fine_tune else episodes,
                            from_model=self.task_dir(task.id) if fine_tune else None, progress=progress,
-                           training_progress=training_progress, cancel_checker=cancel_checker)
-        if fine_tune and not route.success and not cancel_checker():
-            route = self._plan(task, method, episodes=episodes, progress=progress,
-                               training_progress=training_progress, cancel_checker=cancel_checker)
+                           training_progress=training_progress, cancel_checker=cancel_checker, budget_s=budget_s)
+        if fine_tune and not route.success and route.code not in (ErrorCode.CANCELLED, ErrorCode.TIMED_OUT):
+            left = None if budget_s is None else budget_s - (time.perf_counter() - started)
+            route = self._plan(task, method, episodes=episodes, progress=progress, training_progress=training_progress,
+                               cancel_checker=cancel_checker, budget_s=left)
         if route.success:
             self.methods[task.id] = method
             self._remember(task, route, keep_valid=True)

@@ -12,6 +12,7 @@ that calls it plus one import line in `slpr_planner/planners/__init__.py`.
 from __future__ import annotations
 
 import inspect
+import math
 import time
 from collections.abc import Callable
 from typing import Protocol
@@ -88,26 +89,37 @@ def check_ports(task, environment) -> None:
 
 def run_planner(planner: Planner, task, environment, *, scenario: str | None = None,
                 cancel_checker: CancelChecker = lambda: False,
-                progress: Progress | None = None) -> Route:
+                progress: Progress | None = None, budget_s: float | None = None) -> Route:
     """Check the ports, run the planner, and return a Route: RoutingErrors become success false,
     their code and message; a cancel requested while the method ran fails the route as CANCELLED
     even when the method returned one (a cancelled goal never yields a success).
+
+    budget_s: a wall-clock deadline for any method (on top of a method's own `budget_s` option):
+    the method sees it as a cancel, and its route fails as TIMED_OUT (a valid route it still
+    returned is kept).
 
     Only RoutingErrors are caught. A planner turns every failure a user's task or scene can cause
     (occupied port, no path, bends that do not fit) into one; any other exception is a bug in
     the planner and propagates with its traceback rather than being filed as a failed route.
     """
     started = time.perf_counter()
+    deadline = math.inf if budget_s is None else started + budget_s
+
+    def stop() -> bool:
+        return cancel_checker() or time.perf_counter() >= deadline
+
     try:
         check_ports(task, environment)
-        route = planner.create_plan(task, environment, cancel_checker=cancel_checker,
-                                    progress=progress)
+        route = planner.create_plan(task, environment, cancel_checker=stop, progress=progress)
         if cancel_checker() and route.success:
             raise PlanningCancelled(f"routing of {task.id} cancelled")
     except RoutingError as exc:
+        error = exc
+        if isinstance(exc, PlanningCancelled) and not cancel_checker() and budget_s is not None:
+            error = PlannerTimedOut(f"the {budget_s:g} s budget for {task.id} ran out ({exc})")
         route = Route(task=task.id, method=planner.name, scene=environment.scene.name,
                       diameter=task.diameter, success=False,
-                      message=f"{type(exc).__name__}: {exc}", error_code=exc.code.name)
+                      message=f"{type(error).__name__}: {error}", error_code=error.code.name)
     elapsed = time.perf_counter() - started
     route.scenario = scenario
     if route.metrics is not None and route.metrics.time_s == 0.0:
