@@ -50,6 +50,7 @@ polish:                   # beyond the paper: shorten the chosen route, exact ch
   max_evaluations: 3000
   violation_penalty_mm: 1000.0
   bend_penalty: 200.0     # mm of length per mm of bend excess: the bend-radius rule as a penalty (gate: validity)
+  bend_margin: 1.05       # the penalty aims 5% above the rule (its samples see a peak less sharply)
   drop_points: true       # then drop free control points while the route stays valid (exact
                           # check) and within drop_tolerance of its length: fewer bends to make
                           # (manufacturability). Measured on pipe-1: 11 -> 2 points, 3% shorter.

@@ -14,7 +14,9 @@ need their path turned into the route every method is judged by: the clamped cub
    until no removal keeps it valid ("as few control points as keep it valid").
 4. Shape: when every gap holds but a bend is tighter than the bend-radius rule, the shared
    polish (``slpr_planner.polish``) bends it open under the validity gate, from the fewest
-   points of step 3 back to up to `SHAPE_TRIES` larger sets.
+   points of step 3 back through the larger sets until one passes. Before step 2 a lead control
+   point is put on each port's axis beyond its stub (`lead_points`), so the curve can leave the
+   straight over a bend the tube can take.
 
 Validity while fitting is the judgement's (`validity.check_route`, the real geometry); the
 result is judged with ``evaluation.judged_route``.
@@ -33,7 +35,7 @@ from slpr_planner.rl.config import PolishConfig
 from slpr_planner.route import Route
 from slpr_planner.validity import check_route
 
-SHAPE_TRIES = 3  # reduced control sets tried for shaping, fewest points first
+LEAD_RADII = 1.5  # a lead control point this many bend radii beyond each port stub
 
 
 @dataclass
@@ -114,6 +116,29 @@ def reduce(task, free_points: np.ndarray, valid: Callable[[np.ndarray], bool],
     return history
 
 
+def lead_points(environment, task, inner: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(start lead, inner, end lead): a control point on each port's axis `LEAD_RADII` bend
+    radii beyond its stub (halved until the table calls it free, dropped if never), so the
+    curve turns off the port straight over a bend the tube can take instead of at its end."""
+    rules = environment.manufacturing(task)
+    table = environment.table(task.diameter)
+    entry, exit_ = stub_entry(task, rules.port_straight_mm)
+    leads = []
+    for point, port, sign in ((entry, task.start, 1.0), (exit_, task.target, 1.0)):
+        direction = np.asarray(port.direction, float)
+        direction = sign * direction / np.linalg.norm(direction)
+        length = LEAD_RADII * rules.min_bend_radius_mm
+        lead = np.zeros((0, 3))
+        while length >= task.diameter and rules.min_bend_radius_mm > 0.0:
+            candidate = point + length * direction
+            if not table.violations(candidate[None])[0]:
+                lead = candidate[None]
+                break
+            length /= 2
+        leads.append(lead)
+    return leads[0], np.asarray(inner, float).reshape(-1, 3), leads[1]
+
+
 def fit_route(environment, task, polyline: np.ndarray, method: str) -> FitResult | None:
     """The judged route fitted to polyline (m, 3) mm from P_1 to P_{t-2}; None if no valid fit.
 
@@ -121,14 +146,14 @@ def fit_route(environment, task, polyline: np.ndarray, method: str) -> FitResult
     are port control points already, so the interior vertices are the initial free points.
     """
     polyline = np.asarray(polyline, float).reshape(-1, 3)
-    free = repair(environment, task, polyline[1:-1])
+    free = repair(environment, task, np.vstack([*lead_points(environment, task, polyline[1:-1])]))
     if free is None:
         return None
     straight = environment.manufacturing(task).port_straight_mm
     history = reduce(task, free, lambda f: not len(route_faults(environment, task, f)), straight)
     # every set in the history keeps every gap; the fewest points that can also be shaped to the
     # bend rule win (fewer points bend more sharply, so walk back to more of them)
-    for free in history[::-1][:SHAPE_TRIES]:
+    for free in history[::-1]:
         route = judged_route(environment, task, route_curve(task, free, straight_mm=straight), method,
                              free_control_points=len(free))
         if not route.success:

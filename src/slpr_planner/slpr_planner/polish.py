@@ -122,7 +122,9 @@ class _Shortener:
                  method: str) -> None:
         self.environment, self.task, self.config, self.env_config = environment, task, config, env_config
         self.method = method
-        self._radius = np.array([environment.manufacturing(task).min_bend_radius_mm])
+        # aim a little above the rule: the penalty's dense samples see a bend's peak less sharply
+        # than the validity check's 1 mm samples do
+        self._radius = np.array([config.bend_margin * environment.manufacturing(task).min_bend_radius_mm])
         self.table = environment.table(task.diameter)
         self.straight_mm = environment.manufacturing(task).port_straight_mm
         self.start3, self.end3 = port_control_points(task, self.straight_mm)

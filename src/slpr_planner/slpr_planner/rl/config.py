@@ -105,7 +105,7 @@ class PolishConfig:
     enabled: polish at all. max_evaluations: Powell's budget of route evaluations.
     violation_penalty_mm: length penalty per table violation sample (mm), far above any gain.
     bend_penalty: length penalty (mm) per mm of bend excess (``rewards.bend_excess``: arc where the
-      curvature passes 1 / the bend-radius rule, weighted by the excess ratio).
+      curvature passes 1 / (bend_margin x the bend-radius rule), weighted by the excess ratio).
     drop_points: then remove free control points one at a time while the re-polished route stays
       valid (exact check) and within drop_tolerance (relative) of the length before the removal:
       fewer control points is fewer bends to make (manufacturability). drop_tries: removals tried
@@ -116,6 +116,7 @@ class PolishConfig:
     max_evaluations: int = 3000
     violation_penalty_mm: float = 1000.0
     bend_penalty: float = 200.0
+    bend_margin: float = 1.05
     drop_points: bool = True
     drop_tolerance: float = 0.02
     drop_tries: int = 3
