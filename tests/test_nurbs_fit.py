@@ -6,7 +6,7 @@ import pytest
 
 from slpr_env_server.environment import EngineEnvironment
 from slpr_env_server.scene import load_scene
-from slpr_planner.nurbs_fit import fit_route, reduce, repair, route_faults, table_valid
+from slpr_planner.nurbs_fit import fit_route, reduce, repair, route_faults
 from slpr_planner.ports import port_control_points
 
 SCENE = Path(__file__).resolve().parents[1] / "configs" / "scenes" / "test-small.yaml"
@@ -30,7 +30,7 @@ def _detour(task) -> np.ndarray:
 def test_fit_of_a_detour_is_valid_and_keeps_few_control_points(setup):
     environment, task, table = setup
     polyline = _detour(task)
-    assert not table_valid(table, task, np.zeros((0, 3)))  # the straight route hits the block
+    assert len(route_faults(environment, task, np.zeros((0, 3))))  # the straight route hits the block
     fit = fit_route(environment, task, polyline, "test")
     assert fit is not None and fit.route.success, fit and fit.route.message
     assert fit.route.method == "test"
@@ -50,7 +50,7 @@ def test_reduce_only_keeps_valid_sets_in_shrinking_order(setup):
     free = repair(environment, task, _detour(task)[1:-1])
     history = reduce(task, free, lambda f: not len(route_faults(environment, task, f)))
     assert [len(h) for h in history] == list(range(len(free), len(free) - len(history), -1))
-    assert all(table_valid(table, task, h) for h in history)
+    assert all(not len(route_faults(environment, task, h)) for h in history)
 
 
 def test_a_polyline_through_the_block_cannot_be_fitted(setup):

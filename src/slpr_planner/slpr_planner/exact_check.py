@@ -1,10 +1,9 @@
-"""The exact interference check: the swept pipe against the true obstacle meshes and boundaries.
+"""Exact distances to the true obstacle meshes and boundaries (the geometry `validity` judges on).
 
-It does not trust the potential table (whose cells are as large as the pipe diameter): the axis
-is sampled at 1 mm (Δl / 5), libigl gives the signed distance of every sample to every obstacle
-mesh (winding-number sign, robust for meshes that are not perfectly closed), and the layout
-space gives the analytic distance to the casing, the nacelle and the z ends. Clearance is that
-distance minus the pipe radius: negative means the pipe wall cuts into the surface.
+libigl gives the signed distance of axis samples to every obstacle mesh (winding-number sign,
+robust for meshes that are not perfectly closed), and the layout space the analytic distance to
+the casing, the nacelle and the z ends. Clearance is that distance minus the pipe radius:
+negative means the pipe wall cuts into the surface.
 """
 from __future__ import annotations
 
@@ -13,9 +12,6 @@ from dataclasses import dataclass
 import igl
 import numpy as np
 
-from slpr_planner.nurbs import NurbsCurve
-
-EXACT_STEP_MM = 1.0
 
 
 @dataclass
@@ -54,9 +50,3 @@ def axis_clearance(environment, points: np.ndarray, diameter: float) -> Clearanc
     nearest = min(per_surface, key=per_surface.get)
     location = points[int(np.argmin(per_point[nearest]))]
     return Clearance(per_surface[nearest], nearest, location, per_surface)
-
-
-def min_clearance(environment, curve: NurbsCurve, diameter: float,
-                  step_mm: float = EXACT_STEP_MM) -> Clearance:
-    """Exact clearance of the pipe swept along a NURBS centreline, axis sampled at step_mm."""
-    return axis_clearance(environment, curve.sample_by_arc_length(step_mm), diameter)

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from slpr_planner.evaluation import SAMPLE_STEP_MM, judged_route
+from slpr_planner.evaluation import judged_route
 from slpr_planner.ports import stub_entry, route_curve
 from slpr_planner.polish import polish_route
 from slpr_planner.rl.config import PolishConfig
@@ -45,12 +45,6 @@ class FitResult:
     route: Route
     free_points: np.ndarray
     fitted_from: int
-
-
-def table_valid(table, task, free_points: np.ndarray, straight_mm: float | None = None) -> bool:
-    """Zero table violations on the 5 mm samples of the route over free_points (k, 3)."""
-    curve = route_curve(task, free_points, straight_mm=straight_mm)
-    return not table.violations(curve.sample_by_arc_length(SAMPLE_STEP_MM)).any()
 
 
 def route_faults(environment, task, free_points: np.ndarray) -> np.ndarray:
