@@ -204,6 +204,7 @@ def hostile_updates(rng, count: int) -> tuple[list[ObstacleUpdate], list[bool], 
         lambda: mesh("nan", [(math.nan, 0.0, 0.1), *tetra[1:]], faces),
         lambda: mesh("empty", [], []),
         lambda: mesh("index", tetra, [(0, 1, 7)]),
+        lambda: sector_box(rng, ObstacleUpdate.ADD, "x" * int(rng.integers(129, 10_000))),
         lambda: sector_box(rng, ObstacleUpdate.MODIFY, "ghost"),
         lambda: ObstacleUpdate(operation=ObstacleUpdate.REMOVE, obstacle=Obstacle(id="ghost")),
         lambda: ObstacleUpdate(operation=ObstacleUpdate.ADD, obstacle=Obstacle(id="no-geometry")),
@@ -261,13 +262,7 @@ def test_hostile_goals_and_updates(tmp_path):
         assert graph.wait(lambda: len(graph.events) >= len(updates), 30.0, env_server, planner), \
             f"{len(graph.events)} events for {len(updates)} updates"
         assert [e.accepted for e in graph.events] == verdicts
-        # Ids over the limit one at a time: in a burst, samples thousands of characters long among
-        # small ones make the middleware lose samples and events (measured, README issue 11).
-        for length in rng.integers(129, 10_000, size=5):
-            answered = len(graph.events)
-            graph.updates.publish(sector_box(rng, ObstacleUpdate.ADD, "x" * int(length)))
-            assert graph.wait(lambda: len(graph.events) > answered, 10.0, env_server, planner)
-            assert not graph.events[-1].accepted and len(graph.events[-1].changed_ids[0]) <= 128
+        assert all(len(e.changed_ids[0]) <= 128 for e in graph.events)  # an over-long id is echoed cut
         final = graph.events[-1].version
         assert graph.wait(lambda: states and states[-1].version == final, 30.0, env_server, planner)
         grown_mb = rss_mb(planner.pid) - started_mb

@@ -136,13 +136,18 @@ def pipe_to_msg(pipe_id: str, centerline: np.ndarray, diameter: float) -> Obstac
                     centerline=[Point(x=float(x), y=float(y), z=float(z)) for x, y, z in points])
 
 
+def shown_id(obstacle_id: str) -> str:
+    """The id as logs and events show it: as is within MAX_ID_CHARS, else cut to it and marked."""
+    return obstacle_id if len(obstacle_id) <= MAX_ID_CHARS else f"{obstacle_id[:MAX_ID_CHARS - 3]}..."
+
+
 def change_from_msg(update: ObstacleUpdate) -> Change:
     """The Change (mm) an ObstacleUpdate (m) asks for; SceneError naming the field when it is unusable."""
     operation = check_operation(update)
     obstacle = update.obstacle
     if not obstacle.id.strip() or len(obstacle.id) > MAX_ID_CHARS:
-        shown = obstacle.id if len(obstacle.id) <= 40 else f"{obstacle.id[:40]}..."
-        raise _reject("obstacle.id", f"must be 1 to {MAX_ID_CHARS} characters, got {len(obstacle.id)} ({shown!r})")
+        raise _reject("obstacle.id", f"must be 1 to {MAX_ID_CHARS} characters, got {len(obstacle.id)} "
+                                     f"({shown_id(obstacle.id)[:40]!r})")
     if operation == "REMOVE":
         return Change(operation, obstacle.id)
     if obstacle.geometry == Obstacle.PIPE:

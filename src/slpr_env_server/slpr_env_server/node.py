@@ -124,9 +124,7 @@ class EnvServer(Node):
         if changed and self.journal is not None:
             self.journal.sync()  # durable before any event or state announces it
         for obstacle_id, ok, message, version in answers:
-            # An id over the limit is echoed cut to it: a burst of large samples among small ones is
-            # where the middleware loses events (measured; see README, issue 11).
-            event = EnvironmentEvent(version=version, changed_ids=[obstacle_id[:messages.MAX_ID_CHARS]], accepted=ok,
+            event = EnvironmentEvent(version=version, changed_ids=[messages.shown_id(obstacle_id)], accepted=ok,
                                      message=message)
             event.header.frame_id, event.header.stamp = self.frame_id, self.get_clock().now().to_msg()
             self.event_pub.publish(event)
@@ -135,18 +133,21 @@ class EnvServer(Node):
 
     def _apply(self, update: ObstacleUpdate) -> tuple[bool, str]:
         env, obstacle = self.environment, update.obstacle
+        # Never more than the id limit in a log line: rosout log messages thousands of characters
+        # long stalled this node's publishers, so that whole bursts of events were lost (measured).
+        shown = repr(messages.shown_id(obstacle.id))
         try:
             change = messages.change_from_msg(update)
             apply_change(env, change)
         except SceneError as error:
-            self.get_logger().warning(f"rejected update of {obstacle.id!r}: {error}")
+            self.get_logger().warning(f"rejected update of {shown}: {error}")
             return False, str(error)
         except Exception as error:  # e.g. out of memory on absurd geometry: reject, stay up
-            self.get_logger().error(f"rejected update of {obstacle.id!r}: {type(error).__name__}: {error}")
-            return False, f"{TOPIC_UPDATES}: {obstacle.id!r}: could not be applied: {type(error).__name__}: {error}"
+            self.get_logger().error(f"rejected update of {shown}: {type(error).__name__}: {error}")
+            return False, f"{TOPIC_UPDATES}: {shown}: could not be applied: {type(error).__name__}: {error}"
         if self.journal is not None:
             self.journal.record(change, env.version, env)
-        self.get_logger().info(f"{change.operation} {obstacle.id!r}: version {env.version}")
+        self.get_logger().info(f"{change.operation} {shown}: version {env.version}")
         return True, ""
 
     def _apply_scenario(self, scenario_id: str) -> tuple[list[str], str]:
