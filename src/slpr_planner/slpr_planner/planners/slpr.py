@@ -13,7 +13,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from slpr_planner.planners.base import (NoValidRouteFound, PlanningCancelled, check_ports,
+from slpr_planner.planners.base import (NoValidRouteFound, PlanningCancelled,
                                         register_planner)
 from slpr_planner.route import Route
 
@@ -58,7 +58,6 @@ class SlprPlanner:
         from slpr_planner.rl.agent import train_route
         from slpr_planner.polish import polish_route
 
-        check_ports(task, environment)
         total = self.config.episodes if self.episodes is None else int(self.episodes)
 
         def report(p) -> None:

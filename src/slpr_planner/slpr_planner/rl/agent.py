@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from slpr_planner.evaluation import judged_route
-from slpr_planner.planners.base import PlanningCancelled
+from slpr_planner.error_codes import PlanningCancelled
 from slpr_planner.ports import route_curve
 from slpr_planner.rl.batched_env import (ACTION_SIZE, STATE_SIZE, BatchedRoutingEnv, RoutingTask,
                                          StateScales)
