@@ -8,7 +8,7 @@ import torch
 
 from slpr_env_server.environment import EngineEnvironment
 from slpr_env_server.scene import load_scene
-from slpr_planner.planners.base import PlanningCancelled, StartOccupied, get_planner
+from slpr_planner.planners.base import PlanningCancelled, get_planner, run_planner
 from slpr_planner.planners.slpr import SlprPlanner
 from slpr_planner.rl.agent import Checkpoint, CheckpointError, train_route
 from slpr_planner.rl.batched_env import STATE_SIZE
@@ -116,8 +116,8 @@ def test_start_port_in_a_wall_is_start_occupied(scene, trained):
     changed.apply_scenario("blocked")
     task = scene.task("free-short").model_copy(
         update={"start": scene.task("free-short").start.model_copy(update={"point": (360.0, 0.0, 195.0)})})
-    with pytest.raises(StartOccupied):
-        SlprPlanner(episodes=10).create_plan(task, changed)
+    route = run_planner(SlprPlanner(episodes=10), task, changed)  # the runner checks the ports
+    assert not route.success and route.error_code == "START_INVALID" and route.curve is None
 
 
 def test_shipped_config_files(tmp_path):
