@@ -23,7 +23,7 @@ def scene_path(repo):
 def bench(scene_path, tmp_path_factory):
     out = tmp_path_factory.mktemp("bench")
     code = main(["bench", "--scene", str(scene_path), "--methods", *METHODS, "--tasks", TASK,
-                 "--scenarios", SCENARIO, "--budget-s", "1", "--episodes", "150",
+                 "--scenarios", SCENARIO, "--budget-s", "1", "--episodes", "600",
                  "--out", str(out)])
     assert code == 0
     return out
@@ -49,7 +49,7 @@ def test_results_have_a_row_per_run_with_every_column(bench):
     assert straight["success"] == "False" and "clearance (obstacle block)" in straight["message"]
     assert main_rows["bent"]["success"] == "True"
     assert main_rows["ompl-bitstar"]["budget"] == "1 s"
-    assert main_rows["slpr"]["budget"] == "150 episodes"
+    assert main_rows["slpr"]["budget"] == "600 episodes"
     for row in rows:
         if row["success"] == "True":  # no valid route undercuts the lower bound
             assert float(row["length_ratio"]) >= 1.0 - 1e-9
@@ -60,10 +60,10 @@ def test_report_has_the_papers_tables(bench):
     report = (bench / "report.md").read_text()
     for heading in ("Table 3 style", "Fig. 11 style", "Table 2 style", "Table 4 / Fig. 13 style"):
         assert f"## {heading}" in report
-    assert "| ompl-bitstar | 1 s |" in report and "| slpr | 150 episodes |" in report
+    assert "| ompl-bitstar | 1 s |" in report and "| slpr | 600 episodes |" in report
     assert "| slpr-fine-tuned | 100 episodes |" in report
     assert "| slpr-old-policy | 0 episodes |" in report
-    assert "--budget-s 1 --episodes 150" in report  # the command that repeats it
+    assert "--budget-s 1 --episodes 600" in report  # the command that repeats it
 
 
 def test_plots_are_images(bench):

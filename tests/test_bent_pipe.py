@@ -155,11 +155,12 @@ def test_bent_method_joins_short_legs_on_the_default_scene(default_environment, 
     assert all(b.feed_mm >= rules.bend_spacing_mm - 1e-6 for b in route.extras["bend_table"][1:])
 
 
-def test_a_bent_pipe_that_cannot_meet_the_rules_fails_naming_them(default_environment):
-    # pipe-7 leaves the ECU straight up and must fold back beside it: no 2 D die with 2 D port
-    # straights fits (it did at 1.5 D before the bend-radius rule)
-    route = run_planner(get_planner("bent"), default_environment.scene.task("pipe-7"), default_environment)
-    assert not route.success and "bend-radius" in route.message and "port-straight" in route.message
+def test_a_bent_pipe_that_cannot_meet_the_rules_fails_naming_them(small_environment):
+    # a 10 D (190 mm) bend radius cannot turn round the block in a 150 mm annulus
+    task = small_environment.scene.task("around-block").model_copy(update={"min_bend_radius_d": 10.0})
+    route = run_planner(get_planner("bent"), task, small_environment)
+    assert not route.success and route.curve is None
+    assert "bend-radius (radius 190.0 mm)" in route.message and "port-straight" in route.message
 
 
 def test_smaller_dies_are_tried_down_to_the_minimum_radius(small_environment):
