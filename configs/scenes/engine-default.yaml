@@ -182,7 +182,7 @@ scenarios:
   modify:
   - id: fuel-filter
     cylinder:
-      center: [436.8, -317.35, 720]
-      axis: [0.809017, -0.587785, 0.0]
+      center: [447.6, -301.9, 720]
+      axis: [0.829038, -0.559193, 0.0]
       radius: 45
       height: 150

@@ -222,8 +222,8 @@ class RoutingService:
         kept = self._stage in KEPT_STAGES
         route = self._plan(task, method, episodes=self.finetune_episodes if fine_tune else None,
                            from_model=self.task_dir(task.id) if fine_tune else None, save_model=kept)
-        if fine_tune and kept and not route.success:  # the old policy cannot adapt: train anew
-            route = self._plan(task, method, save_model=True)
+        if fine_tune and not route.success:  # the old policy cannot adapt: train anew (a probe
+            route = self._plan(task, method, save_model=kept)  # too, or rip-up would never start)
         if kept and route.success:
             self.store.save(task, route)  # on disk at once: a planner stopped mid-layout restores it
         return route
