@@ -104,7 +104,7 @@ class EnvServer(Node):
         from slpr_env_server import recording
 
         rec = recording.open_recording("slpr_env_server", path)
-        recording.log_scene(rec, self.environment)
+        recording.log_scene(rec, self.environment, training=False)  # the env_server trains nothing
         return rec
 
     def _on_update(self, update: ObstacleUpdate) -> None:

@@ -116,11 +116,11 @@ def _summary(route) -> str:
 
 
 def _write_recording(rec, route, environment) -> None:
-    """Log the scene and the route (tube, samples coloured by potential) and flush the file."""
+    """Log the scene (one training tab: this route's task) and the route, and flush the file."""
     from slpr_env_server.recording import log_scene
     from slpr_planner.recording import log_route
 
-    log_scene(rec, environment)
+    log_scene(rec, environment, tasks=[environment.scene.task(route.task)])
     log_route(rec, route, environment)
     rec.flush()
 
