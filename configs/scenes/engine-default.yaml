@@ -182,7 +182,7 @@ scenarios:
   modify:
   - id: fuel-filter
     cylinder:
-      center: [447.6, -301.9, 720]
-      axis: [0.829038, -0.559193, 0.0]
+      center: [476.70, -253.47, 720]
+      axis: [0.882948, -0.469472, 0.0]
       radius: 45
       height: 150

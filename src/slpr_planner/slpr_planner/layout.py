@@ -307,7 +307,7 @@ class _Layout:
                 ripped = True
                 for blocker in blockers:
                     self.register(blocker, None)
-                if not self.route(task_id, "rip-up"):
+                if not self.route(task_id, "rip-up") and not self._adopt_probe(task_id):
                     still.add(task_id)
                 for blocker in blockers:
                     if not self.route(blocker, "re-route"):
@@ -353,6 +353,16 @@ class _Layout:
                             conflicts=conflicts, wall_s=wall_s)
 
     # ----- helpers ----------------------------------------------------------------------------
+    def _adopt_probe(self, task_id: str) -> bool:
+        """With its blockers ripped up, a task whose new plan failed takes its probe route when that
+        holds now (the blockers were exactly the pipes the probe clashed with; a stochastic planner
+        may miss the way it found once)."""
+        probe = self.probes.get(task_id)
+        if probe is None or not probe.success:
+            return False
+        self.routes[task_id] = probe
+        return self.recheck(task_id)
+
     def _plan(self, task_id: str, stage: str, lifted: list[str]) -> Route:
         index, total = self.order.index(task_id) + 1, len(self.order)
         self.progress(LayoutProgress(index, total, task_id, stage))
