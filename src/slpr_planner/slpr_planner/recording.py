@@ -2,8 +2,7 @@
 
 Entities (mm): routes/<task>/<method>/tube (LineStrips3D, radius = pipe radius, the task's colour
 from ``slpr_env_server.recording.pipe_color`` unless ``color`` is given), .../violations (Points3D,
-red: the 5 mm samples the potential table calls violations and each broken rule's worst place;
-cleared when there are none; a failed search without a curve clears all three) and .../closest (Points3D, red: the axis sample with the smallest
+red: each broken rule's worst place, as `validity.check_route` found it; cleared when there are none; a failed search without a curve clears all three) and .../closest (Points3D, red: the axis sample with the smallest
 clearance to an obstacle or the layout boundary, its clearance in the label, shown on selection).
 The task id is labelled once per task, at its start port (``log_scene``), not on the tube.
 """
@@ -30,8 +29,9 @@ def log_route(rec: rr.RecordingStream, route: Route, environment,
     if color is None:
         color = pipe_color([task.id for task in environment.scene.tasks], route.task)
     rec.log(f"{base}/tube", rr.LineStrips3D([samples], radii=[route.diameter / 2], colors=[color]))
-    violating = samples[environment.table(route.diameter).violations(samples)]
-    bad = np.concatenate([violating, np.reshape([v.point for v in route.violations], (-1, 3))])
+    # the broken rules' worst places, as `validity.check_route` found them (not the table's
+    # samples: the table is a conservative guide, and a pipe's own registered centreline is in it)
+    bad = np.reshape([v.point for v in route.violations], (-1, 3))
     if len(bad):
         rec.log(f"{base}/violations", rr.Points3D(bad, radii=0.6 * route.diameter, colors=[VIOLATION_COLOR]))
     else:
