@@ -366,7 +366,7 @@ class BatchedRoutingEnv:
         side_norm = np.linalg.norm(side, axis=1)
         fallback = np.cross(d, np.eye(3)[np.argmin(np.abs(d), axis=1)])
         side = np.where(side_norm[:, None] > 1e-9, side / np.maximum(side_norm, 1e-12)[:, None],
-                        fallback / np.linalg.norm(fallback, axis=1, keepdims=True))
+                        fallback / np.maximum(np.linalg.norm(fallback, axis=1, keepdims=True), 1e-12))
         turn = np.arccos(cos)[:, None] * _TURN_FRACTIONS[None, :]  # (N, F)
         candidates = length[:, None, None] * (np.cos(turn)[..., None] * d[:, None] +
                                               np.sin(turn)[..., None] * side[:, None])  # (N, F, 3)
