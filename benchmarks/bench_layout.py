@@ -48,25 +48,8 @@ def main() -> int:
     total_s = time.perf_counter() - started
 
     print(f"{result.scene}, method {args.method}, {len(result.order)} tasks")
-    print(f"{'task':<10} {'valid':<6} {'attempts':>8} {'time s':>7} {'length mm':>10} "
-          f"closest pipe (mm)")
-    for v in result.verdicts:
-        length = "-" if v.length is None else f"{v.length:.1f}"
-        closest = "-" if v.closest_pipe is None else \
-            f"{v.closest_pipe} {v.closest_pipe_clearance:.1f}"
-        print(f"{v.task:<10} {str(v.success):<6} {v.attempts:>8} {v.time_s:>7.2f} "
-              f"{length:>10} {closest}")
-    pair = result.closest_pair
-    if pair is not None:
-        print(f"closest pair: {pair.first} / {pair.second}, {pair.clearance:.1f} mm wall to wall "
-              f"(pipes gap {result.pipe_gap:.1f} mm)")
-    for conflict in result.conflicts:
-        print(f"conflict: {conflict.task}: {conflict.message}")
-    valid = sum(v.success for v in result.verdicts)
-    print(f"layout: {total_s:.1f} s wall ({result.wall_s:.1f} s routing, "
-          f"{sum(v.time_s for v in result.verdicts):.1f} s planning), target {TARGET_S:.0f} s; "
-          f"{valid}/{len(result.verdicts)} valid, {result.rounds} rip-up rounds, "
-          f"layout {'valid' if result.success else 'NOT valid'}")
+    print(result.report())
+    print(f"layout: {total_s:.1f} s wall, table builds included (target {TARGET_S:.0f} s)")
     return 0
 
 

@@ -285,25 +285,8 @@ def cmd_layout(args) -> int:
         route.to_json(out / f"{task_id}.json")
     (out / "layout.json").write_text(json.dumps(result.to_dict(), indent=2, allow_nan=False)
                                      + "\n")
-    print(f"{'task':<12} {'D mm':>5} {'verdict':<8} {'length mm':>9} {'bend/D':>6} "
-          f"{'closest pipe (mm)':<24} {'time s':>6}")
-    for v in result.verdicts:
-        route = result.routes[v.task]
-        bend = route.metrics.min_bend_radius_d if route.metrics else None
-        closest = "-" if v.closest_pipe is None else \
-            f"{v.closest_pipe} {v.closest_pipe_clearance:.1f}"
-        print(f"{v.task:<12} {route.diameter:>5.1f} {'valid' if v.success else 'FAILED':<8} "
-              f"{'-' if v.length is None else f'{v.length:.1f}':>9} "
-              f"{'-' if bend is None else f'{bend:.2f}':>6} {closest:<24} {v.time_s:>6.1f}"
-              + ("" if v.success else f"  {', '.join(v.failed_rules) or v.message}"))
-    pair = result.closest_pair
-    if pair is not None:
-        print(f"closest pipes: {pair.first} and {pair.second}, {pair.clearance:.1f} mm wall to "
-              f"wall (pipes gap {result.pipe_gap:.1f} mm)")
-    for conflict in result.conflicts:
-        print(f"conflict: {conflict.task}: {conflict.message}")
-    print(f"{sum(v.success for v in result.verdicts)}/{len(result.verdicts)} valid, "
-          f"{result.rounds} rip-up rounds, {result.wall_s:.1f} s; written to {out}")
+    print(result.report())
+    print(f"written to {out}")
     if args.rrd:
         from slpr_env_server.recording import log_scene, open_recording
         from slpr_planner.recording import log_route

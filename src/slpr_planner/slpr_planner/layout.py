@@ -163,6 +163,31 @@ class LayoutResult:
                 "conflicts": [asdict(c) for c in self.conflicts], "wall_s": self.wall_s}
 
 
+    def report(self) -> str:
+        """The layout as a table a person reads: per task its verdict, length, tightest bend,
+        closest other pipe, attempts and time; then the closest pair, conflicts and a summary."""
+        lines = [f"{'task':<12} {'D mm':>5} {'verdict':<8} {'length mm':>9} {'bend/D':>6} "
+                 f"{'closest pipe (mm)':<24} {'attempts':>8} {'time s':>6}"]
+        for v in self.verdicts:
+            route = self.routes.get(v.task)
+            metrics = route.metrics if route is not None else None
+            bend = metrics.min_bend_radius_d if metrics else None
+            closest = "-" if v.closest_pipe is None else f"{v.closest_pipe} {v.closest_pipe_clearance:.1f}"
+            diameter = f"{route.diameter:5.1f}" if route is not None else "    -"
+            lines.append(f"{v.task:<12} {diameter} {'valid' if v.success else 'FAILED':<8} "
+                         f"{'-' if v.length is None else f'{v.length:.1f}':>9} "
+                         f"{'-' if bend is None else f'{bend:.2f}':>6} {closest:<24} {v.attempts:>8} "
+                         f"{v.time_s:>6.1f}" + ("" if v.success else f"  {', '.join(v.failed_rules) or v.message}"))
+        if self.closest_pair is not None:
+            pair = self.closest_pair
+            lines.append(f"closest pipes: {pair.first} and {pair.second}, {pair.clearance:.1f} mm wall to "
+                         f"wall (pipes gap {self.pipe_gap:.1f} mm)")
+        lines += [f"conflict: {c.task}: {c.message}" for c in self.conflicts]
+        lines.append(f"{sum(v.success for v in self.verdicts)}/{len(self.verdicts)} valid, {self.rounds} "
+                     f"rip-up rounds, {self.wall_s:.1f} s, layout {'valid' if self.success else 'NOT valid'}")
+        return "\n".join(lines)
+
+
 def default_order(tasks: Sequence[TaskSpec]) -> list[str]:
     """Task ids, larger diameter first, then longer port-to-port distance (ties: scene order)."""
     def key(task: TaskSpec) -> tuple[float, float]:
