@@ -87,7 +87,7 @@ def check_route(environment, task, curve: NurbsCurve) -> Verdict:
 
     surfaces = _surface_clearances(environment, samples)
     pipes = _pipe_clearances(environment, task, samples)
-    violations += _gap_violations(environment, task, samples)
+    violations += _gap_violations(environment, samples, surfaces, pipes)
 
     kappa = curve.curvature(u)
     worst = int(np.argmax(kappa))
@@ -132,13 +132,14 @@ def port_straight_violations(environment, task) -> dict[str, list[RuleViolation]
         direction = np.asarray(port.direction, float)
         points = np.asarray(port.point, float) + d[:, None] * direction / np.linalg.norm(direction)
         samples = _Samples(points, d, task.diameter / 2)
-        out[end] = _gap_violations(environment, task, samples)
+        out[end] = _gap_violations(environment, samples, _surface_clearances(environment, samples),
+                                   _pipe_clearances(environment, task, samples))
     return out
 
 
-def _gap_violations(environment, task, samples: _Samples) -> list[RuleViolation]:
-    surfaces = _surface_clearances(environment, samples)
-    pipes = _pipe_clearances(environment, task, samples)
+def _gap_violations(environment, samples: _Samples, surfaces: dict[str, np.ndarray],
+                    pipes: dict[str, np.ndarray]) -> list[RuleViolation]:
+    """Every gap rule broken at the samples, given their clearances to surfaces and pipes."""
     found = []
     for name, target, gap in _gap_rules(environment.scene.rules):
         for detail, clearance in _selected(target, surfaces, pipes, environment):
