@@ -163,16 +163,6 @@ _TURN_FRACTIONS = np.linspace(1.0, 0.0, 6)  # of a step's turn, tried from the w
 _CHECK_SAMPLES = 16  # per segment for the turn check: ~6 mm apart on 100 mm segments
 
 
-def max_discrete_curvature(dense: np.ndarray) -> np.ndarray:
-    """Largest curvature (1/mm) of the circles through three consecutive points of each dense
-    polyline (..., K, 3) -> (...)."""
-    a, b = dense[..., 1:-1, :] - dense[..., :-2, :], dense[..., 2:, :] - dense[..., 1:-1, :]
-    chord = np.linalg.norm(dense[..., 2:, :] - dense[..., :-2, :], axis=-1)
-    denominator = np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1) * chord
-    kappa = 2.0 * np.linalg.norm(np.cross(a, b), axis=-1) / np.maximum(denominator, 1e-12)
-    return kappa.max(axis=-1)
-
-
 def segment_parameters(j: int, n: int | None, samples: int) -> np.ndarray:
     """The parameters (in knot units, U_i = i - 3) at which ``segment_basis`` samples segment j."""
     m = np.inf if n is None else float(n - 3)
@@ -325,8 +315,9 @@ class BatchedRoutingEnv:
         terms[:, 2], terms[:, 3] = rewards.potential_terms(
             potentials, sample_owner, n_env, float(self.table.max_potential))
         terms[:, 4] = rewards.arrival(d_after, cfg.arrival_mm)
-        terms[:, 5] = rewards.bend_excess(dense, owner, n_env, self.min_bend_radius)
-        np.maximum.at(self.sharpest, owner, max_discrete_curvature(dense))
+        curvature = rewards.discrete_curvature(dense)
+        terms[:, 5] = rewards.bend_excess(dense, owner, n_env, self.min_bend_radius, curvature)
+        np.maximum.at(self.sharpest, owner, curvature[0].max(axis=1))
         reward = rewards.total_reward(terms, self.reward_weights)
         self.returns += reward
 
@@ -378,7 +369,7 @@ class BatchedRoutingEnv:
         fixed = np.einsum("nkc,ncd->nkd", basis[..., :3], window)  # (N, K, 3)
         points = (fixed[:, None] + basis[:, None, :, 3:] * (previous[:, None] + candidates)[:, :, None]) \
             / basis.sum(axis=2)[:, None, :, None]  # (N, F, K, 3)
-        fits = max_discrete_curvature(points) * self._turn_radius[:, None] <= 1.0  # (N, F)
+        fits = rewards.discrete_curvature(points)[0].max(axis=-1) * self._turn_radius[:, None] <= 1.0  # (N, F)
         choice = np.where(fits.any(axis=1), np.argmax(fits, axis=1), len(_TURN_FRACTIONS) - 1)
         out = candidates[rows, choice]
         free = (self._turn_radius <= 0.0) | (length < 1e-9) | (np.linalg.norm(leg, axis=1) < 1e-9)

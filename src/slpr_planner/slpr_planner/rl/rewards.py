@@ -45,16 +45,24 @@ def arrival(distance_after_mm: np.ndarray, arrival_mm: float) -> np.ndarray:
     return (distance_after_mm <= arrival_mm).astype(np.float64)
 
 
+def discrete_curvature(dense: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(kappa 1/mm, arc mm) at the inner points of dense polylines (..., K, 3), each (..., K - 2):
+    the circle through three consecutive points, and half the two chords beside the point."""
+    a, b = dense[..., 1:-1, :] - dense[..., :-2, :], dense[..., 2:, :] - dense[..., 1:-1, :]
+    la, lb = np.linalg.norm(a, axis=-1), np.linalg.norm(b, axis=-1)
+    lc = np.linalg.norm(dense[..., 2:, :] - dense[..., :-2, :], axis=-1)
+    kappa = 2.0 * np.linalg.norm(np.cross(a, b), axis=-1) / np.maximum(la * lb * lc, 1e-12)
+    return kappa, 0.5 * (la + lb)
+
+
 def bend_excess(dense: np.ndarray, owner: np.ndarray, num_episodes: int,
-                min_radius_mm: np.ndarray) -> np.ndarray:
+                min_radius_mm: np.ndarray, curvature: tuple[np.ndarray, np.ndarray] | None = None
+                ) -> np.ndarray:
     """R6: minus the sum over each episode's new segments (dense points (M, K, 3), owner (M,))
-    of (kappa * R_min - 1) x arc wherever the discrete curvature kappa (circle through three
-    consecutive points) passes 1 / R_min (min_radius_mm (N,)); mm, (N,)."""
-    a, b = dense[:, 1:-1] - dense[:, :-2], dense[:, 2:] - dense[:, 1:-1]
-    la, lb = np.linalg.norm(a, axis=2), np.linalg.norm(b, axis=2)
-    lc = np.linalg.norm(dense[:, 2:] - dense[:, :-2], axis=2)
-    kappa = 2.0 * np.linalg.norm(np.cross(a, b), axis=2) / np.maximum(la * lb * lc, 1e-12)
-    excess = np.maximum(kappa * min_radius_mm[owner][:, None] - 1.0, 0.0) * 0.5 * (la + lb)
+    of (kappa * R_min - 1) x arc wherever the discrete curvature kappa passes 1 / R_min
+    (min_radius_mm (N,)); mm, (N,). curvature: `discrete_curvature(dense)` when already known."""
+    kappa, arc = discrete_curvature(dense) if curvature is None else curvature
+    excess = np.maximum(kappa * min_radius_mm[owner][:, None] - 1.0, 0.0) * arc
     return -np.bincount(owner, weights=excess.sum(axis=1), minlength=num_episodes)
 
 
