@@ -9,6 +9,7 @@ from slpr_env_server.scene import load_scene
 from slpr_planner.bent_pipe import BendGeometryError, bend_points_from_curve, bend_table, \
     bent_curve
 from slpr_planner.planners import PlannerConfigError, get_planner, run_planner
+from slpr_planner.planners.bent import NEAR_PENALTY, CellGraph
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -116,6 +117,44 @@ def small_environment():
 def default_environment():
     return EngineEnvironment.from_scene(load_scene(REPO / "configs" / "scenes" /
                                                    "engine-default.yaml"))
+
+
+def _pair_by_pair_edges(graph: CellGraph) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(rows, cols, lengths) of the cell graph built the obvious way: every cell with each of its
+    13 forward neighbours (theta periodic), kept when both are free, the centre distance by
+    np.linalg.norm, times NEAR_PENALTY when either is near an obstacle."""
+    shape = graph.blocked.shape
+    iz, ir, it = np.unravel_index(np.arange(graph.blocked.size), shape)
+    free, near = ~graph.blocked.ravel(), graph.near.ravel()
+    rows, cols = [], []
+    offsets = [(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)][14:]
+    for dz, dr, dt in offsets:
+        jz, jr, jt = iz + dz, ir + dr, (it + dt) % shape[2]
+        inside = (jz >= 0) & (jz < shape[0]) & (jr >= 0) & (jr < shape[1])
+        i = np.flatnonzero(inside)
+        j = np.ravel_multi_index((jz[inside], jr[inside], jt[inside]), shape)
+        keep = free[i] & free[j]
+        rows.append(i[keep])
+        cols.append(j[keep])
+    rows, cols = np.concatenate(rows), np.concatenate(cols)
+    length = np.linalg.norm(graph.centers[rows] - graph.centers[cols], axis=1)
+    return rows, cols, length * np.where(near[rows] | near[cols], NEAR_PENALTY, 1.0)
+
+
+@pytest.mark.parametrize("scene, diameter", [("test-small.yaml", 19.0),
+                                             ("engine-default.yaml", 27.0)])
+def test_the_cell_graph_is_the_pair_by_pair_graph_bit_for_bit(scene, diameter):
+    from scipy.sparse import coo_matrix
+
+    environment = EngineEnvironment.from_scene(load_scene(REPO / "configs" / "scenes" / scene))
+    table = environment.table(diameter)
+    task = environment.scene.tasks[0]
+    graph = CellGraph(table, [task.start.stub(diameter)[-1], task.target.stub(diameter)[-1]])
+    assert graph.near.any() and graph.blocked.any()
+    rows, cols, length = _pair_by_pair_edges(graph)
+    expected = coo_matrix((length, (rows, cols)), shape=graph.graph.shape).tocsr()
+    for name in ("indptr", "indices", "data"):
+        np.testing.assert_array_equal(getattr(graph.graph, name), getattr(expected, name))
 
 
 def _assert_bent_and_port_tangent(route, task, radius: float) -> None:

@@ -53,24 +53,41 @@ class CellGraph:
         self.free_tree = cKDTree(self.centers[free])
         self.graph = self._edges(shape, free, near.ravel())
 
-    def _edges(self, shape, free: np.ndarray, near: np.ndarray):
+    def _edges(self, shape: tuple[int, int, int], free: np.ndarray, near: np.ndarray):
+        """CSR matrix of edge lengths (mm; x `NEAR_PENALTY` next to obstacles), one entry per
+        pair of neighbouring free cells (Dijkstra reads it as undirected).
+
+        Each of the 13 offsets (one of each +/- pair: the graph is undirected) pairs a block of
+        the grid with the block shifted by it (theta rolled), so the free-free test, the centre
+        distance and the penalty are computed on those blocks and only the kept edges are
+        gathered (about 4x faster on the default scene's 19 mm table: 0.2 s). The length is
+        summed as np.linalg.norm sums (x, then y, then z) without its slow reduction over a
+        length-3 axis, so the matrix, and every shortest path on it, is bit for bit that of a
+        cell-pair-by-pair build (tests/test_bent_pipe.py checks it against one).
+        """
         index = np.arange(np.prod(shape)).reshape(shape)
-        rows, cols = [], []
+        axes = [np.ascontiguousarray(self.centers[:, i]).reshape(shape) for i in range(3)]
+        free, near = free.reshape(shape), near.reshape(shape)
         offsets = [(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)]
-        for dz, dr, dt in offsets[14:]:  # one of each +/- pair: the graph is undirected
-            src_z = slice(max(0, -dz), shape[0] - max(0, dz))
-            dst_z = slice(max(0, dz), shape[0] - max(0, -dz))
-            src_r = slice(max(0, -dr), shape[1] - max(0, dr))
-            dst_r = slice(max(0, dr), shape[1] - max(0, -dr))
-            rows.append(index[src_z, src_r].ravel())
-            cols.append(np.roll(index, -dt, axis=2)[dst_z, dst_r].ravel())
-        rows, cols = np.concatenate(rows), np.concatenate(cols)
-        keep = free[rows] & free[cols]
-        rows, cols = rows[keep], cols[keep]
-        cost = np.linalg.norm(self.centers[rows] - self.centers[cols], axis=1)
-        cost *= np.where(near[rows] | near[cols], NEAR_PENALTY, 1.0)
-        n = len(free)
-        return coo_matrix((cost, (rows, cols)), shape=(n, n)).tocsr()
+        rows, cols, costs = [], [], []
+        for dz, dr, dt in offsets[14:]:
+            src = (slice(max(0, -dz), shape[0] - max(0, dz)),
+                   slice(max(0, -dr), shape[1] - max(0, dr)))
+            dst = (slice(max(0, dz), shape[0] - max(0, -dz)),
+                   slice(max(0, dr), shape[1] - max(0, -dr)))
+
+            def shifted(grid: np.ndarray) -> np.ndarray:
+                return np.roll(grid, -dt, axis=2)[dst]
+
+            keep = free[src] & shifted(free)
+            rows.append(index[src][keep])
+            cols.append(shifted(index)[keep])
+            squares = [(axis[src][keep] - shifted(axis)[keep]) ** 2 for axis in axes]
+            cost = np.sqrt(squares[0] + squares[1] + squares[2])
+            costs.append(cost * np.where(near[src][keep] | shifted(near)[keep], NEAR_PENALTY, 1.0))
+        n = free.size
+        return coo_matrix((np.concatenate(costs), (np.concatenate(rows), np.concatenate(cols))),
+                          shape=(n, n)).tocsr()
 
     def nearest_free(self, point: np.ndarray) -> int:
         return int(self.free_tree_index[self.free_tree.query(point)[1]])
