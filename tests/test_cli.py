@@ -1,4 +1,5 @@
-"""The slpr command line: route, evaluate (a hand-written JSON), user errors without tracebacks."""
+"""The slpr command line: route, evaluate (a hand-written JSON), user errors without tracebacks,
+and what `slpr --help` and `slpr evaluate` import (never torch or OMPL)."""
 import json
 import os
 import subprocess
@@ -31,6 +32,13 @@ tasks:
     start: {point: [-480.0, -150.0, 250.0], direction: [0.0, 1.0, 0.0]}
     target: {point: [-480.0, 150.0, 250.0], direction: [0.0, -1.0, 0.0]}
 """
+
+
+@pytest.fixture(autouse=True)
+def own_table_cache(tmp_path, monkeypatch):
+    """Each test its own table cache ($SLPR_CACHE_DIR, inherited by the slpr processes it
+    starts), so a test neither reads nor fills the user's ~/.cache/slpr."""
+    monkeypatch.setenv("SLPR_CACHE_DIR", str(tmp_path / "slpr-cache"))
 
 
 @pytest.fixture
@@ -119,6 +127,33 @@ def test_the_module_runs_as_a_command(scene):
                             capture_output=True, text=True, env=env, timeout=60)
     assert result.returncode == 0, result.stderr
     assert json.loads(result.stdout)["success"]
+
+
+# Imported only by the commands that need them: torch (methods that train), OMPL (ompl-*), OCCT
+# (STEP), rclpy (nodes), rerun (--rrd). The geometry stack is fine for evaluate, not for --help.
+HEAVY = {"torch", "ompl", "OCP", "rclpy", "rerun"}
+
+
+def _imported_by(argv: list[str], tmp_path) -> set[str]:
+    """The top-level packages a fresh interpreter has imported after one `slpr` command."""
+    listing = tmp_path / "modules.txt"
+    code = ("import sys\nfrom slpr_planner.cli import main\ntry:\n    main(sys.argv[2:])\n"
+            "except SystemExit:\n    pass\n"
+            "open(sys.argv[1], 'w').write(' '.join({m.split('.')[0] for m in sys.modules}))")
+    result = subprocess.run([sys.executable, "-c", code, str(listing), *argv],
+                            capture_output=True, text=True, timeout=120)
+    assert listing.exists(), result.stderr
+    return set(listing.read_text().split())
+
+
+def test_help_and_evaluate_never_import_torch_or_ompl(scene, tmp_path):
+    route = tmp_path / "line.json"
+    route.write_text(json.dumps(_line("clear", [-480, 0, 100], [-480, 0, 400])))
+    modules = _imported_by(["evaluate", "--scene", str(scene), str(route)], tmp_path)
+    assert "slpr_env_server" in modules and not modules & HEAVY
+    for argv in (["--help"], ["route", "--help"], ["export", "--help"]):
+        modules = _imported_by(argv, tmp_path)
+        assert "slpr_planner" in modules and not modules & (HEAVY | {"scipy", "trimesh"}), argv
 
 
 SMALL = os.path.join(os.path.dirname(__file__), "..", "configs", "scenes", "test-small.yaml")

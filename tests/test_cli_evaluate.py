@@ -4,7 +4,7 @@ import json
 import pytest
 
 from slpr_planner.cli import main
-from test_cli import SCENE
+from test_cli import SCENE, own_table_cache  # noqa: F401  (the autouse fixture: a test's own cache)
 
 
 @pytest.mark.parametrize("metrics", [{}, None])

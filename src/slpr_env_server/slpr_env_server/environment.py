@@ -2,15 +2,19 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+from pathlib import Path
+
 import numpy as np
 import trimesh
 
+from slpr_env_server import table_cache
 from slpr_env_server.components import ExternalComponent
 from slpr_env_server.errors import SceneError
 from slpr_env_server.manufacturing import ManufacturingRules, manufacturing_rules
 from slpr_env_server.obstacles import DEFAULT_MAX_DEPTH, DEFAULT_SAMPLE_SPACING, Obstacle
 from slpr_env_server.pipes import RoutedPipe
-from slpr_env_server.potential_table import DEFAULT_RAY_RANGE, PotentialTable
+from slpr_env_server.potential_table import DEFAULT_RAY_RANGE, ComponentField, PotentialTable
 from slpr_env_server.rules import RuleSet
 from slpr_env_server.scene import ObstacleSpec, Scene
 
@@ -85,16 +89,40 @@ class EngineEnvironment:
         if key not in self._tables:
             if not key > 0.0:
                 raise SceneError("table request", "diameter", f"must be positive, got {diameter}")
-            rules = RuleSet(self.scene.rules, self.layout, key)
-            self._tables[key] = PotentialTable(
-                self.layout,
-                rules,
-                self.cell_size or key,
-                list(self._components.values()),
-                version=self.version,
-                ray_range=self.ray_range,
-            )
+            self._tables[key] = self._new_table(key)
         return self._tables[key]
+
+    def _new_table(self, diameter: float, fields: dict[str, ComponentField] | None = None) -> PotentialTable:
+        """The table of the current state; ``fields``: its EC fields from the table cache."""
+        return PotentialTable(
+            self.layout,
+            RuleSet(self.scene.rules, self.layout, diameter),
+            self.cell_size or diameter,
+            list(self._components.values()),
+            version=self.version,
+            ray_range=self.ray_range,
+            fields=fields,
+        )
+
+    # ----- table cache (table_cache.py: what the key covers, the file format) ------------------
+    def save_tables(self, directory: str | Path) -> list[Path]:
+        """Write every table built (or loaded) so far into ``directory``, each under the key of the
+        current state; returns the files."""
+        return [table_cache.write_table(directory, table_cache.table_key(self, diameter), table)
+                for diameter, table in self._tables.items()]
+
+    def load_tables(self, directory: str | Path, diameters: Iterable[float] | None = None) -> int:
+        """Load the tables in ``directory`` whose key is this environment's current state (only
+        those of ``diameters``, if given); returns how many were loaded. A file of another key is
+        ignored, and a table already built is kept. ``table(d)`` then returns a loaded table
+        without building it, and later changes update it like a built one."""
+        if not Path(directory).is_dir():
+            return 0
+        found = table_cache.read_tables(directory, self, diameters)
+        loaded = [diameter for diameter in found if diameter not in self._tables]
+        for diameter in loaded:
+            self._tables[diameter] = self._new_table(diameter, found[diameter])
+        return len(loaded)
 
     # ----- changes ----------------------------------------------------------------------------
     def add_obstacle(self, spec: ObstacleSpec) -> None:

@@ -30,6 +30,7 @@ order as a full build: the result equals a rebuild bit for bit.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -95,7 +96,11 @@ class PotentialTable:
         components: list[ExternalComponent] = (),
         version: int = 0,
         ray_range: float = DEFAULT_RAY_RANGE,
+        fields: Mapping[str, ComponentField] | None = None,
     ):
+        """``fields``: the EC fields of ``components`` by id, as a table of the same key computed
+        them (``table_cache``); None computes them. They are most of a build's time, and the
+        rest of the table is derived from them exactly as in a build."""
         self.layout = layout
         self.rules = rules
         self.diameter = rules.diameter
@@ -120,7 +125,8 @@ class PotentialTable:
         self._fields: dict[str, ComponentField] = {}
         for component in components:
             self._order.append(component.id)
-            self._fields[component.id] = self._component_field(component)
+            self._fields[component.id] = (self._component_field(component) if fields is None
+                                          else fields[component.id])
         size = n_z * n_rho * n_theta
         self._ec_potential = np.zeros(size)
         self._ec_repulsive = np.zeros(size, dtype=bool)
@@ -178,6 +184,10 @@ class PotentialTable:
     @property
     def max_potential(self) -> float:
         return self._max_potential
+
+    def component_fields(self) -> dict[str, ComponentField]:
+        """Every EC's field by id, in summation order (what ``table_cache`` stores)."""
+        return {component_id: self._fields[component_id] for component_id in self._order}
 
     def _lookup(self, points: np.ndarray):
         z, rho, theta = _cylindrical(points)

@@ -1,21 +1,28 @@
 """The `slpr` command line: route, evaluate and export pipe routes (millimetres throughout).
 
   slpr route --scene FILE --task ID [--method M] [--scenario ID] [--seed N] [--out FILE.json]
-             [--rrd FILE.rrd] [--param KEY=VALUE ...]
+             [--rrd FILE.rrd] [--param KEY=VALUE ...] [--no-table-cache]
              [--episodes N] [--config FILE] [--set KEY=VALUE ...] [--save-model DIR]
              [--from-model DIR] [--training-csv FILE]          (methods that train: slpr)
   slpr evaluate --scene FILE ROUTE.json [--scenario ID] [--pipes ROUTE.json ...] [--out FILE.json]
+             [--no-table-cache]
              (rule by rule: which rule, where (arc length, point), by how much; exit 1 if any fails)
   slpr export ROUTE.json [--scene FILE] --format stl|glb|step|csv [--out FILE]
   slpr demo [--scene FILE] [--out DIR] [--tasks ID ...] [--episodes N] [--finetune-episodes N]
   slpr bench --scene FILE [--methods M ...] [--tasks ID ...] [--scenarios [ID ...]] [--seeds N]
              [--budget-s T] [--episodes N] [--finetune-episodes N] [--quick] --out DIR
   slpr layout --scene FILE --out DIR [--method M] [--seed N] [--scenario ID] [--rrd FILE.rrd]
-              [--order ID ...] [--max-rounds N] [--param KEY=VALUE ...]
+              [--order ID ...] [--max-rounds N] [--param KEY=VALUE ...] [--no-table-cache]
 
 Fine-tuning after a design change (Section 5.4 of the paper): route with --save-model on the
 unchanged scene, then --scenario ID --from-model DIR --episodes 100 (--episodes 0 applies the old
 policy as is). The scenario is applied before planning, so the model trains on the changed table.
+
+route, evaluate and layout read the potential tables of the scene from a per-user cache
+($SLPR_CACHE_DIR/tables, default ~/.cache/slpr/tables; off: --no-table-cache or
+$SLPR_NO_TABLE_CACHE=1) and write the ones they had to build. Heavy modules (trimesh, torch,
+OMPL) are imported by the command that needs them, so `slpr --help` and `slpr evaluate` never
+load torch or OMPL.
 
 Exit codes: 0 done (route/evaluate: the route is a success), 1 the route is not a success,
 2 a user error (one line on stderr, no traceback).
@@ -47,6 +54,28 @@ def _load_environment(scene_path: str, scenario: str | None):
     if scenario is not None:
         environment.apply_scenario(scenario)
     return scene, environment
+
+
+def _cached_tables(environment, diameters, args) -> None:
+    """Load the potential tables of these pipe diameters (mm) from the user's table cache and
+    write back the ones that had to be built, so the next process skips the build (0.3 s for a
+    19 mm table of the default scene). The cache is keyed by everything a table depends on
+    (slpr_env_server/table_cache.py); --no-table-cache or $SLPR_NO_TABLE_CACHE turn it off. A
+    folder that cannot be written is reported on stderr and otherwise ignored."""
+    from slpr_env_server.table_cache import default_directory
+
+    directory = None if args.no_table_cache else default_directory()
+    if directory is None:
+        return
+    wanted = {float(diameter) for diameter in diameters}
+    if environment.load_tables(directory, wanted) == len(wanted):
+        return
+    for diameter in wanted:
+        environment.table(diameter)
+    try:
+        environment.save_tables(directory)
+    except OSError as error:
+        print(f"slpr: the table cache {directory} was not written: {error}", file=sys.stderr)
 
 
 def _config(pairs: list[str], flag: str = "--param", dotted: bool = False) -> dict:
@@ -130,6 +159,7 @@ def cmd_route(args) -> int:
 
     scene, environment = _load_environment(args.scene, args.scenario)
     task = scene.task(args.task)
+    _cached_tables(environment, [task.diameter], args)
     config = _config(args.param) | _training_settings(args)
     if args.seed is not None:
         config["seed"] = args.seed
@@ -176,6 +206,7 @@ def cmd_evaluate(args) -> int:
     if abs(task.diameter - original.diameter) > 1e-9:
         raise CliError(f"{args.route}: diameter {original.diameter} mm differs from task "
                        f"'{task.id}' in {args.scene} ({task.diameter} mm)")
+    _cached_tables(environment, [task.diameter], args)  # before the pipes: the state a route caches
     _register_pipes(environment, args.pipes, skip=task.id)
     route = judged_route(environment, task, original.curve, original.method,
                          scenario=args.scenario,
@@ -262,6 +293,8 @@ def cmd_layout(args) -> int:
     from slpr_planner.layout import DEFAULT_MAX_ROUNDS, LayoutError, PlannerRouter, route_layout
 
     scene, environment = _load_environment(args.scene, args.scenario)
+    diameters = [task.diameter for task in scene.tasks]
+    _cached_tables(environment, diameters, args)  # before any pipe is registered
     options = _config(args.param)
     if args.seed is not None:
         options["seed"] = args.seed
@@ -293,11 +326,18 @@ def cmd_layout(args) -> int:
 
         rec = open_recording("slpr", args.rrd)
         _, bare = _load_environment(args.scene, args.scenario)  # potentials without the pipes
+        _cached_tables(bare, diameters, args)
         log_scene(rec, bare)
         for route in result.routes.values():
             log_route(rec, route, bare)
         rec.flush()
     return 0 if result.success else 1
+
+
+def _add_table_cache_flag(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--no-table-cache", action="store_true",
+                        help="neither read nor write the potential-table cache "
+                        "($SLPR_CACHE_DIR/tables, default ~/.cache/slpr/tables)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -315,6 +355,7 @@ def build_parser() -> argparse.ArgumentParser:
     route.add_argument("--rrd", help="Rerun recording of the scene and the route")
     route.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
                        help="method setting, e.g. bend_radius=40 (repeatable)")
+    _add_table_cache_flag(route)
     train = route.add_argument_group("methods that train (slpr)")
     train.add_argument("--episodes", type=int, help="training episodes (default: the config's; "
                        "0 with --from-model applies the loaded policy as is)")
@@ -334,6 +375,7 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--pipes", nargs="+", default=[], metavar="ROUTE.json",
                           help="other tasks' routes: judge the route against them as routed pipes "
                                "(e.g. DIR/*.json of slpr layout)")
+    _add_table_cache_flag(evaluate)
     evaluate.set_defaults(run=cmd_evaluate)
     export = sub.add_parser("export", help="export a route as a CAD file or a bending program")
     export.add_argument("route", help="route JSON file")
@@ -390,6 +432,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="rip-up and re-route rounds for tasks left without a route (default 3)")
     layout.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
                         help="method setting, e.g. budget_s=2 (repeatable)")
+    _add_table_cache_flag(layout)
     layout.set_defaults(run=cmd_layout)
     return parser
 

@@ -7,18 +7,23 @@ samples with rotation-minimizing frames, capped at both ends). STEP: the exact N
 by OCCT with its console chatter silenced. Bending: what the shop programs the bender from -
 for a bent pipe (method `bent`) the LRA table of a rotary-draw bender, for a free-form centreline
 curvature and torsion every 1 mm of arc length for a 6-axis free-bending machine.
+
+The module itself imports only numpy: trimesh, OCCT and the NURBS stack (scipy.interpolate) are
+imported by the functions that use them, so `slpr --help` can list FORMATS in milliseconds.
 """
 from __future__ import annotations
 
 import contextlib
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import trimesh
 
-from slpr_planner.bent_pipe import BendGeometryError, bend_points_from_curve, bend_table
-from slpr_planner.nurbs import NurbsCurve
+if TYPE_CHECKING:
+    import trimesh
+
+    from slpr_planner.nurbs import NurbsCurve
 
 FORMATS = ("stl", "glb", "step", "csv", "bending")
 SUFFIXES = {"bending": ".bending.csv"}  # default file suffix where it is not ".<format>"
@@ -56,6 +61,8 @@ def rotation_minimizing_frames(points: np.ndarray) -> tuple[np.ndarray, np.ndarr
 def tube_mesh(curve: NurbsCurve, diameter: float, sides: int = TUBE_SIDES,
               step_mm: float = TUBE_STEP_MM) -> trimesh.Trimesh:
     """Watertight tube of the pipe (mm) around the centreline, with flat end caps."""
+    import trimesh
+
     axis = curve.sample_by_arc_length(step_mm)
     tangents, normals = rotation_minimizing_frames(axis)
     binormals = np.cross(tangents, normals)
@@ -129,6 +136,8 @@ def write_free_bending(curve: NurbsCurve, diameter: float, task: str, path: Path
 def _bent_pipe_points(curve: NurbsCurve) -> tuple[np.ndarray, float | None]:
     """(bend points (M, 3), die radius mm or None) of a bent route; a straight tube has no
     arcs to recover the radius from, and needs none."""
+    from slpr_planner.bent_pipe import BendGeometryError, bend_points_from_curve
+
     try:
         return bend_points_from_curve(curve)
     except BendGeometryError as exc:
@@ -141,6 +150,8 @@ def _bent_pipe_points(curve: NurbsCurve) -> tuple[np.ndarray, float | None]:
 def write_lra(curve: NurbsCurve, diameter: float, task: str, path: Path) -> None:
     """The LRA table of a rotary-draw bender: per bend the straight length fed before it, the
     rotation of its plane and its angle, then an `end` row with the last straight length."""
+    from slpr_planner.bent_pipe import bend_table
+
     vertices, radius = _bent_pipe_points(curve)
     bends, last_mm = ([], curve.length()) if radius is None else bend_table(vertices, radius)
     die = "none (straight tube)" if radius is None else f"{radius:.3f} mm"
