@@ -18,6 +18,8 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/PotentialTable.msg"
   "msg/ObstacleSet.msg"
   "msg/PipeRoute.msg"
+  "msg/LayoutQueue.msg"
+  "srv/ClaimTask.srv"
   "action/RoutePipe.action"
   DEPENDENCIES std_msgs geometry_msgs shape_msgs nav_msgs action_msgs
 )

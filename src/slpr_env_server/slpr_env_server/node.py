@@ -8,6 +8,13 @@ scene name and the table cell size, and each table the SHA-256 of its repulsive 
 builds the same tables and can prove it (it is the one owner of the environment, routed pipes
 included: planners register their pipes here as PIPE updates).
 
+A pipe is registered atomically: within the batch, it is checked against the pipes registered at
+that moment (`pipes.clashing_pipes`, the validity check's pipes rule) and refused with reason
+PIPE_CLASH, naming the pipes it comes too close to, when it would break the pipes gap. Several
+planners route one layout by taking its tasks from the layout queue this node owns
+(`/slpr/claim_task`, `layout_queue.py`; holders latched on `/slpr/layout_queue`); a planner's pipe
+of a task another planner holds is refused with reason NOT_OWNER.
+
 Every accepted change is journaled (`journal.py`, in `state_dir`, by default next to the recording)
 and replayed on restart: a restarted server holds the same obstacles and pipes at the same version
 and counts on from there.
@@ -16,6 +23,7 @@ and counts on from there.
 from __future__ import annotations
 
 from collections import deque
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
@@ -23,13 +31,17 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from slpr_msgs.msg import EnvironmentEvent, ObstacleSet, ObstacleUpdate, PotentialTable
+from slpr_msgs.msg import LayoutQueue as LayoutQueueMsg
+from slpr_msgs.srv import ClaimTask
 
 from slpr_env_server import messages
 from slpr_env_server.changes import Change, apply_change
 from slpr_env_server.environment import EngineEnvironment
 from slpr_env_server.errors import SceneError
 from slpr_env_server.journal import Journal
+from slpr_env_server.layout_queue import LayoutQueue
 from slpr_env_server.node_main import run_node
+from slpr_env_server.pipes import RoutedPipe, clashing_pipes, pipes_gap, task_of_pipe
 from slpr_env_server.scene import load_scene
 
 DEFAULT_SCENE = str(Path(__file__).resolve().parents[3] / "configs" / "scenes" / "engine-default.yaml")
@@ -37,6 +49,8 @@ TOPIC_UPDATES = "/slpr/obstacle_updates"
 TOPIC_EVENTS = "/slpr/environment_events"
 TOPIC_TABLE = "/slpr/potential_table"
 TOPIC_OBSTACLES = "/slpr/obstacles"
+TOPIC_LAYOUT_QUEUE = "/slpr/layout_queue"
+SERVICE_CLAIM = "/slpr/claim_task"
 # Updates queued between two batches, and events kept for slow readers: a reliable KEEP_LAST writer
 # overwrites samples not yet acknowledged, so a burst larger than either depth loses events.
 UPDATE_DEPTH = 1000
@@ -45,6 +59,18 @@ UPDATE_DEPTH = 1000
 def latched(depth: int) -> QoSProfile:
     return QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+@dataclass
+class Answer:
+    """The env_server's verdict on one update (an EnvironmentEvent once the batch is durable)."""
+
+    obstacle_id: str
+    accepted: bool
+    version: int = 0
+    message: str = ""
+    reason: int = EnvironmentEvent.NONE
+    clashing_ids: list[str] = field(default_factory=list)
 
 
 class EnvServer(Node):
@@ -67,6 +93,8 @@ class EnvServer(Node):
         cell_size = self.get_parameter("cell_size").value or None
         self.environment = EngineEnvironment.from_scene(scene, cell_size=cell_size)
         self.diameters = sorted({task.diameter for task in scene.tasks})
+        self.pipes_gap = pipes_gap(scene.rules)
+        self.queue = LayoutQueue(task.id for task in scene.tasks)
         self.journal = self._open_journal(self.get_parameter("state_dir").value, self.get_parameter("rrd").value)
         self.recording = self._open_recording(self.get_parameter("rrd").value)
 
@@ -74,11 +102,14 @@ class EnvServer(Node):
         self.obstacles_pub = self.create_publisher(ObstacleSet, TOPIC_OBSTACLES, latched(1))
         self.event_pub = self.create_publisher(EnvironmentEvent, TOPIC_EVENTS, UPDATE_DEPTH)
         self.pending: deque[ObstacleUpdate] = deque()
+        self.queue_pub = self.create_publisher(LayoutQueueMsg, TOPIC_LAYOUT_QUEUE, latched(1))
         self.create_subscription(ObstacleUpdate, TOPIC_UPDATES, self._on_update, UPDATE_DEPTH)
+        self.create_service(ClaimTask, SERVICE_CLAIM, self._on_claim)
         self.create_timer(self.get_parameter("coalesce_s").value, self.apply_pending)
         self.add_on_set_parameters_callback(self._on_parameters)
 
         scenario = self.get_parameter("scenario").value
+        self.publish_queue()
         self.publish_state(self._apply_scenario(scenario)[0] if scenario else [])
         self.get_logger().info(
             f"scene {scene.name!r}: {len(self.environment.obstacle_ids())} obstacles, tables for diameters "
@@ -115,40 +146,92 @@ class EnvServer(Node):
         each with an event and publish the final state once."""
         if not self.pending:
             return
-        answers: list[tuple[str, bool, str, int]] = []  # (id, accepted, why not, version after it)
+        answers: list[Answer] = []
         while self.pending:
-            update = self.pending.popleft()
-            ok, message = self._apply(update)
-            answers.append((update.obstacle.id, ok, message, self.environment.version))
-        changed = [obstacle_id for obstacle_id, ok, _, _ in answers if ok]
+            answer = self._apply(self.pending.popleft())
+            answer.version = self.environment.version
+            answers.append(answer)
+        changed = [answer.obstacle_id for answer in answers if answer.accepted]
         if changed and self.journal is not None:
             self.journal.sync()  # durable before any event or state announces it
-        for obstacle_id, ok, message, version in answers:
-            event = EnvironmentEvent(version=version, changed_ids=[messages.shown_id(obstacle_id)], accepted=ok,
-                                     message=message)
+        for answer in answers:
+            event = EnvironmentEvent(version=answer.version, changed_ids=[messages.shown_id(answer.obstacle_id)],
+                                     accepted=answer.accepted, message=answer.message, reason=answer.reason,
+                                     clashing_ids=answer.clashing_ids)
             event.header.frame_id, event.header.stamp = self.frame_id, self.get_clock().now().to_msg()
             self.event_pub.publish(event)
         if changed:
             self.publish_state(changed)
 
-    def _apply(self, update: ObstacleUpdate) -> tuple[bool, str]:
+    def _apply(self, update: ObstacleUpdate) -> Answer:
         env, obstacle = self.environment, update.obstacle
         # Never more than the id limit in a log line: rosout log messages thousands of characters
         # long stalled this node's publishers, so that whole bursts of events were lost (measured).
         shown = repr(messages.shown_id(obstacle.id))
         try:
             change = messages.change_from_msg(update)
+            refusal = self._refusal(change, update.source)
+            if refusal is not None:
+                self.get_logger().warning(f"refused {change.operation} {shown}: {refusal.message}")
+                return refusal
             apply_change(env, change)
         except SceneError as error:
             self.get_logger().warning(f"rejected update of {shown}: {error}")
-            return False, str(error)
+            return Answer(obstacle.id, False, message=str(error), reason=EnvironmentEvent.INVALID_UPDATE)
         except Exception as error:  # e.g. out of memory on absurd geometry: reject, stay up
             self.get_logger().error(f"rejected update of {shown}: {type(error).__name__}: {error}")
-            return False, f"{TOPIC_UPDATES}: {shown}: could not be applied: {type(error).__name__}: {error}"
+            return Answer(obstacle.id, False, reason=EnvironmentEvent.INVALID_UPDATE,
+                          message=f"{TOPIC_UPDATES}: {shown}: could not be applied: {type(error).__name__}: {error}")
         if self.journal is not None:
             self.journal.record(change, env.version, env)
         self.get_logger().info(f"{change.operation} {shown}: version {env.version}")
-        return True, ""
+        return Answer(obstacle.id, True)
+
+    def _refusal(self, change: Change, source: str) -> Answer | None:
+        """Why a pipe update may not be applied now, or None: a planner's pipe of a task another
+        planner holds (NOT_OWNER), or a pipe that breaks the pipes gap to a pipe registered at this
+        moment (PIPE_CLASH). Obstacle updates are never refused here."""
+        task_id = task_of_pipe(change.id)
+        holder = None if task_id is None else self.queue.holder(task_id)
+        shown = messages.shown_id(change.id)
+        if source and holder is not None and holder != source:
+            return Answer(change.id, False, reason=EnvironmentEvent.NOT_OWNER,
+                          message=f"{TOPIC_UPDATES}: {shown!r}: task {task_id!r} is held by planner {holder}, "
+                                  f"not by {messages.shown_id(source)}")
+        if change.pipe is None:
+            return None
+        centerline, diameter = change.pipe
+        try:
+            candidate = RoutedPipe(change.id, centerline, diameter)
+        except ValueError as error:
+            raise SceneError(TOPIC_UPDATES, f"{shown!r}.centerline", str(error)) from None
+        clashes = clashing_pipes(candidate, self.environment.pipes(), self.pipes_gap)
+        if not clashes:
+            return None
+        return Answer(change.id, False, reason=EnvironmentEvent.PIPE_CLASH,
+                      clashing_ids=[clash.pipe_id for clash in clashes],
+                      message=f"{TOPIC_UPDATES}: pipe {shown!r} clashes with registered pipes: "
+                              + "; ".join(clash.describe() for clash in clashes))
+
+    def _on_claim(self, request: ClaimTask.Request, response: ClaimTask.Response) -> ClaimTask.Response:
+        """The layout queue's door: hand out the next task, or hand tasks over for a rip-up."""
+        claim = self.queue.claim(request.planner, list(request.tasks), list(request.take))
+        response.task_id, response.taken = claim.task_id, claim.taken
+        response.remaining, response.message = claim.remaining, claim.message
+        if claim.task_id or claim.taken:
+            self.get_logger().info(f"layout queue: {request.planner} holds "
+                                   f"{claim.task_id or ', '.join(claim.taken)} ({claim.remaining} left)")
+            self.publish_queue()
+        elif claim.message:
+            self.get_logger().warning(f"layout queue: claim of {request.planner!r} refused: {claim.message}")
+        return response
+
+    def publish_queue(self) -> None:
+        """Latch who holds each task of the layout queue."""
+        holders = self.queue.holders
+        msg = LayoutQueueMsg(task_ids=list(holders), planners=list(holders.values()))
+        msg.header.frame_id, msg.header.stamp = self.frame_id, self.get_clock().now().to_msg()
+        self.queue_pub.publish(msg)
 
     def _apply_scenario(self, scenario_id: str) -> tuple[list[str], str]:
         """Apply a scene scenario as one change; (changed ids, "") or ([], why it was refused)."""

@@ -1,6 +1,11 @@
-"""Previously routed pipes as ECs, so later pipes keep clearance from them (multi-pipe routing)."""
+"""Previously routed pipes as ECs, so later pipes keep clearance from them (multi-pipe routing), and
+the pipe-clearance check the env_server makes when a pipe is registered.
+"""
 
 from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -11,6 +16,10 @@ from slpr_env_server.octree import theta_span
 
 CENTERLINE_SPACING = 1.0  # mm between centreline samples: the distance errs high by at most half of it
 PIPE_PREFIX = "pipe:"  # the EC id of a task's routed pipe: pipe:<task id>
+# A registered centreline is the route's curve sampled every 5 mm (chord error below 0.1 mm on the
+# tightest 2 D bend), while planners judge the curve itself: a registration may measure this much
+# closer than the route was judged and still be the same valid route.
+REGISTRATION_TOLERANCE_MM = 0.1
 
 
 def pipe_id(task_id: str) -> str:
@@ -50,6 +59,38 @@ class RoutedPipe(ExternalComponent):
     def distance(self, points: np.ndarray, cutoff: float = np.inf) -> np.ndarray:
         axis_distance, _ = self._tree.query(np.asarray(points, dtype=float))
         return axis_distance - 0.5 * self.diameter
+
+
+def pipes_gap(rules: Sequence) -> float:
+    """The wall-to-wall gap (mm) the scene's repulsive `pipes` rules ask (0: pipes may only not touch)."""
+    return max([float(rule.gap) for rule in rules if rule.target == "pipes" and rule.kind == "repulsive"] + [0.0])
+
+
+@dataclass(frozen=True)
+class PipeClash:
+    """A registered pipe that a new pipe comes closer to than the gap: its EC id, the wall-to-wall
+    clearance and the gap (mm)."""
+
+    pipe_id: str
+    clearance: float
+    gap: float
+
+    def describe(self) -> str:
+        return f"{self.clearance:.1f} mm from {self.pipe_id} (pipes gap {self.gap:g} mm)"
+
+
+def clashing_pipes(candidate: RoutedPipe, registered: Iterable[RoutedPipe], gap_mm: float) -> list[PipeClash]:
+    """The registered pipes (other than the candidate's own id) that the candidate's wall comes closer
+    to than gap_mm, less REGISTRATION_TOLERANCE_MM. The same measure as validity.check_route's pipes
+    rule (RoutedPipe.distance from the route's samples, minus its radius), on the env_server's pipes."""
+    clashes = []
+    for pipe in registered:
+        if pipe.id == candidate.id:
+            continue
+        clearance = float(pipe.distance(candidate.samples).min()) - candidate.margin
+        if clearance < gap_mm - REGISTRATION_TOLERANCE_MM:
+            clashes.append(PipeClash(pipe.id, clearance, gap_mm))
+    return clashes
 
 
 def _resample(polyline: np.ndarray, spacing: float) -> np.ndarray:

@@ -7,3 +7,13 @@ string[] changed_ids
 bool accepted
 # Why an update was rejected (empty when accepted).
 string message
+# Why, as a code: the update itself unusable (a field; `message` says which), a pipe registration that
+# clashes with pipes registered meanwhile (closer than the pipes gap: `clashing_ids`), or a pipe of a
+# task the layout queue gives to another planner.
+uint8 NONE=0
+uint8 INVALID_UPDATE=1
+uint8 PIPE_CLASH=2
+uint8 NOT_OWNER=3
+uint8 reason
+# PIPE_CLASH: the registered pipes the refused one comes too close to.
+string[] clashing_ids

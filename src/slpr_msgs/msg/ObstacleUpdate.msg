@@ -8,3 +8,6 @@ std_msgs/Header header
 uint8 operation
 # For REMOVE only obstacle.id is read.
 Obstacle obstacle
+# Who sends it: a planner's fully qualified node name; empty for a user. The env_server refuses a
+# planner's pipe of a task the layout queue gives to another planner (EnvironmentEvent.NOT_OWNER).
+string source
