@@ -138,11 +138,79 @@ def _on_route(pipe: Obstacle, route: PipeRoute) -> bool:
     return bool(distance.max() <= ON_ROUTE_MM)
 
 
-def _start(executable: str, params: dict[str, object], log: Path) -> subprocess.Popen:
+def _start(executable: str, params: dict[str, object], log: Path, node_name: str = "") -> subprocess.Popen:
     args = [str(Path(sys.prefix) / "bin" / executable), "--ros-args"]
+    if node_name:
+        args += ["-r", f"__node:={node_name}"]
     for name, value in params.items():
         args += ["-p", f"{name}:={value}"]
     return subprocess.Popen(args, stdout=log.open("w"), stderr=subprocess.STDOUT, env=dict(os.environ))
+
+
+def start_planners(count: int, params: dict[str, object], out_dir: Path, *, recordings: bool = True
+                   ) -> list[subprocess.Popen]:
+    """`count` planner processes routing one layout: one planner alone routes it itself; several take
+    its tasks from the env_server's layout queue (named planner_1 ... planner_N; only planner_1
+    serves the RoutePipe action). Each logs to out_dir/<name>.log and records to <name>.rrd."""
+    if count == 1:
+        names, extra = ["planner"], [{}]
+    else:
+        names = [f"planner_{i}" for i in range(1, count + 1)]
+        extra = [{"layout_queue": "true", "serve_goals": "true" if i == 0 else "false"} for i in range(count)]
+    return [_start("planner", params | more | ({"rrd": out_dir / f"{name}.rrd"} if recordings else {}),
+                   out_dir / f"{name}.log", node_name="" if count == 1 else name)
+            for name, more in zip(names, extra)]
+
+
+def _isolated_domain() -> None:
+    os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(1, 101)))
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+
+
+def _stop(children: list[subprocess.Popen]) -> None:
+    for child in children:
+        child.terminate()
+    for child in children:
+        try:
+            child.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            child.kill()
+
+
+@dataclass
+class LayoutRun:
+    """One layout routed through the running service: wall time (s) from starting the nodes to every
+    route published for the env_server's final state (which holds each valid route's pipe), the
+    routes and that state."""
+
+    planners: int
+    wall_s: float
+    routes: dict[str, PipeRoute]
+    state: ObstacleSet
+
+
+def run_layout(scene_path: Path, out_dir: Path, *, planners: int = 1, planner_params: dict[str, object] | None = None,
+               timeout_s: float = 1800.0) -> LayoutRun:
+    """Start env_server and `planners` planner processes on an isolated domain, route every task of
+    the scene as one layout (route_on_start) and return it once settled; logs in out_dir."""
+    scene = load_scene(scene_path)
+    task_ids = [t.id for t in scene.tasks]
+    if out_dir.exists():
+        shutil.rmtree(out_dir)
+    out_dir.mkdir(parents=True)
+    _isolated_domain()
+    started = time.monotonic()
+    children = [_start("env_server", {"scene": scene_path}, out_dir / "env_server.log")]
+    params = {"scene": scene_path, "route_on_start": "true", "model_dir": out_dir / "models"} | (planner_params or {})
+    client = DemoClient()
+    try:
+        children += start_planners(planners, params, out_dir, recordings=False)
+        client.spin_until(lambda: client.settled(task_ids), timeout_s, f"the layout of {planners} planner(s)",
+                          children)
+        return LayoutRun(planners, time.monotonic() - started, dict(client.routes), client.state)
+    finally:
+        client.close()
+        _stop(children)
 
 
 def _rows(client: DemoClient, stage: str, version: int, tasks: list[str], since: float) -> list[RouteRow]:
@@ -213,8 +281,9 @@ def format_table(rows: list[RouteRow]) -> str:
 
 
 def run_demo(scene_path: Path, out_dir: Path, tasks: list[str] | None = None, episodes: int = 0,
-             finetune_episodes: int = 100, timeout_s: float = 1800.0, log=print) -> list[RouteRow]:
-    """Run the whole service on a scene; returns (and writes) the results table."""
+             finetune_episodes: int = 100, timeout_s: float = 1800.0, log=print, planners: int = 1) -> list[RouteRow]:
+    """Run the whole service on a scene with `planners` planner processes (start_planners); returns
+    (and writes) the results table."""
     scene = load_scene(scene_path)
     task_ids = tasks or [t.id for t in scene.tasks]
     for task_id in task_ids:
@@ -222,15 +291,12 @@ def run_demo(scene_path: Path, out_dir: Path, tasks: list[str] | None = None, ep
     if out_dir.exists():
         shutil.rmtree(out_dir)  # a re-run starts clean: fresh models, fresh recordings
     out_dir.mkdir(parents=True)
-    os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(1, 101)))
-    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    _isolated_domain()
     env_server = _start("env_server", {"scene": scene_path, "rrd": out_dir / "env_server.rrd"},
                         out_dir / "env_server.log")
-    planner = _start("planner", {"scene": scene_path, "route_on_start": "true", "model_dir": out_dir / "models",
-                                 "rrd": out_dir / "planner.rrd", "episodes": episodes,
-                                 "finetune_episodes": finetune_episodes, "tasks": "[" + ",".join(task_ids) + "]"},
-                     out_dir / "planner.log")
-    children = [env_server, planner]
+    children = [env_server, *start_planners(planners, {
+        "scene": scene_path, "route_on_start": "true", "model_dir": out_dir / "models", "episodes": episodes,
+        "finetune_episodes": finetune_episodes, "tasks": "[" + ",".join(task_ids) + "]"}, out_dir)]
     client = DemoClient()
     rows: list[RouteRow] = []
     summaries: list[str] = []
@@ -270,13 +336,7 @@ def run_demo(scene_path: Path, out_dir: Path, tasks: list[str] | None = None, ep
             record(scenario.id, client.state.version, started)
     finally:
         client.close()
-        for child in children:
-            child.terminate()
-        for child in children:
-            try:
-                child.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                child.kill()
+        _stop(children)
         # Whatever was measured is written, also when a wait failed.
         (out_dir / "results.md").write_text(format_table(rows) + "\n" + "".join(f"{line}\n" for line in summaries))
         with (out_dir / "results.csv").open("w", newline="") as handle:

@@ -23,6 +23,12 @@ is routed, then the blockers are re-routed around it in layout order. A pipe tha
 fails is retried in the next round, up to `max_rounds`; what still fails is reported as a
 `Conflict` naming the pipes that block it.
 
+Several planners (`route_claimed`): each routes the tasks it claims from the env_server's layout
+queue, one at a time, on the environment as it is then (every planner's registered pipes). A task
+that finds no valid route is ripped up as above, except that its blockers may be pipes of tasks
+another planner holds: `take` first hands those tasks over to this planner (the queue's owner
+decides), and a blocker it cannot take stays where it is.
+
 After a design change, `recheck_layout` judges every route again on the new environment, in order,
 and re-routes the invalid ones (rip-up as above). A pipe that moved may leave room for the pipes
 that ran next to it: each pipe within `NEIGHBOUR_REACH_MM` of a moved pipe's old centreline is
@@ -31,7 +37,7 @@ planned again once, and its new route is kept only when it is valid and shorter.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from itertools import combinations
@@ -41,7 +47,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from slpr_env_server.environment import EngineEnvironment
-from slpr_env_server.pipes import pipe_id
+from slpr_env_server.pipes import pipe_id, pipes_gap
 from slpr_env_server.scene import TaskSpec
 from slpr_planner.evaluation import judged_route
 from slpr_planner.planners import get_planner, run_planner
@@ -211,9 +217,7 @@ def routing_order(tasks: Sequence[TaskSpec], order: Sequence[str] | None = None)
 
 def pipe_gap(environment: EngineEnvironment) -> float:
     """The gap (mm) the scene's repulsive `pipes` rules ask between pipe walls (0 without one)."""
-    gaps = [rule.gap for rule in environment.scene.rules
-            if rule.target == "pipes" and rule.kind == "repulsive"]
-    return max(gaps, default=0.0)
+    return pipes_gap(environment.scene.rules)
 
 
 def blocker_reach(environment: EngineEnvironment, diameter: float) -> float:
@@ -255,6 +259,25 @@ def route_layout(environment: EngineEnvironment, router: Router, *,
     return layout.result(rounds, time.perf_counter() - started)
 
 
+def route_claimed(environment: EngineEnvironment, router: Router, task: TaskSpec, *,
+                  held: Mapping[str, TaskSpec], routes: Mapping[str, Route], others: Mapping[str, TaskSpec],
+                  take: Callable[[list[str]], list[str]], order: Sequence[str] | None = None,
+                  max_rounds: int = DEFAULT_MAX_ROUNDS, progress: ProgressCallback | None = None) -> LayoutResult:
+    """One task of a layout that several planners route: plan `task` (claimed from the layout queue)
+    on the environment as it is now and register its route; when it finds none, rip up the pipes its
+    probe clashes with, whoever holds them (`take(task ids)` makes this planner the holder of those
+    of `others` and returns the ones it may now move). held / routes: the other tasks this planner
+    holds and their last outcomes; others: the layout's tasks other planners hold; order: routing
+    order of the whole layout. The result covers the tasks planned in this call."""
+    started = time.perf_counter()
+    mine = [*held.values(), task]
+    layout = _Layout(environment, router, mine, routing_order([*mine, *others.values()], order), progress,
+                     others=others, take=take)
+    layout.routes = {task_id: route for task_id, route in routes.items() if task_id in layout.tasks}
+    rounds = 0 if layout.route(task.id, "layout") else layout.rip_up([task.id], max_rounds)
+    return layout.result(rounds, time.perf_counter() - started, planned_only=True)
+
+
 def recheck_layout(environment: EngineEnvironment, router: Router, routes: dict[str, Route], *,
                    tasks: Sequence[TaskSpec] | None = None, order: Sequence[str] | None = None,
                    max_rounds: int = DEFAULT_MAX_ROUNDS,
@@ -279,9 +302,17 @@ class _Layout:
     """The working state of one layout run: routes, attempts and time per task, probes."""
 
     def __init__(self, environment: EngineEnvironment, router: Router, tasks: list[TaskSpec],
-                 order: list[str], progress: ProgressCallback | None) -> None:
-        self.environment, self.router, self.order = environment, router, order
+                 order: list[str], progress: ProgressCallback | None, *,
+                 others: Mapping[str, TaskSpec] | None = None,
+                 take: Callable[[list[str]], list[str]] | None = None) -> None:
+        """order: routing order (of `tasks`, and of `others` when given: tasks held elsewhere, which
+        become this layout's once `take` hands them over)."""
+        self.environment, self.router = environment, router
         self.tasks = {task.id: task for task in tasks}
+        self.layout_order = list(order)
+        self.order = [task_id for task_id in order if task_id in self.tasks]
+        self.others = dict(others or {})
+        self.take = take
         self.progress = progress or (lambda step: None)
         self.routes: dict[str, Route] = {}
         self.attempts = dict.fromkeys(order, 0)
@@ -326,7 +357,7 @@ class _Layout:
             for task_id in pending:
                 if self.routes[task_id].success:  # routed again as some other task's blocker
                     continue
-                blockers = self._blockers(task_id)
+                blockers = self._taken(self._blockers(task_id))
                 if not blockers:  # no probe route, or nothing left to rip up: retrying cannot help
                     continue
                 ripped = True
@@ -363,17 +394,19 @@ class _Layout:
                 self.routes[task_id] = candidate
                 self.register(task_id, candidate)
 
-    def result(self, rounds: int, wall_s: float) -> LayoutResult:
-        routed = {t: self.routes[t] for t in self.order if t in self.routes}
+    def result(self, rounds: int, wall_s: float, *, planned_only: bool = False) -> LayoutResult:
+        """The layout's outcome; planned_only: of the tasks planned in this run alone."""
+        order = [t for t in self.order if self.attempts[t] or not planned_only]
+        routed = {t: self.routes[t] for t in order if t in self.routes}
         pairs = closest_pairs(routed)
-        verdicts = [self._verdict(task_id, pairs) for task_id in self.order]
+        verdicts = [self._verdict(task_id, pairs) for task_id in order]
         conflicts = [self._conflict(v.task) for v in verdicts if not v.success]
         closest = None
         if pairs:
             (first, second), clearance = min(pairs.items(), key=lambda item: item[1])
             closest = PipePair(first, second, clearance)
         return LayoutResult(scene=self.environment.scene.name, method=self.router.method,
-                            order=self.order, routes=routed, verdicts=verdicts,
+                            order=order, routes=routed, verdicts=verdicts,
                             closest_pair=closest, pipe_gap=self.gap, rounds=rounds,
                             conflicts=conflicts, wall_s=wall_s)
 
@@ -419,6 +452,16 @@ class _Layout:
         else:
             self.environment.modify_pipe(key, centreline, diameter)
 
+    def _taken(self, blockers: list[str]) -> list[str]:
+        """The blockers this layout may move: its own, and those of `others` that `take` hands over."""
+        foreign = [b for b in blockers if b not in self.tasks]
+        granted = set(self.take(foreign)) if foreign and self.take is not None else set()
+        for task_id in foreign:
+            if task_id in granted:
+                self.tasks[task_id] = self.others.pop(task_id)
+        self.order = [t for t in self.layout_order if t in self.tasks]
+        return [b for b in blockers if b in self.tasks]
+
     def _blockers(self, task_id: str) -> list[str]:
         """Task ids of the registered pipes the task's probe route comes within `blocker_reach`
         of, in layout order ([] when it has no valid probe)."""
@@ -431,7 +474,8 @@ class _Layout:
         reach = blocker_reach(self.environment, diameter)
         points = probe.curve.sample_by_arc_length(CLEARANCE_STEP_MM)
         held = set(self.environment.pipe_ids())
-        return [other for other in self.order if other != task_id and pipe_id(other) in held
+        candidates = [t for t in self.layout_order if t in self.tasks or t in self.others]
+        return [other for other in candidates if other != task_id and pipe_id(other) in held
                 and self.environment.pipe(pipe_id(other)).distance(points).min() - diameter / 2
                 < reach]
 

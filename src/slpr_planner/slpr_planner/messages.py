@@ -102,14 +102,15 @@ def table_mismatch(table: Table, msg: PotentialTable) -> str:
 
 
 def pipe_update(operation: str, pipe_id: str, centerline_mm: np.ndarray | None, diameter_mm: float,
-                frame_id: str) -> ObstacleUpdate:
-    """The ObstacleUpdate that registers (ADD/MODIFY) or removes (REMOVE) a routed pipe at the env_server."""
+                frame_id: str, source: str = "") -> ObstacleUpdate:
+    """The ObstacleUpdate that registers (ADD/MODIFY) or removes (REMOVE) a routed pipe at the env_server;
+    source: the sending planner's node name (the layout queue's holder of the pipe's task)."""
     if operation == "REMOVE":
         update = ObstacleUpdate(operation=ObstacleUpdate.REMOVE, obstacle=Obstacle(id=pipe_id))
     else:
         update = ObstacleUpdate(operation=getattr(ObstacleUpdate, operation),
                                 obstacle=pipe_to_msg(pipe_id, centerline_mm, diameter_mm))
-    update.header.frame_id = frame_id
+    update.header.frame_id, update.source = frame_id, source
     return update
 
 

@@ -93,6 +93,7 @@ class EnvironmentMirror:
         self.register_pipes = register_pipes
         self.version = 0  # the env_server's version this mirror matches
         self.server_pipes: dict[str, np.ndarray] = {}  # the centreline the env_server holds (or was sent) per pipe id
+        self.confirmed: dict[str, np.ndarray] = {}  # the centreline per pipe id of the last published state
         self.sent: dict[str, np.ndarray] = {}  # the centreline this planner last sent per pipe id
 
     def adopt_cell_size(self, cell_size: float | None) -> bool:
@@ -138,6 +139,7 @@ class EnvironmentMirror:
                 change.previous_meshes[obstacle_id] = env.obstacle_mesh(obstacle_id)
                 apply("MODIFY", obstacle_id, obstacle=spec)
         self.server_pipes = {key: centerline for key, (centerline, _) in pipes.items()}
+        self.confirmed = dict(self.server_pipes)
         self.version = version
         return change
 
@@ -168,6 +170,27 @@ class EnvironmentMirror:
                     updates.append(PipeUpdate("REMOVE", key))
                     del self.server_pipes[key]
         return updates
+
+    def adopt_pipe(self, task_id: str) -> None:
+        """task_id's pipe, registered by another planner, is this planner's from now on: count the
+        env_server's as sent by this planner, so that moving or dropping it is sent."""
+        key = pipe_id(task_id)
+        if key in self.server_pipes:
+            self.sent[key] = self.server_pipes[key]
+
+    def release_pipe(self, task_id: str) -> None:
+        """task_id's pipe is another planner's from now on: never send it again."""
+        self.sent.pop(pipe_id(task_id), None)
+
+    def refused(self, task_id: str) -> None:
+        """The env_server refused this planner's last update of task_id's pipe: it holds what it
+        held before (the next state says so too)."""
+        key = pipe_id(task_id)
+        self.sent.pop(key, None)
+        if key in self.confirmed:
+            self.server_pipes[key] = self.confirmed[key]
+        else:
+            self.server_pipes.pop(key, None)
 
     def hold_pipe(self, task_id: str, centerline: np.ndarray | None, diameter: float = 0.0) -> None:
         """Make the mirror hold task_id's pipe (centreline (N,3) mm, diameter mm), or none for None."""

@@ -9,6 +9,14 @@ settings its state carries, every table is compared with the one it published (a
 refuses planning), and each pipe the planner routes is sent to it as an ObstacleUpdate and
 waited for before the next pipe is planned.
 
+Several planners route one layout (`layout_queue`): each claims the start tasks one at a time from
+the env_server's layout queue (`/slpr/claim_task`) and routes them on its mirror of every planner's
+pipes (layout.route_claimed; a rip-up takes over the blocking pipes' tasks through the queue). The
+env_server registers each pipe atomically and refuses one that clashes with a pipe registered
+meanwhile (EnvironmentEvent.PIPE_CLASH): the planner then syncs to the state that holds the
+newcomer and routes the task again. A task another planner took over (`/slpr/layout_queue`) is
+dropped: never re-checked, registered or published again by this planner.
+
 Goals are checked on arrival (`goals.checked_goal`): one out of bounds is accepted and aborted at
 once with its code, never queued. Only a successful goal changes the latched topics. On its first
 state the planner restores every route saved in model_dir (whatever route_on_start says),
@@ -32,13 +40,16 @@ from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from slpr_msgs.action import RoutePipe
-from slpr_msgs.msg import ObstacleSet, ObstacleUpdate, PipeRoute, PotentialTable
+from slpr_msgs.msg import EnvironmentEvent, LayoutQueue, ObstacleSet, ObstacleUpdate, PipeRoute, PotentialTable
+from slpr_msgs.srv import ClaimTask
 from visualization_msgs.msg import MarkerArray
 
 from slpr_env_server.environment import EngineEnvironment
 from slpr_env_server.errors import SceneError
 from slpr_env_server.node_main import run_node
-from slpr_env_server.node import DEFAULT_SCENE, TOPIC_OBSTACLES, TOPIC_TABLE, TOPIC_UPDATES
+from slpr_env_server.node import (DEFAULT_SCENE, SERVICE_CLAIM, TOPIC_EVENTS, TOPIC_LAYOUT_QUEUE, TOPIC_OBSTACLES,
+                                  TOPIC_TABLE, TOPIC_UPDATES)
+from slpr_env_server.pipes import task_of_pipe
 from slpr_env_server.scene import load_scene
 from slpr_planner import messages
 from slpr_planner.error_codes import ErrorCode, PlannerConfigError
@@ -59,6 +70,9 @@ MAX_GOALS_IN_FLIGHT = EXECUTOR_THREADS - 3  # the rest serve cancels, states and
 CONFIRM_WAIT_S = 10.0  # how long the env_server may take to hold a pipe the planner sent
 TABLE_WAIT_S = 5.0  # how long the tables of a state may lag behind it
 MAX_REACTIONS = 4  # re-check rounds per change (a round that moves pipes is checked once more)
+CLAIM_WAIT_S = 10.0  # how long the env_server's layout queue may take to answer a claim
+MAX_REFUSALS = 5  # times one claimed task is routed again after a refused registration
+REFUSALS = (EnvironmentEvent.PIPE_CLASH, EnvironmentEvent.NOT_OWNER)
 
 
 def latched(depth: int) -> QoSProfile:
@@ -103,6 +117,9 @@ class PlannerNode(Node):
                                                    "with env_server (rule target `pipes`); false = each alone")
         order = [t for t in p("order", [""], "tasks routed first, in this order; the rest in the default "
                                              "order (larger diameter, then longer, first)") if t]
+        self.layout_queue = p("layout_queue", False, "take the start tasks one at a time from the env_server's "
+                                                     "layout queue, so that several planners route one layout")
+        serve_goals = p("serve_goals", True, f"serve {ACTION_ROUTE} (one planner of several serves it)")
 
         self.scene = load_scene(scene_path)
         try:
@@ -132,12 +149,19 @@ class PlannerNode(Node):
         self.announced = ""  # the refusal last published as the start tasks' routes
         self.goals_in_flight = 0
         self.refused: dict[int, tuple[object, ErrorCode, str]] = {}  # id(goal) -> (goal, code, why), until executed
+        self.name = self.get_fully_qualified_name()  # this planner in the layout queue and in its pipe updates
+        self.refusals: dict[str, EnvironmentEvent] = {}  # pipe id -> the env_server's refusal of its last update
+        self.holders: dict[str, str] = {}  # task id -> the planner the layout queue gives it to
         group = ReentrantCallbackGroup()
         self.create_subscription(ObstacleSet, TOPIC_OBSTACLES, self._on_state, latched(1), callback_group=group)
         self.create_subscription(PotentialTable, TOPIC_TABLE, self._on_table, latched(10), callback_group=group)
-        self.action = ActionServer(self, RoutePipe, ACTION_ROUTE, execute_callback=self._execute,
-                                   goal_callback=self._on_goal,
-                                   cancel_callback=lambda handle: CancelResponse.ACCEPT, callback_group=group)
+        self.create_subscription(EnvironmentEvent, TOPIC_EVENTS, self._on_event, 1000, callback_group=group)
+        self.create_subscription(LayoutQueue, TOPIC_LAYOUT_QUEUE, self._on_queue, latched(1), callback_group=group)
+        self.claims = self.create_client(ClaimTask, SERVICE_CLAIM, callback_group=group)
+        if serve_goals:
+            self.action = ActionServer(self, RoutePipe, ACTION_ROUTE, execute_callback=self._execute,
+                                       goal_callback=self._on_goal,
+                                       cancel_callback=lambda handle: CancelResponse.ACCEPT, callback_group=group)
         self.worker = threading.Thread(target=self._work, daemon=True)
         self.worker.start()
         self.get_logger().info(f"planner ready: method {method}, {len(self.scene.tasks)} tasks in {self.scene.name!r}")
@@ -181,6 +205,17 @@ class PlannerNode(Node):
     def _on_table(self, msg: PotentialTable) -> None:
         with self.state_lock:
             self.tables[round(msg.diameter * MM_PER_M, 6)] = msg
+
+    def _on_event(self, msg: EnvironmentEvent) -> None:
+        if not msg.accepted and msg.reason in REFUSALS:
+            with self.state_lock:
+                for key in msg.changed_ids:
+                    self.refusals[key] = msg
+
+    def _on_queue(self, msg: LayoutQueue) -> None:
+        with self.state_lock:
+            self.holders = dict(zip(msg.task_ids, msg.planners))
+        self.jobs.put("sync")  # the worker drops what was taken over before it plans again
 
     def _on_goal(self, goal) -> GoalResponse:
         """Check the goal at the door. One out of bounds is accepted only to be aborted at once with
@@ -363,32 +398,112 @@ class PlannerNode(Node):
                         "start both nodes with the same scene file")
         self.get_logger().error(self.refusal)
 
-    def _push_pipes(self) -> None:
+    def _push_pipes(self) -> list[str]:
         """Send the env_server every pipe the mirror holds differently, and wait until its state holds
-        them (applying that state), so the next plan runs on what the env_server published."""
+        them (applying that state), so the next plan runs on what the env_server published. Returns
+        the tasks whose pipe it refused (a clash with a pipe registered meanwhile, or a task another
+        planner holds), once the mirror holds the state it refused them on."""
         updates = self.service.pipe_updates()
         if not updates:
-            return
+            return []
+        updates.sort(key=lambda update: update.operation != "REMOVE")  # room is made before it is taken
+        with self.state_lock:
+            for update in updates:
+                self.refusals.pop(update.pipe_id, None)
         for update in updates:
             self.updates_pub.publish(messages.pipe_update(update.operation, update.pipe_id, update.centerline,
-                                                          update.diameter, self.frame_id))
+                                                          update.diameter, self.frame_id, source=self.name))
         if not self.synced_once:
-            return  # no env_server (yet): the mirror alone holds them
+            return []  # no env_server (yet): the mirror alone holds them
         deadline, seen = time.monotonic() + CONFIRM_WAIT_S, None
         while time.monotonic() < deadline and rclpy.ok(context=self.context):
             with self.state_lock:
                 state = self.latest_state
-            if state is not None and state is not seen:
-                seen = state
-                if holds(messages.pipes_from_msg(state), updates):
+                refused = {u.pipe_id: self.refusals[u.pipe_id] for u in updates if u.pipe_id in self.refusals}
+            accepted = [u for u in updates if u.pipe_id not in refused]
+            needed = max((int(event.version) for event in refused.values()), default=0)
+            if state is not None and (id(state), len(refused)) != seen and state.version >= needed:
+                seen = (id(state), len(refused))
+                done = holds(messages.pipes_from_msg(state), accepted)
+                if done:
                     self._apply_state()
-                    return
+            else:  # a batch refused whole publishes no state: the mirror may hold the one it was refused on
+                done = bool(refused) and not accepted and self.service.version >= needed
+            if done:
+                for key, event in refused.items():
+                    self.get_logger().warning(f"the env_server refused {key}: {event.message}")
+                    if event.reason == EnvironmentEvent.NOT_OWNER:
+                        self.service.release(task_of_pipe(key))  # another planner holds it now
+                    else:
+                        self.service.refused(task_of_pipe(key))
+                return [task_of_pipe(key) for key in refused]
             time.sleep(0.01)
         self.get_logger().error(f"the env_server did not confirm {[u.pipe_id for u in updates]} within "
                                 f"{CONFIRM_WAIT_S:.0f} s")
+        return []
+
+    # ----- the layout queue ---------------------------------------------------------------
+    def _claim(self, order: list[str], take: list[str] = ()) -> ClaimTask.Response | None:
+        """Ask the env_server's layout queue for the next task of `order` (or to take over `take`);
+        None when it does not answer within CLAIM_WAIT_S."""
+        if not self.claims.wait_for_service(timeout_sec=CLAIM_WAIT_S):
+            self.get_logger().error(f"no layout queue at {SERVICE_CLAIM} within {CLAIM_WAIT_S:.0f} s")
+            return None
+        future = self.claims.call_async(ClaimTask.Request(planner=self.name, tasks=order, take=list(take)))
+        deadline = time.monotonic() + CLAIM_WAIT_S
+        while not future.done() and time.monotonic() < deadline and rclpy.ok(context=self.context):
+            time.sleep(0.005)
+        if not future.done():
+            self.get_logger().error(f"the layout queue did not answer within {CLAIM_WAIT_S:.0f} s")
+            return None
+        response = future.result()
+        if response.message:
+            self.get_logger().error(f"layout queue: {response.message}")
+        return response
+
+    def _drop_taken(self) -> None:
+        """Forget every task the layout queue now gives to another planner."""
+        with self.state_lock:
+            holders = dict(self.holders)
+        for task_id in [t for t in self.service.tasks if holders.get(t, self.name) != self.name]:
+            self.get_logger().info(f"{task_id}: taken over by {holders[task_id]}; dropped here")
+            self.service.release(task_id)
+
+    def _route_from_queue(self, tasks: list) -> None:
+        """Route the layout's tasks as they come out of the env_server's queue, one at a time; a task
+        whose registration was refused is routed again on the state holding the newcomer."""
+        started = time.perf_counter()
+        layout = {task.id: task for task in tasks}
+        order = routing_order(tasks, [t for t in self.service.order if t in layout])
+
+        def take(task_ids: list[str]) -> list[str]:
+            response = self._claim(order, take=task_ids)
+            return [] if response is None else list(response.taken)
+
+        claimed = []
+        while rclpy.ok(context=self.context):
+            self._drop_taken()
+            response = self._claim(order)
+            if response is None or not response.task_id:
+                break
+            claimed.append(response.task_id)
+            pending, attempts = [response.task_id], 0
+            while pending and attempts <= MAX_REFUSALS:
+                for task_id in pending:
+                    others = {t: layout[t] for t in order if t not in self.service.tasks and t != task_id}
+                    self.service.route_claimed(layout[task_id], others=others, take=take,
+                                               progress=self._on_layout_step)
+                refused = self._push_pipes()
+                self._drop_taken()
+                pending = [t for t in refused if t in self.service.tasks]
+                attempts += 1
+        valid = sum(self.service.results[t].success for t in self.service.tasks if t in self.service.results)
+        self.get_logger().info(f"layout queue: claimed {', '.join(claimed) or 'nothing'}; holding "
+                               f"{len(self.service.tasks)} tasks, {valid} valid, in {time.perf_counter() - started:.1f} s")
 
     # ----- reacting -----------------------------------------------------------------------
     def _sync(self) -> None:
+        self._drop_taken()
         self._apply_state()
         if self.refusal and self.route_on_start and not self.started and self.announced != self.refusal:
             self.announced = self.refusal  # say on the topics why the layout is not routed
@@ -420,6 +535,10 @@ class PlannerNode(Node):
         return tasks + restored
 
     def _route_start_tasks(self, tasks: list) -> None:
+        if self.layout_queue:
+            self._route_from_queue(tasks)
+            self.pending = self.pending or EnvironmentChange(self.service.version)  # judge all on the final layout
+            return
         result = self.service.route_layout(tasks, progress=self._on_layout_step)
         self._push_pipes()
         self.pending = self.pending or EnvironmentChange(self.service.version)  # judge all on the final layout
@@ -464,6 +583,7 @@ class PlannerNode(Node):
     def _on_layout_step(self, step: LayoutProgress) -> None:
         if step.route is None:
             self._push_pipes()  # every pipe placed so far is on the env_server before the next plan
+            self._apply_state()  # and every pipe other planners registered meanwhile is in the mirror
             self.get_logger().info(f"layout {step.index}/{step.total}: {step.task} ({step.stage})")
         elif step.stage in KEPT_STAGES:
             if self.service.is_restored(step.task) and step.stage == "layout":

@@ -31,7 +31,7 @@ from slpr_env_server.scene import TaskSpec
 from slpr_planner.error_codes import ErrorCode, PlannerConfigError
 from slpr_planner.evaluation import judged_route
 from slpr_planner.layout import (CENTRELINE_STEP_MM, SHORTER_BY_MM, LayoutProgress, LayoutResult, recheck_layout,
-                                 route_layout, routing_order)
+                                 route_claimed, route_layout, routing_order)
 from slpr_planner.mirror import EnvironmentChange, EnvironmentMirror, PipeUpdate
 from slpr_planner.planners import accepts, get_planner, run_planner
 from slpr_planner.reroute_policy import RerouteDecision, ReroutePolicy
@@ -201,6 +201,41 @@ class RoutingService:
             self._remember(self.tasks[task_id], result.routes[task_id], keep_valid=False)
         return result
 
+    def route_claimed(self, task: TaskSpec, *, others: dict[str, TaskSpec], take: Callable[[list[str]], list[str]],
+                      progress: Callable[[LayoutProgress], None] | None = None) -> LayoutResult:
+        """Route one task claimed from the env_server's layout queue (layout.route_claimed) among the
+        tasks this planner holds; others: the layout's tasks other planners hold, which
+        take(task ids) -> granted ids hands over for a rip-up (their pipes become this planner's)."""
+        held = {task_id: spec for task_id, spec in self.tasks.items() if task_id != task.id}
+        self.tasks[task.id] = task
+
+        def taken(task_ids: list[str]) -> list[str]:
+            granted = take(task_ids)
+            for task_id in granted:
+                self.tasks[task_id] = others[task_id]
+                self.mirror.adopt_pipe(task_id)
+            return granted
+
+        all_ids = {*held, task.id, *others}
+        result = route_claimed(self.environment, self._router(), task, held=held,
+                               routes={t: r for t, r in self.results.items() if t in held}, others=others,
+                               take=taken, order=[t for t in self.order if t in all_ids],
+                               progress=self._tracked(progress))
+        for task_id in result.order:
+            self._remember(self.tasks[task_id], result.routes[task_id], keep_valid=False)
+        return result
+
+    def release(self, task_id: str) -> None:
+        """Forget a task another planner took over: its route, its outcome, its pipe (never sent again)."""
+        for held in (self.tasks, self.routes, self.results, self.methods):
+            held.pop(task_id, None)
+        self.restored.discard(task_id)
+        self.mirror.release_pipe(task_id)
+
+    def refused(self, task_id: str) -> None:
+        """The env_server refused task_id's pipe (EnvironmentMirror.refused); its route must be planned again."""
+        self.mirror.refused(task_id)
+
     def _router(self) -> _ServiceRouter:
         return _ServiceRouter(self, self.method)
 
@@ -317,7 +352,11 @@ class RoutingService:
                        and d.task_id in self.routes and self.routes[d.task_id].curve is before.get(d.task_id)]
         else:
             shorter = [d for d in decisions.values() if d.action != "kept"]
-        for decision in shorter:
+        step = self._tracked(progress)
+        for index, decision in enumerate(shorter, start=1):
+            # One plan at a time: the node registers each moved pipe before the next is planned, so
+            # every registration holds against the pipes registered before it.
+            step(LayoutProgress(index, len(shorter), decision.task_id, "shorter"))
             try:
                 self.reroute(decision)
             except Exception as error:  # one planner's crash must not skip the other routes

@@ -1,0 +1,141 @@
+"""Layouts routed by several planners over DDS (issue 12, part 3): env_server and two planner
+processes on one isolated domain, the planners taking the layout's tasks from the env_server's
+layout queue. No two registered pipes ever clash, the layout is valid by the exact check, and a
+clashing registration is refused with its reason and the pipe it clashes with.
+"""
+from __future__ import annotations
+
+from itertools import combinations
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+from slpr_msgs.msg import EnvironmentEvent, LayoutQueue, ObstacleSet, ObstacleUpdate
+
+from ros_support import LATCHED, Graph, node_command, planner_command, process, ros_node
+from slpr_env_server.environment import EngineEnvironment
+from slpr_env_server.messages import pipe_to_msg
+from slpr_env_server.pipes import pipe_id
+from slpr_env_server.scene import load_scene
+from slpr_planner.layout import CENTRELINE_STEP_MM
+from slpr_planner.messages import obstacles_from_msg, pipes_from_msg
+from slpr_planner.mirror import EnvironmentMirror
+from slpr_planner.nurbs import NurbsCurve
+from slpr_planner.validity import check_route
+
+SCENE = Path(__file__).resolve().parents[1] / "configs" / "scenes" / "test-layout.yaml"
+GAP_MM = 5.0  # the scene's pipe-spacing rule
+TOLERANCE_MM = 0.1  # registered centrelines are the curves sampled every 5 mm
+
+
+def closest_wall_gap(pipes: dict[str, tuple[np.ndarray, float]]) -> tuple[float, str]:
+    """The smallest wall-to-wall gap (mm) between two registered pipes, measured here from their
+    centrelines resampled every 0.5 mm, and which pair."""
+    dense = {}
+    for key, (centreline, diameter) in pipes.items():
+        steps = [np.linspace(a, b, max(2, int(np.ceil(np.linalg.norm(b - a) / 0.5)) + 1))
+                 for a, b in zip(centreline[:-1], centreline[1:])]
+        dense[key] = (np.vstack(steps), diameter)
+    gaps = [(float(cKDTree(dense[b][0]).query(dense[a][0])[0].min() - 0.5 * (dense[a][1] + dense[b][1])), f"{a} x {b}")
+            for a, b in combinations(dense, 2)]
+    return min(gaps, default=(np.inf, "-"))
+
+
+def curve_of(route) -> NurbsCurve:
+    points = np.array([[p.x, p.y, p.z] for p in route.control_points]) * 1000.0
+    return NurbsCurve(route.degree, list(route.knots), points, list(route.weights))
+
+
+def test_two_planners_never_register_clashing_pipes(tmp_path):
+    scene = load_scene(SCENE)
+    tasks = [t.id for t in scene.tasks]
+    with ros_node("user") as (node, executor):
+        graph = Graph(node, executor)
+        states: list[ObstacleSet] = []
+        queues: list[LayoutQueue] = []
+        node.create_subscription(ObstacleSet, "/slpr/obstacles", states.append, LATCHED)
+        node.create_subscription(LayoutQueue, "/slpr/layout_queue", queues.append, LATCHED)
+        planners = [planner_command(tmp_path / name, scene=SCENE, method="bent", route_on_start="true",
+                                    layout_queue="true", serve_goals=str(i == 0).lower()) + ["-r", f"__node:={name}"]
+                    for i, name in enumerate(("planner_1", "planner_2"))]
+        with process(node_command("env_server", scene=SCENE)) as env_server, process(planners[0]) as first, \
+                process(planners[1]) as second:
+            def settled() -> bool:
+                """Every task's route published for the newest state, which holds each valid one's pipe."""
+                if not states:
+                    return False
+                routes = [graph.latest(t) for t in tasks]
+                pipes = pipes_from_msg(states[-1])
+                return all(r is not None and r.environment_version == states[-1].version
+                           and (pipe_id(r.task_id) in pipes) == r.success for r in routes)
+
+            assert graph.wait(settled, 60.0, env_server, first, second), "the layout did not settle"
+            routes = {t: graph.latest(t) for t in tasks}
+            final = states[-1]
+
+            # A deliberate clash: a pipe 3 mm (wall to wall) beside the registered axial pipe.
+            axial, diameter = pipes_from_msg(final)["pipe:axial"]
+            beside = axial + np.array([0.0, diameter + 3.0, 0.0])
+            intruder = ObstacleUpdate(operation=ObstacleUpdate.ADD, obstacle=pipe_to_msg("pipe:intruder", beside,
+                                                                                         diameter))
+            seen = len(graph.events)  # the planners' own refusals during the layout are not these answers
+            graph.updates.publish(intruder)
+            # A planner's pipe of a task the queue gives to the other planner.
+            holders = dict(zip(queues[-1].task_ids, queues[-1].planners))
+            stranger = next(name for name in ("/planner_1", "/planner_2") if name != holders["axial"])
+            moved = ObstacleUpdate(operation=ObstacleUpdate.MODIFY, source=stranger,
+                                   obstacle=pipe_to_msg("pipe:axial", axial + np.array([0.0, 0.0, 1.0]), diameter))
+            graph.updates.publish(moved)
+            answer = lambda key: next((e for e in graph.events[seen:] if list(e.changed_ids) == [key]), None)
+            assert graph.wait(lambda: answer("pipe:intruder") and answer("pipe:axial"), 20.0, env_server, first,
+                              second)
+
+    clash, not_owner = answer("pipe:intruder"), answer("pipe:axial")
+    assert not clash.accepted and clash.reason == EnvironmentEvent.PIPE_CLASH, clash.message
+    assert "pipe:axial" in clash.clashing_ids and "pipe:axial" in clash.message
+    assert clash.version == final.version  # refused: the environment did not move
+    assert not not_owner.accepted and not_owner.reason == EnvironmentEvent.NOT_OWNER, not_owner.message
+    assert states[-1].version == final.version and "pipe:intruder" not in pipes_from_msg(states[-1])
+
+    # Both planners worked the one queue: every task held by exactly one of them.
+    assert set(holders) == set(tasks) and set(holders.values()) <= {"/planner_1", "/planner_2"}
+    # No state the env_server ever published held two pipes closer than the gap.
+    for state in states:
+        gap, pair = closest_wall_gap(pipes_from_msg(state))
+        assert gap >= GAP_MM - TOLERANCE_MM, f"version {state.version}: {pair} {gap:.2f} mm apart"
+    # The layout is valid by the exact check, judged here on the env_server's final state.
+    assert all(r.success for r in routes.values()), {t: r.message for t, r in routes.items()}
+    mirror = EnvironmentMirror(EngineEnvironment.from_scene(scene))
+    mirror.sync(obstacles_from_msg(final), int(final.version), pipes_from_msg(final))
+    for task in scene.tasks:
+        registered = mirror.environment.pipe(pipe_id(task.id)).centerline
+        assert np.allclose(registered, curve_of(routes[task.id]).sample_by_arc_length(CENTRELINE_STEP_MM), atol=1e-6)
+        verdict = check_route(mirror.environment, task, curve_of(routes[task.id]))
+        assert verdict.valid, f"{task.id}: {verdict.describe()}"
+
+
+def test_layout_queue_hands_each_task_to_one_planner():
+    from slpr_env_server.layout_queue import LayoutQueue as Queue
+
+    queue = Queue(["a", "b", "c"])
+    assert queue.claim("/p1", ["c", "a", "b"]).task_id == "c"
+    assert queue.claim("/p2", ["c", "a", "b"]).task_id == "a"
+    taken = queue.claim("/p2", ["c", "a", "b"], take=["c"])
+    assert taken.taken == ["c"] and taken.task_id == "" and queue.holder("c") == "/p2"
+    last = queue.claim("/p1", ["c", "a", "b"])
+    assert last.task_id == "b" and last.remaining == 0
+    assert queue.claim("/p1", ["c", "a", "b"]).task_id == ""
+    refused = queue.claim("/p1", ["nope"])
+    assert refused.task_id == "" and "nope" in refused.message
+
+
+def test_a_pipe_closer_than_the_gap_clashes():
+    from slpr_env_server.pipes import RoutedPipe, clashing_pipes
+
+    line = np.array([[375.0, 0.0, 20.0], [375.0, 0.0, 380.0]])
+    registered = RoutedPipe("pipe:a", line, 19.0)
+    apart = RoutedPipe("pipe:b", line + [0.0, 19.0 + GAP_MM, 0.0], 19.0)
+    close = RoutedPipe("pipe:c", line + [0.0, 19.0 + GAP_MM - 0.5, 0.0], 19.0)
+    assert clashing_pipes(apart, [registered], GAP_MM) == []
+    [clash] = clashing_pipes(close, [registered, close], GAP_MM)
+    assert clash.pipe_id == "pipe:a" and abs(clash.clearance - (GAP_MM - 0.5)) < 1e-6
