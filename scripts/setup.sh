@@ -43,8 +43,8 @@ fi
 if grep -qsxF "CMAKE_INSTALL_PREFIX:PATH=$VENV" ros_ws/build/slpr_msgs/CMakeCache.txt; then
   rm -rf ros_ws/build/slpr_msgs ros_ws/build/slpr_msgs.log
 fi
-msgs_hash=$(cat src/slpr_msgs/CMakeLists.txt src/slpr_msgs/package.xml src/slpr_msgs/msg/* src/slpr_msgs/action/* | sha256sum | cut -c1-16)
-if ! stamp_ok slpr_msgs "$msgs_hash" || ! "$PY" -c 'import slpr_msgs.msg' 2>/dev/null; then
+msgs_hash=$(cat src/slpr_msgs/CMakeLists.txt src/slpr_msgs/package.xml src/slpr_msgs/msg/* src/slpr_msgs/action/* src/slpr_msgs/srv/* | sha256sum | cut -c1-16)
+if ! stamp_ok slpr_msgs "$msgs_hash" || ! "$PY" -c 'import slpr_msgs.msg, slpr_msgs.srv' 2>/dev/null; then
   say "building slpr_msgs (rosidl) into .venv/"
   build=$VENV/.slpr-build/slpr_msgs
   rm -rf "$build"; mkdir -p "$build"
