@@ -47,13 +47,15 @@ ppo:
   torch_threads: 1        # on 2 cores one thread per training run is as fast as two
 polish:                   # beyond the paper: shorten the chosen route, exact check as final gate
   enabled: true
-  max_evaluations: 3000
+  budget_ms: 300.0        # wall time of the search (shortening, then dropping points); the exact
+                          # check of the result comes on top (benchmarks/bench_polish.py)
+  max_evaluations: 3000   # route shapes the shortening may evaluate (batched)
   violation_penalty_mm: 1000.0
   bend_penalty: 200.0     # mm of length per mm of bend excess: the bend-radius rule as a penalty (gate: validity)
   bend_margin: 1.05       # the penalty aims 5% above the rule (its samples see a peak less sharply)
-  drop_points: true       # then drop free control points while the route stays valid (exact
-                          # check) and within drop_tolerance of its length: fewer bends to make
-                          # (manufacturability). Measured on pipe-1: 11 -> 2 points, 3% shorter.
+  drop_points: true       # then drop free control points while the route stays within
+                          # drop_tolerance of its length, no worse on the table or the bend rule:
+                          # fewer bends to make (manufacturability)
   drop_tolerance: 0.02    # relative length increase allowed per dropped point
   drop_tries: 3           # removals tried per round, cheapest first
-  drop_evaluations: 1500  # Powell's budget per tried removal that is not valid as is
+  drop_evaluations: 1500  # route shapes per tried removal that is not short enough as is

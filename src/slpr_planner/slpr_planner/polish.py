@@ -1,46 +1,82 @@
 """Route polishing (beyond the paper), shared by every method that places NURBS control points.
 
-A searched route (RL, B-spline RRT*, QPSO, an OMPL path's fit) is not locally shortest, and its
-bends may be tighter than the tube can take. Polishing is a constrained optimisation over the
-free control points and weights: minimize length + penalty x (table violation samples) +
-penalty x (bend excess, `rewards.bend_excess`: the arc where curvature exceeds 1 / the
-bend-radius rule, weighted by how far) with Powell's derivative-free method: the table potential is piecewise
-constant, so gradients through it carry no information, and the few dozen variables of a route
-(4 per free point) suit Powell. Each evaluation samples the closed curve with the precomputed
-segment bases of ``batched_env`` (no scipy BSpline per call). `validity.check_route` (through
-``evaluation.judged_route``) is the gate: a polished route it rejects is pulled back towards
-the start (halfway, then a quarter); a valid route beats an invalid one, then the shorter wins,
-so a route that broke only the bend rule comes out valid when any tried shape is.
+A searched route (RL, B-spline RRT*, QPSO, an OMPL path's fit, the best of an engine policy's
+rollouts) is not locally shortest, and its bends may be tighter than the tube can take.
+Polishing minimizes, over the free control points and log weights,
 
-Then free control points are dropped one at a time (cheapest removal first) while the route stays
-valid by the exact check and within ``drop_tolerance`` of its length: the RL route has one control
-point per step (11 on a 1.6 m route with 100 mm steps), far more than the shape needs, and every
-control point is a bend to make (manufacturability). On pipe-1 of the default scene: 11 -> 2
-points and 3% shorter than polishing alone.
+    length + violation_penalty x (table violation samples) + bend_penalty x (bend excess)
+
+(bend excess: `rewards.bend_excess`, the arc where curvature passes 1 / (bend_margin x the
+bend-radius rule), weighted by how far; rounded at the kink). `RouteBatch` evaluates it for a
+whole batch of candidate shapes at once: the curves by the precomputed segment bases of
+``batched_env``, one table lookup for every sample of every shape, and the analytic gradient of
+length and bend excess through the rational basis. The table term is piecewise constant, so no
+gradient sees it. It acts as a wall instead: `_descend` takes L-BFGS directions, tries a dozen
+step lengths along each in one batch and keeps the best by the whole objective, so a step into
+a repulsive zone is never taken; the zone's outward direction, probed in the table at the
+samples of the step that went in, gives the wall's normal, and the next directions slide along
+it (gradient projection), as Powell's coordinate line searches did before (10 000 serial
+evaluations, 4 s of a 20 s route of a 1.7 m pipe). The same push lets a start that breaks the
+table (a shaping start) leave the zones.
+
+Then free control points are dropped one at a time (every removal costed in one batch, the
+cheapest re-polished) while the route stays within ``drop_tolerance`` of the length before the
+removal, with no more table violations and no more bend excess past the rule itself: the RL
+route has one control point per step (11 on a 1.6 m route with 100 mm steps), far more than the
+shape needs, and every control point is a bend to make (manufacturability).
+
+`validity.check_route` (through ``evaluation.judged_route``) is the gate, and at tens of ms per
+route the dearest part, so only the end result is judged; when it fails, the route before the
+last removal, and so on back to the first polished shape and that shape pulled back halfway and a
+quarter of the way towards the start; then the start itself. A valid route beats an invalid one,
+then the shorter wins, so a route that broke only the bend rule comes out valid when any judged
+shape is. ``budget_ms`` bounds the search (shortening, then dropping); the gate comes on top:
+one exact check when the end result is valid, at most ``_LATE_CHECKS`` plus the start's after
+the budget when it is not.
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import minimize
 
 from slpr_planner.evaluation import judged_route
 from slpr_planner.ports import PORT_POINTS, STUB_POINTS, port_control_points, route_curve
-from slpr_planner.rl import rewards
 from slpr_planner.rl.batched_env import segment_basis
 from slpr_planner.rl.config import EnvConfig, PolishConfig
 from slpr_planner.route import Route
 
 _SAMPLES_PER_SEGMENT = 32
-_ONE = np.zeros(1, dtype=np.int64)  # one curve, owned by episode 0 of rewards.bend_excess
 _POSITION_UNIT_MM = 100.0  # optimizer variables are positions / 100 mm and log weights
+_STEPS = 2.0 ** -np.arange(-1, 11)  # line-search step lengths, relative to the L-BFGS step
+_FIRST_STEP = 0.2  # largest displacement (variable units, 20 mm) of a steepest-descent step
+_MAX_STEP = 1.0  # and of an L-BFGS step (100 mm): a poor curvature model can ask for metres
+_MEMORY = 8  # L-BFGS correction pairs
+_WALLS = 4  # wall normals the descent slides along at once
+_STALLS = 3  # line searches in a row without progress before the compass search
+_COMPASS_STEPS = (0.08, 0.02, 0.005)  # compass search mesh sizes (8 mm, 2 mm, 0.5 mm)
+_LATE_CHECKS = 3  # exact checks the gate may make after the budget (the first is one of them)
+_SEARCH_SHARE = 0.7  # of budget_ms for the shortening; the point dropping gets the rest
+_TINY = 1e-9
+_ROUNDING = 0.02  # of kappa R - 1: where the bend penalty turns from quadratic to linear
+# `_outward`: the 26 grid directions, probed at growing radii
+_PROBE_DIRECTIONS = np.array([d for d in np.ndindex(3, 3, 3) if d != (1, 1, 1)], float) - 1.0
+_PROBE_DIRECTIONS /= np.linalg.norm(_PROBE_DIRECTIONS, axis=1, keepdims=True)
+_PROBE_RADII_MM = (4.0, 8.0, 16.0, 32.0)
+_PUSHED_SAMPLES = 256  # violating samples probed per batch at most
+# `_violated_near`: three probes on a triangle in the (rho, z) plane; any direction there is
+# within 60 degrees of one, so one probe lies at least the margin deeper than the sample
+_BOUNDARY_MARGIN_MM = 0.25
+_PROBE_ANGLES = np.radians([90.0, 210.0, 330.0])
+_AXIAL = np.array([0.0, 0.0, 1.0])
 
 
 @dataclass
 class PolishResult:
     """route: the judged polished route (the raw one if polishing did not help);
-    raw_length_mm: the length before polishing; improved: whether the polished route is used."""
+    raw_length_mm: the length before polishing; improved: whether the polished route is used;
+    evaluations: route shapes the objective evaluated."""
 
     route: Route
     free_points: np.ndarray
@@ -50,32 +86,384 @@ class PolishResult:
     evaluations: int
 
 
-class ClosedRouteSampler:
-    """Fast length and Delta l samples of closed routes with a fixed number of control points."""
+@dataclass
+class Evaluation:
+    """The objective of a batch of B shapes: value = length + penalties (B,); length mm (B,),
+    violations: table violation samples (B,), excess: bend excess mm (B,) past the aimed radius
+    (bend_margin x the rule), rule_excess: past the rule itself; gradient (B, 4k) of length +
+    bend penalty + the wall push in the optimizer's variables, or None; wall_gradient (B, 4k):
+    the wall push alone (`RouteBatch._violations`), or None."""
 
-    def __init__(self, n_points: int, sample_mm: float) -> None:
-        segments = n_points - 3
-        self.basis = np.stack([segment_basis(min(j, 3), min(n_points - 4 - j, 3),
-                                             _SAMPLES_PER_SEGMENT) for j in range(segments)])
-        self.index = np.arange(segments)[:, None] + np.arange(4)  # (S, 4)
-        self.sample_mm = sample_mm
+    value: np.ndarray
+    length: np.ndarray
+    violations: np.ndarray
+    excess: np.ndarray
+    rule_excess: np.ndarray
+    gradient: np.ndarray | None
+    wall_gradient: np.ndarray | None
 
-    def dense(self, points: np.ndarray, weights: np.ndarray) -> np.ndarray:
-        """Dense curve points (S * K, 3) of the closed route over points (n, 3), weights (n,)."""
-        bw = self.basis * weights[self.index][:, None, :]
-        return (np.matmul(bw, points[self.index]) / bw.sum(axis=2, keepdims=True)).reshape(-1, 3)
 
-    def length_and_samples(self, points: np.ndarray, weights: np.ndarray
-                           ) -> tuple[float, np.ndarray, np.ndarray]:
-        """Chord-length arc length (mm), samples every <= Delta l (both ends included) and the
-        dense curve points they come from."""
-        dense = self.dense(points, weights)
-        cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
-        total = cum[-1]
-        count = max(int(np.ceil(total / self.sample_mm - 1e-9)), 1)
-        s = np.linspace(0.0, total, count + 1)
-        samples = np.column_stack([np.interp(s, cum, dense[:, k]) for k in range(3)])
-        return float(total), samples, dense
+class RouteBatch:
+    """The polish objective of closed routes with k free points, for many shapes at once.
+
+    A shape is x = [free points / 100 mm (3k), log weights (k)]; the port stubs are fixed.
+    """
+
+    def __init__(self, table, stubs: tuple[np.ndarray, np.ndarray], k: int, sample_mm: float,
+                 rule_radius_mm: float, config: PolishConfig, log_w_range: tuple[float, float]) -> None:
+        self.table, self.k, self.sample_mm, self.rule_radius_mm = table, k, sample_mm, rule_radius_mm
+        # aim a little above the rule: the penalty's dense samples see a bend's peak less sharply
+        # than the validity check's 1 mm samples do
+        self.radius_mm = config.bend_margin * rule_radius_mm
+        self.config, self.log_w_range = config, log_w_range
+        n = k + PORT_POINTS
+        self.segments = n - 3
+        self.basis = np.stack([segment_basis(min(j, 3), min(n - 4 - j, 3), _SAMPLES_PER_SEGMENT)
+                               for j in range(self.segments)])  # (S, K, 4)
+        self.index = np.arange(self.segments)[:, None] + np.arange(4)  # (S, 4)
+        # a segment's first sample is the previous one's last: keep it once, so every chord has
+        # length and every inner sample sees its bend
+        flat = np.arange(self.segments * _SAMPLES_PER_SEGMENT).reshape(self.segments, -1)
+        self.keep = np.concatenate([flat[0], flat[1:, 1:].ravel()])
+        self.points = np.vstack([stubs[0], np.zeros((k, 3)), stubs[1]])
+        self.free = slice(STUB_POINTS, STUB_POINTS + k)
+
+    def pack(self, points: np.ndarray, weights: np.ndarray) -> np.ndarray:
+        return np.concatenate([np.reshape(points, -1) / _POSITION_UNIT_MM, np.log(weights)])
+
+    def unpack(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Free points (..., k, 3) mm and weights (..., k) of shapes x (..., 4k)."""
+        k = self.k
+        points = x[..., :3 * k].reshape(*x.shape[:-1], k, 3) * _POSITION_UNIT_MM
+        return points, np.exp(np.clip(x[..., 3 * k:], *self.log_w_range))
+
+    def evaluate(self, x: np.ndarray, gradient: bool = False) -> Evaluation:
+        """The objective of shapes x (B, 4k), with the gradient when asked."""
+        b = len(x)
+        free_points, free_weights = self.unpack(x)
+        points = np.repeat(self.points[None], b, axis=0)
+        points[:, self.free] = free_points
+        weights = np.ones((b, self.k + PORT_POINTS))
+        weights[:, self.free] = free_weights
+        control = points[:, self.index]  # (B, S, 4, 3)
+        nw = self.basis[None] * weights[:, self.index][:, :, None, :]  # (B, S, K, 4)
+        denominator = nw.sum(axis=3)  # (B, S, K)
+        rational = nw / denominator[..., None]
+        full = np.einsum("bskm,bsmc->bskc", rational, control)  # (B, S, K, 3)
+        dense = full.reshape(b, -1, 3)[:, self.keep]
+        chords = np.diff(dense, axis=1)
+        chord_length = _norm(chords)
+        length = chord_length.sum(axis=1)
+        excess, rule_excess, excess_grad = self._bend_excess(chords, chord_length, gradient)
+        violations, wall = self._violations(dense, chord_length, length, gradient)
+        config = self.config
+        value = length + config.violation_penalty_mm * violations + config.bend_penalty * excess
+        grad = wall_grad = None
+        if gradient:
+            def pull_back(dense_grad):
+                return self._pull_back(dense_grad, full, control, denominator, rational, free_weights)
+
+            tangent = chords / np.maximum(chord_length, _TINY)[..., None]
+            dense_grad = config.bend_penalty * excess_grad
+            dense_grad[:, :-1] -= tangent
+            dense_grad[:, 1:] += tangent
+            wall_grad = pull_back(wall) if violations.any() else np.zeros_like(x)
+            grad = pull_back(dense_grad) + wall_grad
+        return Evaluation(value, length, violations, excess, rule_excess, grad, wall_grad)
+
+    def _violations(self, dense: np.ndarray, chord_length: np.ndarray, length: np.ndarray,
+                    gradient: bool) -> tuple[np.ndarray, np.ndarray | None]:
+        """Table violations (`_violated_near`) of each curve's samples at arc length 0, Delta l,
+        2 Delta l, ... and its end, (B,), and, when gradient, the wall push by the dense points
+        (B, M, 3): each violating sample pulled out of the zone (`_outward`) with
+        ``violation_penalty_mm`` per sample spacing. The count has no gradient; the push is
+        what lets a step leave a zone, and its direction what lets the descent slide along one.
+        (Samples a fixed Delta l apart, not L / ceil(L / Delta l) as the evaluation's: a shorter
+        curve then moves its samples a little, not all of them at once whenever ceil steps,
+        which stopped the descent at lengths of whole multiples of Delta l.)"""
+        b, m = dense.shape[:2]
+        intervals = np.maximum(np.ceil(length / self.sample_mm - 1e-9), 1).astype(np.int64)
+        steps = np.arange(intervals.max() + 1)
+        wanted = steps[None] <= intervals[:, None]  # (B, C + 1)
+        s = np.minimum(steps[None] * self.sample_mm, length[:, None])
+        cum = np.concatenate([np.zeros((b, 1)), np.cumsum(chord_length, axis=1)], axis=1)
+        # one searchsorted over every curve: shift each curve's arc lengths past the previous one's
+        offset = (np.arange(b) * (length.max() + 1.0))[:, None]
+        at = np.searchsorted((cum + offset).ravel(), (s + offset).ravel(), side="right") - 1
+        at = np.clip(at.reshape(b, -1) - np.arange(b)[:, None] * m, 0, m - 2)
+        start = np.take_along_axis(cum, at, axis=1)
+        span = np.take_along_axis(chord_length, at, axis=1)
+        t = np.clip((s - start) / np.maximum(span, _TINY), 0.0, 1.0)[..., None]
+        curve = np.arange(b)[:, None]
+        samples = dense[curve, at] * (1.0 - t) + dense[curve, at + 1] * t
+        violated = _violated_near(self.table, samples[wanted])
+        rows, where = (index[violated] for index in np.nonzero(wanted))
+        counts = np.bincount(rows, minlength=b).astype(float)
+        if not gradient:
+            return counts, None
+        wall = np.zeros_like(dense)
+        if not len(rows):
+            return counts, wall
+        # a shape deep in the zones (a far line-search step) has thousands: probe a spread of them
+        spread = np.linspace(0, len(rows) - 1, min(len(rows), _PUSHED_SAMPLES)).astype(np.int64)
+        rows, where = rows[spread], where[spread]
+        push = -self.config.violation_penalty_mm / self.sample_mm * counts.sum() / len(rows) * _outward(
+            self.table, samples[rows, where])
+        chord, share = at[rows, where], t[rows, where]
+        np.add.at(wall, (rows, chord), (1.0 - share) * push)
+        np.add.at(wall, (rows, chord + 1), share * push)
+        return counts, wall
+
+    def _bend_excess(self, chords: np.ndarray, chord_length: np.ndarray, gradient: bool
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Bend excess of each curve (B,) mm past the aimed radius (rounded) and past the rule
+        (`rewards.bend_excess`), and the gradient of the first by the dense points (from the
+        chords (B, M - 1, 3)).
+
+        kappa = 2 |a x b| / (|a| |b| |a + b|) at each inner point (a, b: the chords beside it),
+        excess = sum h(max(kappa R - 1, 0)) (|a| + |b|) / 2, h quadratic below _ROUNDING and
+        the identity (less _ROUNDING / 2) above it.
+        """
+        a, b = chords[:, :-1], chords[:, 1:]
+        la, lb = chord_length[:, :-1], chord_length[:, 1:]
+        c = a + b
+        normal = _cross(a, b)
+        lc, ln = _norm(c), _norm(normal)
+        kappa = 2.0 * ln / np.maximum(la * lb * lc, 1e-12)
+        arc = 0.5 * (la + lb)
+        over = np.maximum(kappa * self.radius_mm - 1.0, 0.0)
+        # rounded at the kink (Huber): a descent does not zig-zag about the aimed radius
+        slope = np.minimum(over / _ROUNDING, 1.0)
+        rounded = np.where(over < _ROUNDING, 0.5 * over * slope, over - 0.5 * _ROUNDING)
+        excess = (rounded * arc).sum(axis=1)
+        rule_excess = (np.maximum(kappa * self.rule_radius_mm - 1.0, 0.0) * arc).sum(axis=1)
+        if not gradient:
+            return excess, rule_excess, None
+        # only where the bend is too sharp (kappa > 0 there, so no length below is 0)
+        sharp = np.nonzero(over > 0)
+        a, b, c, normal = a[sharp], b[sharp], c[sharp], normal[sharp]
+        la, lb, lc, ln = (v[sharp][:, None] for v in (la, lb, lc, ln))
+        kappa, arc, rounded, slope = (v[sharp][:, None] for v in (kappa, arc, rounded, slope))
+        n_hat = normal / ln
+        # d kappa = kappa (d|a x b| / |a x b| - d|a| / |a| - d|b| / |b| - d|a + b| / |a + b|)
+        c_term = c / lc ** 2
+        dk_da = kappa * (_cross(b, n_hat) / ln - a / la ** 2 - c_term)
+        dk_db = kappa * (_cross(n_hat, a) / ln - b / lb ** 2 - c_term)
+        scale = self.radius_mm * arc * slope
+        d_a = scale * dk_da + 0.5 * rounded * a / la
+        d_b = scale * dk_db + 0.5 * rounded * b / lb
+        grad = np.zeros((len(chords), chords.shape[1] + 1, 3))
+        rows, inner = sharp
+        np.add.at(grad, (rows, inner), -d_a)
+        np.add.at(grad, (rows, inner + 1), d_a - d_b)
+        np.add.at(grad, (rows, inner + 2), d_b)
+        return excess, rule_excess, grad
+
+    def _pull_back(self, dense_grad: np.ndarray, full: np.ndarray, control: np.ndarray,
+                   denominator: np.ndarray, rational: np.ndarray, free_weights: np.ndarray
+                   ) -> np.ndarray:
+        """Gradient by the optimizer's variables (B, 4k) from the gradient by the dense points.
+
+        A dense point is C = sum_j R_j P_j with R_j = N_j w_j / sum N w, so dC/dP_j = R_j and
+        dC/dw_j = N_j (P_j - C) / sum N w.
+        """
+        b = len(dense_grad)
+        g_full = np.zeros((b, self.segments * _SAMPLES_PER_SEGMENT, 3))
+        g_full[:, self.keep] = dense_grad
+        g_full = g_full.reshape(full.shape)
+        by_point = np.einsum("bskm,bskc->bsmc", rational, g_full)  # (B, S, 4, 3)
+        along = np.einsum("bsmc,bskc->bskm", control, g_full) - np.einsum(
+            "bskc,bskc->bsk", full, g_full)[..., None]
+        by_weight = np.einsum("skm,bskm->bsm", self.basis, along / denominator[..., None])
+        n = self.k + PORT_POINTS
+        g_points, g_weights = np.zeros((b, n, 3)), np.zeros((b, n))
+        for m in range(4):  # control point s + m of segment s
+            g_points[:, m:m + self.segments] += by_point[:, :, m]
+            g_weights[:, m:m + self.segments] += by_weight[:, :, m]
+        log_w = np.log(free_weights)
+        inside = (log_w > self.log_w_range[0]) & (log_w < self.log_w_range[1])
+        return np.concatenate([g_points[:, self.free].reshape(b, -1) * _POSITION_UNIT_MM,
+                               g_weights[:, self.free] * free_weights * inside], axis=1)
+
+
+def _violated_near(table, points: np.ndarray) -> np.ndarray:
+    """(N,) bool: the table calls a point within _BOUNDARY_MARGIN_MM of points (N, 3), in some
+    direction of their (rho, z) plane, a violation (probes 2 x the margin away).
+
+    The table is exact at a point for the casing, nacelle and ends; the curve between two samples
+    can bulge past one by up to kappa Delta l^2 / 8 (0.1 mm for a 38 mm bend between 5 mm
+    samples), and the shortest route hugs them, so the exact check would find it there."""
+    rho = np.hypot(points[:, 0], points[:, 1])
+    radial = np.column_stack([points[:, :2] / np.maximum(rho, _TINY)[:, None], np.zeros(len(points))])
+    probes = [points + 2.0 * _BOUNDARY_MARGIN_MM * (np.cos(a) * radial + np.sin(a) * _AXIAL)
+              for a in _PROBE_ANGLES]
+    return table.violations(np.concatenate(probes)).reshape(len(_PROBE_ANGLES), -1).any(axis=0)
+
+
+def _outward(table, points: np.ndarray) -> np.ndarray:
+    """Unit directions (V, 3) out of the table's repulsive zones at points (V, 3) inside them:
+    the mean of the 26 grid directions free at the smallest probe radius where any is free
+    (0 where none is within 32 mm)."""
+    probes = (points[:, None, None] + np.multiply.outer(np.array(_PROBE_RADII_MM), _PROBE_DIRECTIONS)[None])
+    free = ~table.violations(probes.reshape(-1, 3)).reshape(probes.shape[:3])  # (V, R, 26)
+    nearest = np.argmax(free.any(axis=2), axis=1)  # first radius with a free probe (0 if none)
+    chosen = free[np.arange(len(points)), nearest]  # (V, 26)
+    direction = chosen.astype(float) @ _PROBE_DIRECTIONS
+    return direction / np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), _TINY)
+
+
+def _norm(v: np.ndarray) -> np.ndarray:
+    return np.sqrt(np.einsum("...c,...c->...", v, v))
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b over the last axis (np.cross's generality costs more than the arithmetic here)."""
+    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+
+
+class _Clock:
+    """The polish's deadline and its count of evaluated shapes."""
+
+    def __init__(self, budget_ms: float) -> None:
+        self.started = time.perf_counter()
+        self.budget_s = budget_ms / 1000.0
+        self.evaluations = 0
+
+    def at(self, share: float) -> float:
+        """The time (perf_counter s) when this share of the budget is spent."""
+        return self.started + share * self.budget_s
+
+    def evaluate(self, batch: RouteBatch, x: np.ndarray, gradient: bool = False) -> Evaluation:
+        self.evaluations += len(x)
+        return batch.evaluate(x, gradient)
+
+
+def _descend(batch: RouteBatch, clock: _Clock, x0: np.ndarray, deadline: float,
+             max_evaluations: int) -> tuple[np.ndarray, float]:
+    """Minimize the objective from x0 until it stops improving, deadline (perf_counter s) or
+    max_evaluations shapes. -> (x, value).
+
+    L-BFGS on the smooth part, each direction tried at a dozen step lengths in one batch and
+    judged by the whole objective. Where a longer step ran into a repulsive zone, the zone's
+    wall normal in the variables (the wall push's gradient there) joins a small set of walls,
+    and the next directions are projected along them (gradient projection): the route slides
+    along an obstacle instead of stopping at it. Where that stalls too, a batched compass
+    search moves single coordinates."""
+    start = clock.evaluations
+    here = clock.evaluate(batch, x0[None], gradient=True)
+    x, value, grad, violations = x0, float(here.value[0]), here.gradient[0], here.violations[0]
+    pairs: list[tuple[np.ndarray, np.ndarray]] = []
+    walls = np.zeros((0, len(x0)))  # orthonormal rows: directions into the walls met
+    mesh, stalls = 0, 0
+
+    def spent() -> bool:
+        return time.perf_counter() > deadline or clock.evaluations - start >= max_evaluations
+
+    while not spent():
+        direction = _along(-_two_loop(grad, pairs), walls)
+        if direction @ grad >= 0.0:
+            pairs, direction = [], _along(-grad, walls)
+        if direction @ grad < 0.0 and stalls < _STALLS:
+            scale = min(1.0, _MAX_STEP / max(np.abs(direction).max(), _TINY)) if pairs else \
+                _FIRST_STEP / max(np.abs(direction).max(), _TINY)
+            shapes = x + (scale * _STEPS)[:, None] * direction
+            trial = clock.evaluate(batch, shapes)
+            best = int(np.argmin(trial.value))
+            hit = np.nonzero(trial.violations[:best] > violations)[0]
+            if len(hit):  # the shortest step into a zone: its wall
+                wall = clock.evaluate(batch, shapes[hit[-1]][None], gradient=True).wall_gradient[0]
+                walls = _orthonormal(np.vstack([walls[-(_WALLS - 1):], wall]))
+            if trial.value[best] < value - 1e-6:
+                step = shapes[best] - x
+                there = clock.evaluate(batch, shapes[best][None], gradient=True)
+                change = there.gradient[0] - grad
+                if step @ change > _TINY:
+                    pairs = [*pairs[-(_MEMORY - 1):], (step, change)]
+                x, value, grad = shapes[best], float(there.value[0]), there.gradient[0]
+                violations, mesh, stalls = there.violations[0], 0, 0
+                continue
+            stalls += 1
+            if pairs or len(hit):  # a stale curvature model, or a new wall: try again
+                pairs = []
+                continue
+        # single coordinates, both signs, at a shrinking mesh
+        moved = False
+        while mesh < len(_COMPASS_STEPS) and not moved and not spent():
+            moves = np.concatenate([np.eye(len(x)), -np.eye(len(x))]) * _COMPASS_STEPS[mesh]
+            compass = clock.evaluate(batch, x + moves)
+            better = compass.value < value - 1e-6
+            if better.any():
+                # every improving move together often gains more than the best one alone
+                tries = np.stack([x + moves[int(np.argmin(compass.value))], x + moves[better].sum(axis=0)])
+                chosen = clock.evaluate(batch, tries, gradient=True)
+                pick = int(np.argmin(chosen.value))
+                x, value, grad = tries[pick], float(chosen.value[pick]), chosen.gradient[pick]
+                violations, moved, stalls = chosen.violations[pick], True, 0
+                pairs, walls = [], walls[:0]
+            else:
+                mesh += 1
+        if not moved:
+            break
+    return x, value
+
+
+def _along(direction: np.ndarray, walls: np.ndarray) -> np.ndarray:
+    """direction without its components into the walls (orthonormal rows) it points into."""
+    into = walls @ direction
+    return direction - np.maximum(into, 0.0) @ walls
+
+
+def _orthonormal(rows: np.ndarray) -> np.ndarray:
+    """An orthonormal basis (rows) of the span of rows, dropping (near) dependent ones."""
+    q, r = np.linalg.qr(rows.T)
+    return q.T[np.abs(np.diag(r)) > 1e-9 * max(np.abs(r).max(), _TINY)]
+
+
+def _two_loop(grad: np.ndarray, pairs: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    """The L-BFGS inverse-Hessian estimate times grad (Nocedal & Wright, Algorithm 7.4)."""
+    q = grad.copy()
+    alphas = []
+    for s, y in reversed(pairs):
+        alpha = (s @ q) / (y @ s)
+        q -= alpha * y
+        alphas.append(alpha)
+    if pairs:
+        s, y = pairs[-1]
+        q *= (s @ y) / (y @ y)
+    for (s, y), alpha in zip(pairs, reversed(alphas)):
+        q += (alpha - (y @ q) / (y @ s)) * s
+    return q
+
+
+class _Polisher:
+    """What one polish needs: the task's table, stubs and rules, and a RouteBatch per k."""
+
+    def __init__(self, environment, task, config: PolishConfig, env_config: EnvConfig,
+                 method: str) -> None:
+        self.environment, self.task, self.config, self.env_config = environment, task, config, env_config
+        self.method = method
+        rules = environment.manufacturing(task)
+        self.rule_radius_mm = rules.min_bend_radius_mm
+        self.straight_mm = rules.port_straight_mm
+        self.stubs = port_control_points(task, self.straight_mm)
+        self.table = environment.table(task.diameter)
+        self.log_w_range = tuple(np.log(env_config.weight_range))
+        self._batches: dict[int, RouteBatch] = {}
+
+    def batch(self, k: int) -> RouteBatch:
+        if k not in self._batches:
+            self._batches[k] = RouteBatch(self.table, self.stubs, k, self.env_config.sample_mm,
+                                          self.rule_radius_mm, self.config, self.log_w_range)
+        return self._batches[k]
+
+    def curve(self, points: np.ndarray, weights: np.ndarray):
+        return route_curve(self.task, points, weights, straight_mm=self.straight_mm)
+
+    def judge(self, points: np.ndarray, weights: np.ndarray, raw_length: float | None) -> Route:
+        return judged_route(self.environment, self.task, self.curve(points, weights), self.method,
+                            free_control_points=len(points), raw_length=raw_length)
 
 
 def polish_route(environment, task, free_points: np.ndarray, free_weights: np.ndarray | None = None,
@@ -83,28 +471,99 @@ def polish_route(environment, task, free_points: np.ndarray, free_weights: np.nd
                  method: str = "slpr") -> PolishResult:
     """Shorten a route (free points (k, 3) mm, weights (k,), default 1) under the rules, making
     it valid where it broke only the bend rule, then drop free control points while it stays
-    valid (``config.drop_points``)."""
+    short (``config.drop_points``); the result is judged by the exact check and never worse
+    than the route given: valid first, then shorter."""
+    clock = _Clock(config.budget_ms)
     free_points = np.asarray(free_points, float).reshape(-1, 3)
     free_weights = np.ones(len(free_points)) if free_weights is None else np.asarray(free_weights, float)
-    shortener = _Shortener(environment, task, config, env_config, method)
-    raw = shortener.judge(free_points, free_weights, None)
-    raw_length = raw.metrics.length
-    raw.metrics.raw_length = raw_length
+    polisher = _Polisher(environment, task, config, env_config, method)
+    raw_length = polisher.curve(free_points, free_weights).length()
     if not config.enabled or len(free_points) == 0:
-        return PolishResult(raw, free_points, free_weights, raw_length, False, 0)
-    best = _shorten(shortener, raw, free_points, free_weights, raw_length, config.max_evaluations)
-    evaluations, dropped = best.evaluations, False
-    while config.drop_points and len(best.free_points) > 1:
-        fewer = _drop_one(shortener, best, raw_length, config)
-        if fewer is None:
+        raw = polisher.judge(free_points, free_weights, None)
+        raw.metrics.raw_length = raw.metrics.length
+        return PolishResult(raw, free_points, free_weights, raw.metrics.length, False, 0)
+    batch = polisher.batch(len(free_points))
+    x0 = batch.pack(free_points, free_weights)
+    start_value = float(clock.evaluate(batch, x0[None]).value[0])
+    x, value = _descend(batch, clock, x0, clock.at(_SEARCH_SHARE), config.max_evaluations)
+    # shapes for the gate, best first: (k, x); the ones after the first are its fallbacks
+    shapes = [(len(free_points), x0 + t * (x - x0)) for t in (0.25, 0.5, 1.0)] \
+        if value < start_value else []
+    if config.drop_points:
+        shapes += _drop_points(polisher, clock, x)
+    return _gate(polisher, clock, shapes[::-1], free_points, free_weights, raw_length)
+
+
+def _drop_points(polisher: _Polisher, clock: _Clock, x: np.ndarray) -> list[tuple[int, np.ndarray]]:
+    """Remove free control points one at a time from shape x: all removals costed in one batch,
+    the cheapest ``drop_tries`` re-polished; the first that is short enough (`_short_enough`)
+    wins. -> the shapes after each removal, in order (the last one polished once more)."""
+    config = polisher.config
+    k = len(x) // 4
+    deadline = clock.at(1.0)
+    shapes: list[tuple[int, np.ndarray]] = []
+    current = clock.evaluate(polisher.batch(k), x[None])
+    while k > 1 and time.perf_counter() < deadline:
+        keep = ~np.eye(k, dtype=bool)  # row i: every point but the i-th
+        points = np.broadcast_to(x[:3 * k].reshape(k, 3), (k, k, 3))[keep].reshape(k, -1)
+        log_w = np.broadcast_to(x[3 * k:], (k, k))[keep].reshape(k, -1)
+        fewer = np.concatenate([points, log_w], axis=1)  # (k, 4 (k - 1))
+        batch = polisher.batch(k - 1)
+        costs = clock.evaluate(batch, fewer)
+        found = None
+        for i in np.argsort(costs.value)[:config.drop_tries]:
+            if _short_enough(costs, int(i), current, config.drop_tolerance):
+                found = fewer[i]  # good as it is: the polish after the last removal shapes it
+                break
+            if time.perf_counter() >= deadline:
+                break
+            y, _ = _descend(batch, clock, fewer[i], deadline, config.drop_evaluations)
+            if _short_enough(there := clock.evaluate(batch, y[None]), 0, current, config.drop_tolerance):
+                found, costs = y, there
+                break
+        if found is None:
             break
-        best, dropped, evaluations = fewer, True, evaluations + fewer.evaluations
-    if dropped:  # a point dropped as is left the others where they were: polish once more
-        best = _shorten(shortener, best.route, best.free_points, best.free_weights, raw_length,
-                        config.max_evaluations)
-        evaluations += best.evaluations
-    best.evaluations = evaluations
-    best.improved = best.route is not raw
+        x, k = found, k - 1
+        current = clock.evaluate(batch, x[None])
+        shapes.append((k, x))
+    if shapes:  # a point dropped as it is left the others where they were: polish once more
+        k, x = shapes[-1]
+        shapes[-1] = (k, _descend(polisher.batch(k), clock, x, deadline, config.max_evaluations)[0])
+    return shapes
+
+
+def _short_enough(trial: Evaluation, i: int, current: Evaluation, tolerance: float) -> bool:
+    """Shape i of trial may replace the current one: within tolerance (relative) of its length,
+    no more table violations and no more bend excess past the rule itself (the aimed margin
+    is the optimizer's, the gate judges the rule)."""
+    return bool(trial.length[i] <= (1.0 + tolerance) * current.length[0]
+                and trial.violations[i] <= current.violations[0]
+                and trial.rule_excess[i] <= current.rule_excess[0] + 1e-6)
+
+
+def _gate(polisher: _Polisher, clock: _Clock, shapes: list[tuple[int, np.ndarray]],
+          free_points: np.ndarray, free_weights: np.ndarray, raw_length: float) -> PolishResult:
+    """Judge the shapes, best first, until one is valid and shorter than the start: while the
+    budget lasts, and ``_LATE_CHECKS`` of them after it; then the start itself unless a judged
+    shape is valid and shorter; the better by `_better` of everything judged."""
+    best: PolishResult | None = None  # nothing to judge: the start stands
+    late = 0
+    for k, x in shapes:
+        if time.perf_counter() > clock.at(1.0):
+            if late == _LATE_CHECKS:
+                break
+            late += 1
+        points, weights = polisher.batch(k).unpack(x)
+        route = polisher.judge(points, weights, raw_length)
+        if best is None or _better(route, best.route):
+            best = PolishResult(route, points, weights, raw_length, True, 0)
+        if route.success and route.metrics.length < raw_length:
+            break
+    if best is None or not (best.route.success and best.route.metrics.length < raw_length):
+        raw = polisher.judge(free_points, free_weights, raw_length)
+        if best is None or not _better(best.route, raw):
+            best = PolishResult(raw, free_points, free_weights, raw_length, False, 0)
+    best.evaluations = clock.evaluations
     return best
 
 
@@ -113,90 +572,3 @@ def _better(a: Route, b: Route) -> bool:
     if a.success != b.success:
         return a.success
     return a.metrics.length < b.metrics.length
-
-
-class _Shortener:
-    """Powell on length + table violation and bend penalties over free points and log weights."""
-
-    def __init__(self, environment, task, config: PolishConfig, env_config: EnvConfig,
-                 method: str) -> None:
-        self.environment, self.task, self.config, self.env_config = environment, task, config, env_config
-        self.method = method
-        # aim a little above the rule: the penalty's dense samples see a bend's peak less sharply
-        # than the validity check's 1 mm samples do
-        self._radius = np.array([config.bend_margin * environment.manufacturing(task).min_bend_radius_mm])
-        self.table = environment.table(task.diameter)
-        self.straight_mm = environment.manufacturing(task).port_straight_mm
-        self.start3, self.end3 = port_control_points(task, self.straight_mm)
-        w_min, w_max = env_config.weight_range
-        self.log_w_range = (np.log(w_min), np.log(w_max))
-        self._samplers: dict[int, ClosedRouteSampler] = {}
-
-    def unpack(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        k = len(x) // 4
-        return x[:3 * k].reshape(k, 3) * _POSITION_UNIT_MM, np.exp(np.clip(x[3 * k:], *self.log_w_range))
-
-    def pack(self, points: np.ndarray, weights: np.ndarray) -> np.ndarray:
-        return np.concatenate([points.ravel() / _POSITION_UNIT_MM, np.log(weights)])
-
-    def objective(self, x: np.ndarray) -> float:
-        points, weights = self.unpack(x)
-        k = len(points)
-        if k not in self._samplers:
-            self._samplers[k] = ClosedRouteSampler(k + PORT_POINTS, self.env_config.sample_mm)
-        length, samples, dense = self._samplers[k].length_and_samples(
-            np.vstack([self.start3, points, self.end3]), np.concatenate([np.ones(STUB_POINTS), weights, np.ones(STUB_POINTS)]))
-        return (length + self.config.violation_penalty_mm * np.count_nonzero(self.table.violations(samples))
-                - self.config.bend_penalty * rewards.bend_excess(dense[None], _ONE, 1, self._radius)[0])
-
-    def minimize(self, x0: np.ndarray, budget: int):
-        return minimize(self.objective, x0, method="Powell",
-                        options={"maxfev": budget, "xtol": 1e-3, "ftol": 1e-6})
-
-    def judge(self, points: np.ndarray, weights: np.ndarray, raw_length: float | None) -> Route:
-        return judged_route(self.environment, self.task,
-                            route_curve(self.task, points, weights, straight_mm=self.straight_mm),
-                            self.method, free_control_points=len(points), raw_length=raw_length)
-
-
-def _shorten(shortener: _Shortener, current: Route, points: np.ndarray, weights: np.ndarray,
-             raw_length: float, budget: int) -> PolishResult:
-    """Polish (points, weights) of the route current; keep current unless the polished route
-    (or one pulled back halfway or a quarter towards it) is better: valid first, then shorter."""
-    x0 = shortener.pack(points, weights)
-    start_value = shortener.objective(x0)
-    result = shortener.minimize(x0, budget)
-    if result.fun < start_value - 1e-6:
-        for t in (1.0, 0.5, 0.25):
-            p, w = shortener.unpack(x0 + t * (result.x - x0))
-            route = shortener.judge(p, w, raw_length)
-            if _better(route, current):
-                return PolishResult(route, p, w, raw_length, True, int(result.nfev))
-    return PolishResult(current, points, weights, raw_length, current.metrics.length < raw_length,
-                        int(result.nfev))
-
-
-def _drop_one(shortener: _Shortener, best: PolishResult, raw_length: float,
-              config: PolishConfig) -> PolishResult | None:
-    """Try removing one free control point (the ones whose removal costs least first) and
-    re-polishing; the first that passes the exact check within ``drop_tolerance`` of the current
-    length wins: the route without the point as it is, else re-polished (or pulled back towards
-    the route without the point). None if no point can go."""
-    points, weights = best.free_points, best.free_weights
-    keep = [np.delete(np.arange(len(points)), i) for i in range(len(points))]
-    costs = [shortener.objective(shortener.pack(points[k], weights[k])) for k in keep]
-    limit = best.route.metrics.length * (1.0 + config.drop_tolerance)
-    evaluations = len(keep)
-    for i in np.argsort(costs)[:config.drop_tries]:
-        x0 = shortener.pack(points[keep[i]], weights[keep[i]])
-        route = shortener.judge(*shortener.unpack(x0), raw_length)
-        if route.success and route.metrics.length <= limit:  # valid as is: polish at the end
-            return PolishResult(route, *shortener.unpack(x0), raw_length, True, evaluations)
-        result = shortener.minimize(x0, config.drop_evaluations)
-        evaluations += int(result.nfev)
-        for t in (1.0, 0.5, 0.25):  # pulled back towards the route without the point
-            p, w = shortener.unpack(x0 + t * (result.x - x0))
-            route = shortener.judge(p, w, raw_length)
-            if route.success and route.metrics.length <= limit:
-                return PolishResult(route, p, w, raw_length, True, evaluations)
-    return None

@@ -102,17 +102,25 @@ class PPOConfig:
 class PolishConfig:
     """Route polishing after training (beyond the paper): shorten the chosen route under the rules.
 
-    enabled: polish at all. max_evaluations: Powell's budget of route evaluations.
+    enabled: polish at all. budget_ms: wall time (ms) the shortening and the point dropping may
+      take; the exact check of the result comes on top (one check, 20-80 ms on 2 cores; a few
+      more only when it fails). 300 ms: lengths on par with the former Powell polish (1-5 s) on
+      the default scene (benchmarks/bench_polish.py), and room for an engine policy's answer in
+      about a second.
+    max_evaluations: route shapes the shortening may evaluate (the optimizer evaluates them in
+      batches: a line search is a dozen, a compass step eight per free point).
     violation_penalty_mm: length penalty per table violation sample (mm), far above any gain.
     bend_penalty: length penalty (mm) per mm of bend excess (``rewards.bend_excess``: arc where the
       curvature passes 1 / (bend_margin x the bend-radius rule), weighted by the excess ratio).
     drop_points: then remove free control points one at a time while the re-polished route stays
-      valid (exact check) and within drop_tolerance (relative) of the length before the removal:
-      fewer control points is fewer bends to make (manufacturability). drop_tries: removals tried
-      per round (cheapest first); drop_evaluations: Powell's budget per try.
+      within drop_tolerance (relative) of the length before the removal, with no more table
+      violations or bend excess past the rule: fewer control points is fewer bends to make
+      (manufacturability); the exact check judges the end result. drop_tries:
+      removals tried per round (cheapest first); drop_evaluations: shapes per tried removal.
     """
 
     enabled: bool = True
+    budget_ms: float = 300.0
     max_evaluations: int = 3000
     violation_penalty_mm: float = 1000.0
     bend_penalty: float = 200.0
@@ -248,6 +256,10 @@ def _validate(config: AgentConfig, source: str) -> None:
         (0 <= config.ppo.gae_lambda <= 1, "ppo.gae_lambda must be in [0, 1]"),
         (config.ppo.minibatches >= 1, "ppo.minibatches must be >= 1"),
         (config.ppo.actor_lr > 0 and config.ppo.critic_lr > 0, "ppo learning rates must be > 0"),
+        (config.polish.budget_ms > 0, "polish.budget_ms must be > 0"),
+        (config.polish.max_evaluations >= 1 and config.polish.drop_evaluations >= 1,
+         "polish.max_evaluations and polish.drop_evaluations must be >= 1"),
+        (config.polish.drop_tolerance >= 0, "polish.drop_tolerance must be >= 0"),
     ]
     for ok, reason in checks:
         if not ok:

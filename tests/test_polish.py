@@ -1,0 +1,102 @@
+"""Route polishing: the batched objective and its gradient, the validity gate, the time budget."""
+import time
+
+import numpy as np
+import pytest
+from slpr_env_server.environment import EngineEnvironment
+from slpr_env_server.scene import load_scene
+
+from slpr_planner import polish
+from slpr_planner.evaluation import judged_route
+from slpr_planner.polish import _Polisher, polish_route
+from slpr_planner.ports import route_curve
+from slpr_planner.rl.config import EnvConfig, PolishConfig
+
+
+@pytest.fixture(scope="module")
+def environment(repo):
+    return EngineEnvironment.from_scene(load_scene(repo / "configs/scenes/test-small.yaml"))
+
+
+@pytest.fixture(scope="module")
+def task(environment):
+    return environment.scene.task("around-block")
+
+
+def detour(k: int, side: float, rng: np.random.Generator) -> np.ndarray:
+    """k free points (mm) round the block of test-small beside it (x = side), jittered."""
+    z = np.linspace(90.0, 310.0, k)
+    points = np.column_stack([np.full(k, side), np.full(k, 355.0), z])
+    return points + rng.normal(0.0, 6.0, points.shape)
+
+
+def judge(environment, task, points, weights=None):
+    straight = environment.manufacturing(task).port_straight_mm
+    return judged_route(environment, task, route_curve(task, points, weights, straight_mm=straight),
+                        "test")
+
+
+def test_batched_objective_matches_each_shape_and_its_gradient(environment, task):
+    polisher = _Polisher(environment, task, PolishConfig(), EnvConfig(), "test")
+    batch = polisher.batch(5)
+    rng = np.random.default_rng(0)
+    shapes = np.stack([batch.pack(detour(5, side, rng), rng.uniform(0.7, 1.4, 5))
+                       for side in (95.0, -95.0, 0.0)])  # the last one runs through the block
+    together = batch.evaluate(shapes, gradient=True)
+    for i, x in enumerate(shapes):
+        alone = batch.evaluate(x[None])
+        assert alone.value[0] == pytest.approx(together.value[i])
+        curve = polisher.curve(*batch.unpack(x))
+        assert together.length[i] == pytest.approx(curve.length(), rel=1e-4)
+    assert together.violations[2] > 0 and not together.violations[:2].any()
+    # the smooth part's gradient (length + bend penalty) against central differences
+    x = shapes[0]
+    smooth = lambda xs: (lambda e: e.length + PolishConfig().bend_penalty * e.excess)(batch.evaluate(xs))
+    h, eye = 1e-6, np.eye(len(x))
+    numeric = (smooth(x + h * eye) - smooth(x - h * eye)) / (2 * h)
+    np.testing.assert_allclose(together.gradient[0], numeric, rtol=1e-4, atol=1e-3)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_polished_route_is_valid_and_no_longer_than_a_valid_start(environment, task, seed):
+    rng = np.random.default_rng(seed)
+    points = detour(6, 100.0 if seed % 2 else -100.0, rng)
+    start = judge(environment, task, points)
+    assert start.success, start.message
+    result = polish_route(environment, task, points, config=PolishConfig(budget_ms=200.0))
+    assert result.route.success, result.route.message
+    assert judge(environment, task, result.free_points, result.free_weights).success
+    assert result.route.metrics.length <= start.metrics.length + 1e-6
+    assert result.improved and len(result.free_points) < 6  # shorter, and fewer bends
+
+
+def test_the_gate_rejects_a_search_result_that_breaks_the_rules(environment, task, monkeypatch):
+    # a search that ends in the block every time: the exact check turns it down, and what comes
+    # back is valid (the start, or the search pulled back towards it far enough to clear the block)
+    def through_the_block(batch, clock, x0, deadline, max_evaluations):
+        points, weights = batch.unpack(x0)
+        points = points.copy()
+        points[:, 0] = 0.0
+        return batch.pack(points, weights), 0.0
+
+    monkeypatch.setattr(polish, "_descend", through_the_block)
+    points = detour(5, 100.0, np.random.default_rng(3))
+    result = polish_route(environment, task, points, config=PolishConfig(budget_ms=200.0))
+    assert result.route.success, result.route.message
+    assert np.all(result.free_points[:, 0] > 40.0)  # beside the block, not through it
+    assert judge(environment, task, result.free_points, result.free_weights).success
+
+
+def test_the_budget_bounds_the_polish(environment, task):
+    points = detour(12, -100.0, np.random.default_rng(4))  # many points: far from done in 200 ms
+    started = time.perf_counter()
+    result = polish_route(environment, task, points, config=PolishConfig(budget_ms=200.0))
+    assert time.perf_counter() - started < 2.0  # the budget, the gate's check, a loaded machine
+    assert result.route.success, result.route.message
+
+
+def test_polishing_off_judges_the_start_as_it_is(environment, task):
+    points = detour(4, 100.0, np.random.default_rng(5))
+    result = polish_route(environment, task, points, config=PolishConfig(enabled=False))
+    assert not result.improved and result.evaluations == 0
+    assert result.route.metrics.length == pytest.approx(judge(environment, task, points).metrics.length)
