@@ -55,6 +55,7 @@ _MAX_STEP = 1.0  # and of an L-BFGS step (100 mm): a poor curvature model can as
 _MEMORY = 8  # L-BFGS correction pairs
 _WALLS = 4  # wall normals the descent slides along at once
 _STALLS = 3  # line searches in a row without progress before the compass search
+_PATIENCE, _CONVERGED_MM = 5, 0.01  # done when 5 moves gained less than this together
 _COMPASS_STEPS = (0.08, 0.02, 0.005)  # compass search mesh sizes (8 mm, 2 mm, 0.5 mm)
 _LATE_CHECKS = 3  # exact checks the gate may make after the budget (the first is one of them)
 _SEARCH_SHARE = 0.7  # of budget_ms for the shortening; the point dropping gets the rest
@@ -357,6 +358,7 @@ def _descend(batch: RouteBatch, clock: _Clock, x0: np.ndarray, deadline: float,
     pairs: list[tuple[np.ndarray, np.ndarray]] = []
     walls = np.zeros((0, len(x0)))  # orthonormal rows: directions into the walls met
     mesh, stalls = 0, 0
+    history = [value]  # after each move
 
     def spent() -> bool:
         return time.perf_counter() > deadline or clock.evaluations - start >= max_evaluations
@@ -383,6 +385,9 @@ def _descend(batch: RouteBatch, clock: _Clock, x0: np.ndarray, deadline: float,
                     pairs = [*pairs[-(_MEMORY - 1):], (step, change)]
                 x, value, grad = shapes[best], float(there.value[0]), there.gradient[0]
                 violations, mesh, stalls = there.violations[0], 0, 0
+                history.append(value)
+                if _converged(history):
+                    break
                 continue
             stalls += 1
             if pairs or len(hit):  # a stale curvature model, or a new wall: try again
@@ -402,11 +407,17 @@ def _descend(batch: RouteBatch, clock: _Clock, x0: np.ndarray, deadline: float,
                 x, value, grad = tries[pick], float(chosen.value[pick]), chosen.gradient[pick]
                 violations, moved, stalls = chosen.violations[pick], True, 0
                 pairs, walls = [], walls[:0]
+                history.append(value)
             else:
                 mesh += 1
-        if not moved:
+        if not moved or _converged(history):
             break
     return x, value
+
+
+def _converged(history: list[float]) -> bool:
+    """The last _PATIENCE moves (of the objective values after each) gained < _CONVERGED_MM."""
+    return len(history) > _PATIENCE and history[-1 - _PATIENCE] - history[-1] < _CONVERGED_MM
 
 
 def _along(direction: np.ndarray, walls: np.ndarray) -> np.ndarray:
