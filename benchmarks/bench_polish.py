@@ -1,13 +1,16 @@
 """Polish figures on fixed start routes: time per polish, length, validity, free control points.
 
     .venv/bin/python benchmarks/bench_polish.py --make-fixtures [--fixtures FILE] [--tasks ...]
+        [--from-routes ROUTE.json ...]
     .venv/bin/python benchmarks/bench_polish.py [--fixtures FILE] [--baseline REV] [--repeats 3]
         [--set budget_ms=300 ...]
 
 --make-fixtures trains every task of the scene once (the shipped config, polishing off) and
 writes the starts the slpr planner would polish (the chosen route when it is valid, else the
 shortest clean training routes and the policy's) to the fixture file (default
-/tmp/slpr-polish-fixtures.json), so before/after comparisons polish identical inputs.
+/tmp/slpr-polish-fixtures.json), so before/after comparisons polish identical inputs. With
+--from-routes it takes the starts from route JSON files instead (the free control points of e.g.
+``slpr route --method slpr --set polish.enabled=false --out ROUTE.json``), without training.
 Then each start is polished ``--repeats`` times with the current `slpr_planner.polish`;
 --baseline REV also polishes each once with ``polish.py`` as of git revision REV (e.g. the
 Powell version) in the same process, and prints the ratios. Times are wall times on a possibly
@@ -32,6 +35,7 @@ import yaml
 from slpr_env_server.environment import EngineEnvironment
 from slpr_env_server.scene import load_scene
 from slpr_planner import polish
+from slpr_planner.ports import STUB_POINTS
 from slpr_planner.rl.config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -59,6 +63,21 @@ def make_fixtures(environment, scene, config, tasks, seed: int, path: Path) -> N
         print(f"{task.id}: {len(chosen)} start(s), trained in {time.perf_counter() - started:.1f} s",
               flush=True)
     path.write_text(json.dumps({"scene": scene.name, "seed": seed, "starts": starts}))
+    print(f"wrote {len(starts)} starts to {path}")
+
+
+def fixtures_from_routes(scene, paths: list[str], path: Path) -> None:
+    """Save the free control points of routed JSON files as polish starts."""
+    from slpr_planner.route import Route
+
+    starts = []
+    for route_path in paths:
+        route = Route.from_json(route_path)
+        curve = route.curve
+        starts.append({"task": route.task, "source": f"{route.method} ({'valid' if route.success else 'invalid'})",
+                       "points": curve.control_points[STUB_POINTS:-STUB_POINTS].tolist(),
+                       "weights": curve.weights[STUB_POINTS:-STUB_POINTS].tolist()})
+    path.write_text(json.dumps({"scene": scene.name, "starts": starts}))
     print(f"wrote {len(starts)} starts to {path}")
 
 
@@ -96,6 +115,8 @@ def main() -> None:
     parser.add_argument("--config", default=str(ROOT / "configs/slpr.yaml"))
     parser.add_argument("--fixtures", default="/tmp/slpr-polish-fixtures.json")
     parser.add_argument("--make-fixtures", action="store_true")
+    parser.add_argument("--from-routes", nargs="+", default=None, metavar="ROUTE.json",
+                        help="with --make-fixtures: the starts of these routes, no training")
     parser.add_argument("--tasks", nargs="*", default=None, help="default: every task")
     parser.add_argument("--seed", type=int, default=0, help="training seed of --make-fixtures")
     parser.add_argument("--repeats", type=int, default=3)
@@ -110,6 +131,9 @@ def main() -> None:
     environment = EngineEnvironment.from_scene(scene)
     tasks = [scene.task(t) for t in args.tasks] if args.tasks else list(scene.tasks)
     path = Path(args.fixtures)
+    if args.make_fixtures and args.from_routes:
+        fixtures_from_routes(scene, args.from_routes, path)
+        return
     if args.make_fixtures:
         make_fixtures(environment, scene, config, tasks, args.seed, path)
         return
@@ -129,11 +153,15 @@ def main() -> None:
     for start in starts:
         runs = [run(polish, environment, scene, start, current) for _ in range(args.repeats)]
         new_times += [r["time_s"] for r in runs]
-        new = runs[0]
+        # a budget in ms makes the result depend on the machine's speed: the median of the repeats
+        new = {"length": statistics.median(r["length"] for r in runs),
+               "valid": all(r["valid"] for r in runs), "raw": runs[0]["raw"],
+               "points": statistics.median(r["points"] for r in runs),
+               "time_s": statistics.median(r["time_s"] for r in runs)}
         line = (f"| {start['task']} | {start['source']} | {new['raw']:.1f} | {new['length']:.1f} "
-                f"| {'yes' if new['valid'] else 'NO'} | {new['points']} "
-                f"| {statistics.median(r['time_s'] for r in runs):.3f} ")
-        row = {"new": new}
+                f"| {sum(r['valid'] for r in runs)}/{len(runs)} | {new['points']:g} "
+                f"| {new['time_s']:.3f} ")
+        row = {"new": new, "runs": runs}
         if baseline:
             old = run(baseline, environment, scene, start, config)
             base_times.append(old["time_s"])
@@ -146,9 +174,10 @@ def main() -> None:
         rows.append(row)
         print(line + "|", flush=True)
 
-    valid = sum(r["new"]["valid"] for r in rows)
+    valid = sum(run["valid"] for row in rows for run in row["runs"])
     print(f"\n- current: median {statistics.median(new_times):.3f} s, p95 {percentile(new_times, 95):.3f} s, "
-          f"max {max(new_times):.3f} s per polish ({len(new_times)} polishes); valid {valid}/{len(rows)}")
+          f"max {max(new_times):.3f} s per polish; valid {valid}/{len(new_times)} polishes "
+          f"({len(rows)} starts x {args.repeats}); table: median length and points of the repeats")
     if baseline:
         old_valid = sum(r["old"]["valid"] for r in rows)
         print(f"- baseline {args.baseline}: median {statistics.median(base_times):.2f} s, "

@@ -58,7 +58,9 @@ _STALLS = 3  # line searches in a row without progress before the compass search
 _PATIENCE, _CONVERGED_MM = 5, 0.01  # done when 5 moves gained less than this together
 _COMPASS_STEPS = (0.08, 0.02, 0.005)  # compass search mesh sizes (8 mm, 2 mm, 0.5 mm)
 _LATE_CHECKS = 3  # exact checks the gate may make after the budget (the first is one of them)
-_SEARCH_SHARE = 0.7  # of budget_ms for the shortening; the point dropping gets the rest
+# shares of budget_ms by when the shortening and the point dropping end (the final polish after
+# the last removal has the rest): a shorter route is cheaper to polish, so drops come early
+_SHORTEN_SHARE, _DROP_SHARE = 0.25, 0.85
 _TINY = 1e-9
 _ROUNDING = 0.02  # of kappa R - 1: where the bend penalty turns from quadratic to linear
 # `_outward`: the 26 grid directions, probed at growing radii
@@ -496,7 +498,7 @@ def polish_route(environment, task, free_points: np.ndarray, free_weights: np.nd
     batch = polisher.batch(len(free_points))
     x0 = batch.pack(free_points, free_weights)
     start_value = float(clock.evaluate(batch, x0[None]).value[0])
-    x, value = _descend(batch, clock, x0, clock.at(_SEARCH_SHARE), config.max_evaluations)
+    x, value = _descend(batch, clock, x0, clock.at(_SHORTEN_SHARE), config.max_evaluations)
     # shapes for the gate, best first: (k, x); the ones after the first are its fallbacks
     shapes = [(len(free_points), x0 + t * (x - x0)) for t in (0.25, 0.5, 1.0)] \
         if value < start_value else []
@@ -511,7 +513,7 @@ def _drop_points(polisher: _Polisher, clock: _Clock, x: np.ndarray) -> list[tupl
     wins. -> the shapes after each removal, in order (the last one polished once more)."""
     config = polisher.config
     k = len(x) // 4
-    deadline = clock.at(1.0)
+    deadline = clock.at(_DROP_SHARE)
     shapes: list[tuple[int, np.ndarray]] = []
     current = clock.evaluate(polisher.batch(k), x[None])
     while k > 1 and time.perf_counter() < deadline:
@@ -528,7 +530,9 @@ def _drop_points(polisher: _Polisher, clock: _Clock, x: np.ndarray) -> list[tupl
                 break
             if time.perf_counter() >= deadline:
                 break
-            y, _ = _descend(batch, clock, fewer[i], deadline, config.drop_evaluations)
+            # at most half the time left: a try that cannot make it leaves room for the next
+            now = time.perf_counter()
+            y, _ = _descend(batch, clock, fewer[i], now + 0.5 * (deadline - now), config.drop_evaluations)
             if _short_enough(there := clock.evaluate(batch, y[None]), 0, current, config.drop_tolerance):
                 found, costs = y, there
                 break
@@ -539,7 +543,7 @@ def _drop_points(polisher: _Polisher, clock: _Clock, x: np.ndarray) -> list[tupl
         shapes.append((k, x))
     if shapes:  # a point dropped as it is left the others where they were: polish once more
         k, x = shapes[-1]
-        shapes[-1] = (k, _descend(polisher.batch(k), clock, x, deadline, config.max_evaluations)[0])
+        shapes[-1] = (k, _descend(polisher.batch(k), clock, x, clock.at(1.0), config.max_evaluations)[0])
     return shapes
 
 
