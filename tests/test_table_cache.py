@@ -131,9 +131,11 @@ def test_a_damaged_or_mislabelled_file_is_ignored(saved):
     by_diameter = {float(p.name.split("mm-")[0][len("table-"):]): p for p in paths}
     # the 19 mm file's contents under the 27 mm name: its stored key is not the name's
     by_diameter[27.0].write_bytes(by_diameter[19.0].read_bytes())
-    by_diameter[19.0].write_bytes(by_diameter[19.0].read_bytes()[:1000])  # truncated
+    whole = by_diameter[19.0].read_bytes()
+    for cut in (0, 100, 1000, len(whole) // 2, len(whole) - 10):  # truncated anywhere
+        by_diameter[19.0].write_bytes(whole[:cut])
+        assert _fresh().load_tables(cache) == 0, cut
     fresh = _fresh()
-    assert fresh.load_tables(cache) == 0
     _same(fresh.table(19.0), environment.table(19.0))  # built, as without a cache
 
 

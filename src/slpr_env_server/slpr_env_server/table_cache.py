@@ -160,7 +160,7 @@ def read_fields(path: str | Path, key: str, component_ids: list[str]) -> dict[st
                 return None
             return {component_id: ComponentField(*(data[f"{name}_{i}"] for name in _FIELD_ARRAYS))
                     for i, component_id in enumerate(component_ids)}
-    except (OSError, KeyError, ValueError, zipfile.BadZipFile):
+    except (OSError, EOFError, KeyError, ValueError, zipfile.BadZipFile):
         return None
 
 
