@@ -9,8 +9,9 @@ import pytest
 from slpr_env_server.environment import EngineEnvironment
 from slpr_env_server.scene import load_scene
 from slpr_planner.ports import STUB_POINTS as S, port_control_points, route_curve
-from slpr_planner.rl.batched_env import (BatchedRoutingEnv, RoutingTask, segment_basis,
-                                         segment_parameters)
+from slpr_planner.rl.batched_env import (STATE_SIZE, BatchedRoutingEnv, RoutingTask,
+                                         cylindrical_frame, segment_basis, segment_parameters)
+from slpr_planner.rl import rewards
 from slpr_planner.rl.config import EnvConfig
 from slpr_planner.rl.gym_env import RoutingEnv
 
@@ -31,15 +32,23 @@ def _env(world, task_id, num_envs, **config):
     return task, env
 
 
+ENGINE = {"arrival_lead_mm": 100.0, "closable_arrival": True, "cylindrical_frame": True}
+
+
 def _towards_goal(env, rng, noise=0.4):
     g = env.goal - env.current_point()
+    if env.config.cylindrical_frame:  # the action's axes are the local radial, tangential, axial
+        g = np.einsum("nij,nj->ni", cylindrical_frame(env.current_point()), g)
     a = 0.8 * g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-9)
     a = np.concatenate([a, np.zeros((env.num_envs, 1))], axis=1)
     return a + rng.uniform(-noise, noise, a.shape)
 
 
-def test_segments_equal_route_curve_and_closing_is_exact(world):
-    task, env = _env(world, "around-block", 6, max_step_mm=60.0)
+@pytest.mark.parametrize("engine", [{}, ENGINE], ids=["paper", "engine"])
+def test_segments_equal_route_curve_and_closing_is_exact(world, engine):
+    """Also with the engine policy's MDP: the lead-in point is a free point of the route, and
+    every arrival closes within the bend rule."""
+    task, env = _env(world, "around-block", 6, max_step_mm=60.0, **engine)
     env.reset()
     rng = np.random.default_rng(0)
     segments = {e: [] for e in range(6)}
@@ -56,6 +65,12 @@ def test_segments_equal_route_curve_and_closing_is_exact(world):
                 u = segment_parameters(j, n, dense.shape[0]) / (n - 3)
                 np.testing.assert_allclose(dense, curve.evaluate(u), atol=1e-6)
             assert env.arc_mm[e] == pytest.approx(curve.length(), rel=1e-4)
+            if engine:
+                lead = env.points[e, n - S - 1]
+                np.testing.assert_allclose(lead, env.goal[e])
+                closing = np.stack([dense for _, dense in segments[e][-env.end_points:]])
+                kappa = rewards.discrete_curvature(closing)[0].max()
+                assert kappa * env.min_bend_radius[e] <= 1.0  # the closing bends within the rule
             checked += 1
         ended = result.terminated | result.truncated
         for e in np.flatnonzero(ended):
@@ -103,11 +118,51 @@ def test_state_layout_at_reset(world):
     obs = env.reset()
     start3, end3 = port_control_points(task)
     scale = env.scales.position_mm
-    assert obs.shape == (3, 16) and scale == world[1].layout.rho_max
+    assert obs.shape == (3, STATE_SIZE) and scale == world[1].layout.rho_max
     np.testing.assert_allclose(obs[:, :3], np.broadcast_to(start3[-1] / scale, (3, 3)))
     np.testing.assert_allclose(obs[:, 3:6], np.broadcast_to((end3[0] - start3[-1]) / scale, (3, 3)))
+    approach = (end3[1] - end3[0]) / np.linalg.norm(end3[1] - end3[0])
+    np.testing.assert_allclose(obs[:, 6:9], np.broadcast_to(approach, (3, 3)))
     rays = env.table.rays(start3[-1:])[0] / env.table.ray_range
-    np.testing.assert_allclose(obs[:, 6:], np.broadcast_to(rays, (3, 10)))
+    np.testing.assert_allclose(obs[:, 9:], np.broadcast_to(rays, (3, 10)))
+
+
+def test_engine_frame_state_and_step_follow_the_annulus(world):
+    task, env = _env(world, "free-short", 2, **ENGINE)
+    obs = env.reset()
+    start3, end3 = port_control_points(task)
+    p, goal = start3[-1], env.goal[0]
+    rho = np.hypot(p[0], p[1])
+    turn = np.arctan2(goal[1], goal[0]) - np.arctan2(p[1], p[0])
+    expected = np.array([np.hypot(goal[0], goal[1]) - rho, rho * turn, goal[2] - p[2]])
+    np.testing.assert_allclose(obs[0, 3:6] * env.scales.position_mm, expected, atol=1e-9)
+    np.testing.assert_allclose(goal, end3[0] - 100.0 * (end3[1] - end3[0]) / np.linalg.norm(end3[1] - end3[0]))
+    step, _ = env.action_to_step(np.array([[0.0, 1.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]]))
+    radial = np.array([p[0], p[1], 0.0]) / rho
+    np.testing.assert_allclose(step[1], 100.0 * radial, atol=1e-9)
+    np.testing.assert_allclose(step[0], 100.0 * np.cross([0.0, 0.0, 1.0], radial), atol=1e-9)
+
+
+def test_the_lead_in_stops_short_of_an_obstacle(world):
+    """around-block's target axis runs into the block's clearance zone 100 mm out: a shorter lead."""
+    task, env = _env(world, "around-block", 1, **ENGINE)
+    _, end3 = port_control_points(task)
+    lead = np.linalg.norm(env.goal[0] - end3[0])
+    assert np.linalg.norm(end3[1] - end3[0]) <= lead < 100.0
+    axis = np.linspace(end3[0], env.goal[0], 20)
+    assert not env.table.violations(axis).any()
+
+
+def test_an_arrival_that_cannot_close_bendably_goes_on(world):
+    """Into the arrival sphere from the far side of the end stub: no arrival, no R5."""
+    task, env = _env(world, "free-short", 1, closable_arrival=True, max_step_mm=200.0)
+    env.reset()
+    start3, end3 = port_control_points(task)
+    beyond = end3[0] + 0.5 * (end3[-1] - end3[0]) + np.array([0.0, 60.0, 0.0])  # beside the stub
+    action = np.append((beyond - env.current_point()[0]) / 200.0, 0.0)[None]
+    result = env.step(action)
+    assert np.linalg.norm(env.goal[0] - env.current_point()[0]) <= 100.0
+    assert not result.terminated[0] and result.terms[0, 4] == 0.0
 
 
 def test_action_maps_to_bounded_step_and_log_uniform_weight(world):

@@ -72,7 +72,8 @@ class SacPlanner:
         trainer.run(stop, tracker.record)
         final_free = policy_route(sac, table, environment.layout, routing_task, self.config,
                                   env.scales)
-        _, _, chosen, _ = choose_route(environment, task, tracker, final_free, self.name)
+        _, _, chosen, _ = choose_route(environment, task, tracker.shortest_first(), final_free,
+                                      self.name)
         episodes = len(tracker.curve)
         if chosen is None:
             error = PlannerTimedOut if episodes < self.episodes else NoValidRouteFound

@@ -27,7 +27,7 @@ import torch
 
 from slpr_planner.evaluation import judged_route
 from slpr_planner.error_codes import PlanningCancelled
-from slpr_planner.ports import route_curve
+from slpr_planner.ports import STUB_POINTS, route_curve
 from slpr_planner.rl.batched_env import (ACTION_SIZE, STATE_SIZE, BatchedRoutingEnv, RoutingTask,
                                          StateScales)
 from slpr_planner.rl.config import AgentConfig, config_from_dict
@@ -244,14 +244,15 @@ class CleanRouteTracker:
         return [c for _, _, c in sorted(self._heap, key=lambda item: -item[0])]
 
 
-def choose_route(environment, task, tracker: CleanRouteTracker,
+def choose_route(environment, task, candidates: list[Candidate],
                  final_free: tuple[np.ndarray, np.ndarray] | None, method: str):
-    """(best_clean, final, chosen, chosen_free): the shortest tracked clean route that passes
-    the exact check, the final policy's route (final_free, None if it did not arrive) and the
-    better of the two (valid first, then length); routes judged by the evaluation as method."""
+    """(best_clean, final, chosen, chosen_free): the first of candidates (clean routes, shortest
+    first) that passes the exact check, the final policy's route (final_free, None if it did not
+    arrive) and the better of the two (valid first, then length); routes judged by the
+    evaluation as method."""
     final = None if final_free is None else _judge(environment, task, *final_free, method)
     best_clean, best_free = None, None
-    for candidate in tracker.shortest_first():
+    for candidate in candidates:
         route = _judge(environment, task, candidate.free_points, candidate.free_weights, method)
         if route.success:
             best_clean, best_free = route, (candidate.free_points, candidate.free_weights)
@@ -271,13 +272,16 @@ def train_route(
     init_from: Checkpoint | str | Path | None = None,
     progress: Callable[[TrainingProgress], None] | None = None,
     cancel_checker: Callable[[], bool] = lambda: False,
+    reset_spread: bool = False,
 ) -> TrainResult:
     """Train (or fine-tune) a routing policy for task on environment and pick the route.
 
     episodes: completed training episodes (default config.episodes; 0 = apply the policy as is).
     init_from: a Checkpoint or a directory written by ``Checkpoint.save``; its networks, optimizer
-    state and state scales are the starting point. Raises PlanningCancelled when cancel_checker()
-    turns true during training.
+    state and state scales are the starting point; reset_spread: start from config.ppo's
+    initial action spread instead of the checkpoint's (a fine-tune of an engine policy, whose
+    spread pretraining narrowed, must explore this task's detours again). Raises
+    PlanningCancelled when cancel_checker() turns true during training.
     """
     torch.set_num_threads(config.ppo.torch_threads)
     target = config.episodes if episodes is None else int(episodes)
@@ -291,6 +295,9 @@ def train_route(
     ppo = PPO(STATE_SIZE, ACTION_SIZE, config.ppo, seed)
     if init_from is not None:
         ppo.load_state_dict(init_from.ppo_state)
+        if reset_spread:
+            with torch.no_grad():
+                ppo.actor.log_std.fill_(float(config.ppo.init_log_std))
 
     tracker = CleanRouteTracker(target, config.candidates)
     curve = tracker.curve
@@ -311,7 +318,8 @@ def train_route(
 
     started = time.perf_counter()
     final_free = policy_route(ppo, table, environment.layout, routing_task, config, env.scales)
-    best_clean, final, chosen, chosen_free = choose_route(environment, task, tracker, final_free,
+    best_clean, final, chosen, chosen_free = choose_route(environment, task,
+                                                          tracker.shortest_first(), final_free,
                                                           "slpr")
     verify_time = time.perf_counter() - started
 
@@ -332,8 +340,8 @@ def policy_route(ppo, table, layout, routing_task: RoutingTask, config: AgentCon
     for _ in range(config.env.max_steps):
         result = env.step(ppo.deterministic_action(obs))
         if result.terminated[0]:
-            n = env.count[0] - 3
-            return env.points[0, 3:n].copy(), env.weights[0, 3:n].copy()
+            n = env.count[0] - STUB_POINTS
+            return env.points[0, STUB_POINTS:n].copy(), env.weights[0, STUB_POINTS:n].copy()
         if result.truncated[0]:
             return None
         obs = result.obs

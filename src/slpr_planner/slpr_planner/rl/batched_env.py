@@ -15,12 +15,29 @@ arc length is the cumulative chord length, and the potential samples are interpo
 arc lengths k * Delta l (k = 0, 1, ...; half-open per segment so a boundary sample is counted once),
 so a finished episode has sampled the whole route every Delta l from P_s, as the evaluation does.
 
-State (Eq. 15), 16 floats: [P_a / scale, (P_{t-2} - P_a) / scale, D / ray_range] with P_a the last
-control point, scale = the layout space's outer (nacelle) radius so coordinates are in [-1, 1], and
-D the 10 ray distances of the potential table. The task is P_{t-2}, the end stub's first point (not
-P_t as in Eq. 15), because arrival (Eq. 21) is judged against it. The start stub's straight span
+State (Eq. 15, extended), 19 floats (``EnvConfig.cylindrical_frame``: below): [P_a / scale, (P_{t-2} - P_a) / scale, a_t, D / ray_range]
+with P_a the last control point, scale = the layout space's outer (nacelle) radius so coordinates
+are in [-1, 1], a_t the unit direction in which the route enters the end stub, and D the 10 ray
+distances of the potential table. The task is P_{t-2}, the end stub's first point (not P_t as in
+Eq. 15), because arrival (Eq. 21) is judged against it. a_t is beyond the paper: for one task it
+is a constant, but a policy trained across tasks must know from which side to arrive, or the
+closing bend into the end stub is too sharp for the bend rule (an engine policy without it
+arrived on 100% of random tasks and bendably on 4%).
+
+With ``EnvConfig.cylindrical_frame`` (beyond the paper, for an engine policy) the state and the
+step are in the annulus' own frame: position (rho, theta scale / pi, z), the task as (delta rho,
+rho x wrapped delta theta, delta z), a_t in the local (radial, tangential, axial) frame, and the
+action's step along those axes. "Towards the goal" then follows the annulus round the engine;
+in Cartesian terms it is the chord through the core (a pretrained Cartesian policy cut through
+the casing on 1 m pipes, 200 violating samples per route). The start stub's straight span
 is fixed: it counts in the arc length from the start but is never sampled (``check_ports`` vets it). Each episode carries its own task, so one policy can be
 trained across the tasks of an engine (goal-conditioned by construction).
+
+Arrival (Eq. 21) is at P_{t-2}, or with ``EnvConfig.arrival_lead_mm`` at a lead-in point that far
+before it on the stub's axis, which the closing then passes as one more free control point: the
+route arrives lined up and the closing bend can meet the bend rule (``_lead_in``). With
+``EnvConfig.closable_arrival`` a step into the arrival sphere arrives only if that closing bend
+meets the rule (``_closable``).
 
 Action (Eq. 16), 4 floats clipped to [-1, 1]: step = action[:3] * max_step_mm, weight = w_min *
 (w_max / w_min) ** ((action[3] + 1) / 2) (log-uniform, so action 0 is the geometric-mean weight).
@@ -39,7 +56,7 @@ from slpr_planner.ports import STRAIGHT_PER_SPACING, STUB_POINTS, port_control_p
 from slpr_planner.rl import rewards
 from slpr_planner.rl.config import EnvConfig, RewardWeights
 
-STATE_SIZE = 16
+STATE_SIZE = 19
 ACTION_SIZE = 4
 
 
@@ -114,7 +131,7 @@ class EpisodeEnds:
 
 @dataclass
 class StepResult:
-    """obs: (N, 16) state after the step (the final state for episodes that ended);
+    """obs: (N, STATE_SIZE) state after the step (the final state for episodes that ended);
     reward: (N,); terms: (N, 6) R1..R6 unweighted; terminated, truncated: (N,) bool; ends."""
 
     obs: np.ndarray
@@ -123,6 +140,17 @@ class StepResult:
     terminated: np.ndarray
     truncated: np.ndarray
     ends: EpisodeEnds
+
+
+def cylindrical_frame(points: np.ndarray) -> np.ndarray:
+    """(N, 3, 3): the rows are the unit radial, tangential and axial directions at points (N, 3)
+    (the engine axis is z; on the axis itself the radial direction is x)."""
+    rho = np.hypot(points[:, 0], points[:, 1])
+    c = np.where(rho > 1e-9, points[:, 0] / np.maximum(rho, 1e-9), 1.0)
+    sn = np.where(rho > 1e-9, points[:, 1] / np.maximum(rho, 1e-9), 0.0)
+    zero, one = np.zeros_like(c), np.ones_like(c)
+    return np.stack([np.column_stack([c, sn, zero]), np.column_stack([-sn, c, zero]),
+                     np.column_stack([zero, zero, one])], axis=1)
 
 
 def knot(index: np.ndarray | int, m: float = np.inf) -> np.ndarray:
@@ -193,16 +221,18 @@ class BatchedRoutingEnv:
         self.reward_weights = reward_weights
         self.num_envs = num_envs
         self.scales = scales or StateScales.for_scene(layout, table, config)
+        # The end: the end stub, after a lead-in point when config.arrival_lead_mm > 0.
+        self.end_points = STUB_POINTS + (1 if config.arrival_lead_mm > 0.0 else 0)
+        self.start = np.zeros((num_envs, STUB_POINTS, 3))
+        self.end = np.zeros((num_envs, self.end_points, 3))
+        self.goal = np.zeros((num_envs, 3))  # P_{t-2}
+        self.approach = np.zeros((num_envs, 3))  # a_t, unit
+        self.min_bend_radius = np.zeros(num_envs)
+        self._turn_radius = np.zeros(num_envs)
+        self.stub_length = np.zeros(num_envs)
         self.tasks = list(tasks)
-        assign = np.arange(num_envs) % len(self.tasks)  # episode slot -> task, round robin
-        self.start = np.stack([self.tasks[i].start for i in assign])  # (N, 3, 3)
-        self.end = np.stack([self.tasks[i].end for i in assign])  # (N, 3, 3)
-        self.goal = self.end[:, 0]  # P_{t-2}, (N, 3)
-        self.min_bend_radius = np.array([self.tasks[i].min_bend_radius_mm for i in assign])
-        self._turn_radius = config.bend_margin * self.min_bend_radius  # 0: free steps
-        # The start stub's straight span (ports.py): its length is in every route's arc length.
-        self.stub_length = STRAIGHT_PER_SPACING * np.linalg.norm(self.start[:, 1] - self.start[:, 0], axis=1)
-        capacity = 2 * STUB_POINTS + config.max_steps
+        self.assign(np.arange(num_envs), [self.tasks[i % len(self.tasks)] for i in range(num_envs)])
+        capacity = STUB_POINTS + self.end_points + config.max_steps
         self.points = np.zeros((num_envs, capacity, 3))
         self.weights = np.ones((num_envs, capacity))
         self.count = np.full(num_envs, STUB_POINTS)
@@ -218,8 +248,27 @@ class BatchedRoutingEnv:
         self._window = np.arange(4)
 
     # -- episode control ---------------------------------------------------------------------
+    def assign(self, slots: np.ndarray, tasks: list[RoutingTask]) -> None:
+        """Give episode slots their tasks (one each), effective at their next ``reset``: how a
+        goal-conditioned policy is trained on a stream of tasks (``rl.engine_model``)."""
+        slots = np.asarray(slots, dtype=np.int64)
+        self.start[slots] = np.stack([t.start for t in tasks])
+        stub = np.stack([t.end for t in tasks])  # (S, STUB_POINTS, 3)
+        axis = stub[:, 1] - stub[:, 0]
+        self.approach[slots] = axis / np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-12)
+        if self.end_points > STUB_POINTS:
+            lead = self._lead_in(stub[:, 0], self.approach[slots], np.linalg.norm(axis, axis=1))
+            stub = np.concatenate([lead[:, None], stub], axis=1)
+        self.end[slots] = stub
+        self.goal[slots] = stub[:, 0]
+        self.min_bend_radius[slots] = [t.min_bend_radius_mm for t in tasks]
+        self._turn_radius[slots] = self.config.bend_margin * self.min_bend_radius[slots]  # 0: free
+        # The start stub's straight span (ports.py): its length is in every route's arc length.
+        self.stub_length[slots] = STRAIGHT_PER_SPACING * np.linalg.norm(
+            self.start[slots, 1] - self.start[slots, 0], axis=1)
+
     def reset(self, mask: np.ndarray | None = None) -> np.ndarray:
-        """Restart the episodes in mask (all if None) from the port points; returns obs (N, 16)
+        """Restart the episodes in mask (all if None) from the port points; returns obs (N, STATE_SIZE)
         (the rows not in mask are the state the last step returned)."""
         idx = self._rows if mask is None else np.flatnonzero(mask)
         self.points[idx, :STUB_POINTS] = self.start[idx]
@@ -233,7 +282,7 @@ class BatchedRoutingEnv:
         if mask is None or not hasattr(self, "_obs"):
             return self.observe()
         obs = self._obs.copy()
-        obs[idx] = self._state(self.points[idx, STUB_POINTS - 1], self.goal[idx])
+        obs[idx] = self._state(self.points[idx, STUB_POINTS - 1], self.goal[idx], self.approach[idx])
         self._obs = obs
         return obs
 
@@ -242,21 +291,33 @@ class BatchedRoutingEnv:
         return self.points[self._rows, self.count - 1]
 
     def observe(self) -> np.ndarray:
-        """The state of Eq. 15 for every episode, (N, 16)."""
-        self._obs = self._state(self.current_point(), self.goal)
+        """The state (Eq. 15, extended: module docstring) of every episode, (N, STATE_SIZE)."""
+        self._obs = self._state(self.current_point(), self.goal, self.approach)
         return self._obs
 
-    def _state(self, p: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    def _state(self, p: np.ndarray, goal: np.ndarray, approach: np.ndarray) -> np.ndarray:
         scale = self.scales.position_mm
         rays = self.table.rays(p) / self.scales.ray_range_mm
-        return np.concatenate([p / scale, (goal - p) / scale, rays], axis=1)
+        if not self.config.cylindrical_frame:
+            return np.concatenate([p / scale, (goal - p) / scale, approach, rays], axis=1)
+        rho, theta = np.hypot(p[:, 0], p[:, 1]), np.arctan2(p[:, 1], p[:, 0])
+        turn = np.angle(np.exp(1j * (np.arctan2(goal[:, 1], goal[:, 0]) - theta)))  # wrapped
+        to_goal = np.column_stack([np.hypot(goal[:, 0], goal[:, 1]) - rho, rho * turn,
+                                   goal[:, 2] - p[:, 2]])
+        position = np.column_stack([rho, theta * scale / np.pi, p[:, 2]])
+        local = np.einsum("nij,nj->ni", cylindrical_frame(p), approach)
+        return np.concatenate([position / scale, to_goal / scale, local, rays], axis=1)
 
     def action_to_step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Map actions (N, 4) to the control point step (N, 3) mm and the weight (N,)."""
+        """Map actions (N, 4) to the control point step (N, 3) mm and the weight (N,); with
+        ``config.cylindrical_frame`` action[:3] is (radial, tangential, axial) at P_a."""
         a = np.clip(actions, -1.0, 1.0)
         w_min, w_max = self.config.weight_range
         weight = w_min * (w_max / w_min) ** ((a[:, 3] + 1.0) * 0.5)
-        return a[:, :3] * self.scales.max_step_mm, weight
+        step = a[:, :3] * self.scales.max_step_mm
+        if self.config.cylindrical_frame:
+            step = np.einsum("nij,ni->nj", cylindrical_frame(self.current_point()), step)
+        return step, weight
 
     # -- the transition ----------------------------------------------------------------------
     def step(self, actions: np.ndarray) -> StepResult:
@@ -275,12 +336,14 @@ class BatchedRoutingEnv:
         self.count += 1
         self.steps += 1
         arrived = d_after <= cfg.arrival_mm
+        if cfg.closable_arrival and arrived.any():
+            arrived[arrived] = self._closable(np.flatnonzero(arrived))
         closing = np.flatnonzero(arrived)
         open_count = self.count.copy()
-        for k in range(STUB_POINTS):  # append the end stub with weight 1
+        for k in range(self.end_points):  # append the end with weight 1
             self.points[closing, self.count[closing] + k] = self.end[closing, k]
             self.weights[closing, self.count[closing] + k] = 1.0
-        self.count[closing] += STUB_POINTS
+        self.count[closing] += self.end_points
 
         # Rows: the newest open segment of every episode, then one closing segment per end stub
         # point of each arriving episode. j = index of the segment's first control point.
@@ -299,7 +362,7 @@ class BatchedRoutingEnv:
         start_arc = np.empty(owner.size)
         start_arc[:n_env] = self.arc_mm
         if closing.size:
-            close_len = seg_len[n_env:].reshape(-1, STUB_POINTS)
+            close_len = seg_len[n_env:].reshape(-1, self.end_points)
             before = np.cumsum(close_len, axis=1) - close_len
             start_arc[n_env:] = ((self.arc_mm[closing] + seg_len[closing])[:, None] + before).ravel()
         added = np.bincount(owner, weights=seg_len, minlength=n_env)
@@ -314,7 +377,7 @@ class BatchedRoutingEnv:
         terms[:, 1] = rewards.segment_length(added)
         terms[:, 2], terms[:, 3] = rewards.potential_terms(
             potentials, sample_owner, n_env, float(self.table.max_potential))
-        terms[:, 4] = rewards.arrival(d_after, cfg.arrival_mm)
+        terms[:, 4] = rewards.arrival(d_after, cfg.arrival_mm) * arrived
         curvature = rewards.discrete_curvature(dense)
         terms[:, 5] = rewards.bend_excess(dense, owner, n_env, self.min_bend_radius, curvature)
         np.maximum.at(self.sharpest, owner, curvature[0].max(axis=1))
@@ -330,17 +393,44 @@ class BatchedRoutingEnv:
         """(owner, j, basis (R, K, 4)) of the closing segments of episodes `closing` whose end stub
         follows control point open_count - 1: one segment per end stub point, in order."""
         k = self.config.dense_samples
-        owner = np.repeat(closing, STUB_POINTS)
-        j_close = (open_count[closing] - 4)[:, None] + np.arange(1, STUB_POINTS + 1)  # (C, S)
+        n_end = self.end_points
+        owner = np.repeat(closing, n_end)
+        j_close = (open_count[closing] - 4)[:, None] + np.arange(1, n_end + 1)  # (C, S)
         basis = np.empty((owner.size, k, 4))
-        n_closed = open_count[closing] + STUB_POINTS
-        for c in range(STUB_POINTS):
+        n_closed = open_count[closing] + n_end
+        for c in range(n_end):
             end_key = np.minimum(n_closed - 4 - j_close[:, c], 3)  # ..., 2, 1, 0
             start_key = np.minimum(j_close[:, c], 3)
             for s in np.unique(start_key):
                 sel = np.flatnonzero(start_key == s)
-                basis[STUB_POINTS * sel + c] = segment_basis(int(s), int(end_key[sel[0]]), k)
+                basis[n_end * sel + c] = segment_basis(int(s), int(end_key[sel[0]]), k)
         return owner, j_close.ravel(), basis
+
+    def _lead_in(self, first: np.ndarray, approach: np.ndarray, spacing: np.ndarray) -> np.ndarray:
+        """(S, 3) lead-in points on the end stubs' axes before their first points `first`: as
+        far out as ``config.arrival_lead_mm`` while the axis there is clean in the table (a port
+        right behind an accessory gets a shorter lead), never nearer than one stub spacing."""
+        tries = np.linspace(1.0, 0.0, 5)[:, None] * (self.config.arrival_lead_mm - spacing) + spacing
+        samples = np.linspace(0.0, 1.0, 12)
+        chosen = spacing.copy()
+        for length in tries[::-1]:  # shortest first: each clean one overrides the shorter
+            points = first[:, None] - (length[:, None] * samples[None, :])[..., None] * approach[:, None]
+            clean = ~self.table.violations(points.reshape(-1, 3)).reshape(len(first), -1).any(axis=1)
+            chosen = np.where(clean & (length >= chosen), length, chosen)
+        return first - chosen[:, None] * approach
+
+    def _closable(self, candidates: np.ndarray) -> np.ndarray:
+        """(C,) bool: closing episodes `candidates` (whose new point is in the arrival sphere)
+        into their end stubs keeps every closing segment within the bend-radius rule (the
+        dense samples, as ``EpisodeEnds.clean`` judges). Writes the stubs past ``count``,
+        where a confirmed arrival puts them anyway."""
+        for k in range(self.end_points):
+            self.points[candidates, self.count[candidates] + k] = self.end[candidates, k]
+            self.weights[candidates, self.count[candidates] + k] = 1.0
+        owner, j, basis = self._closing_rows(candidates, self.count)
+        kappa = rewards.discrete_curvature(self._evaluate(basis, owner, j))[0].max(axis=1)
+        sharpest = kappa.reshape(-1, self.end_points).max(axis=1)
+        return sharpest * self.min_bend_radius[candidates] <= 1.0
 
     def _bendable(self, delta: np.ndarray, weight: np.ndarray) -> np.ndarray:
         """The steps (N, 3), each turned from the previous polygon leg toward its own direction
@@ -417,9 +507,10 @@ class BatchedRoutingEnv:
         table_clean = arrived[ended] & (self.violations[ended] == 0)
         bendable = self.sharpest[ended] * self.min_bend_radius[ended] <= 1.0
         is_clean = table_clean & bendable
+        lead = self.end_points - STUB_POINTS  # a lead-in point is a free point of the route
         routes = [
-            (int(e), self.points[e, STUB_POINTS:open_count[e]].copy(),
-             self.weights[e, STUB_POINTS:open_count[e]].copy(), bool(b))
+            (int(e), self.points[e, STUB_POINTS:open_count[e] + lead].copy(),
+             self.weights[e, STUB_POINTS:open_count[e] + lead].copy(), bool(b))
             for e, b in zip(ended[table_clean], bendable[table_clean])
         ]
         return EpisodeEnds(

@@ -58,6 +58,16 @@ class EnvConfig:
       just enough that the curvature at their joint (``batched_env.joint_curvature``) stays below
       1 / (bend_margin x the bend-radius rule), so every route the policy draws can be bent (the
       joint estimate is approximate, hence the margin); 0 keeps the paper's free steps.
+    closable_arrival: beyond the paper: a step into the arrival sphere arrives (Eq. 21, and its
+      reward R5) only if the curve closes into the end stub within the bend-radius rule;
+      otherwise the episode goes on. Off for one pipe (its policy learns the one approach); on
+      for an engine policy (``rl.pretrain``), which arrived bendably on 4% of random tasks
+      without it: the closing bend into the end stub was the sharp one.
+    arrival_lead_mm: beyond the paper: the goal of the state, the progress reward and the
+      arrival is this far before P_{t-2} on the end stub's axis, so a route arrives lined up
+      with the stub and the closing bend is gentle (0: P_{t-2}, the paper's).
+    cylindrical_frame: beyond the paper: state and step in the annulus' local (radial,
+      tangential, axial) frame (``batched_env``); the paper's Cartesian frame when false.
     """
 
     max_steps: int = 30
@@ -67,6 +77,9 @@ class EnvConfig:
     sample_mm: float = 5.0
     dense_samples: int = 64
     bend_margin: float = 1.25
+    closable_arrival: bool = False
+    arrival_lead_mm: float = 0.0
+    cylindrical_frame: bool = False
 
 
 @dataclass(frozen=True)
@@ -77,6 +90,9 @@ class PPOConfig:
     minibatches for update_epochs passes. Separate Adam optimizers for actor and critic (Table 1
     gives separate learning rates). torch_threads: intra-op threads while training (1: the small
     networks gain nothing from a second thread on 2 cores, and parallel runs do not fight).
+    min_log_std: a floor on the actor's log std, kept after every update (None: none). An
+    engine-level policy needs it: trained long, its spread collapses and the detours a
+    best-of-K search samples around an accessory next to a port are no longer drawn.
     """
 
     num_envs: int = 32
@@ -91,6 +107,7 @@ class PPOConfig:
     hidden_layers: int = 2
     hidden_size: int = 256
     init_log_std: float = -0.5
+    min_log_std: float | None = None
     entropy_coef: float = 0.0
     max_grad_norm: float = 0.5
     normalize_advantages: bool = True

@@ -13,7 +13,7 @@ from slpr_planner.rl.config import AgentConfig
 
 
 class RoutingEnv(gym.Env):
-    """Route one task on an EngineEnvironment. Observation: the 16-float state of Eq. 15;
+    """Route one task on an EngineEnvironment. Observation: the state of Eq. 15 (extended, `batched_env`);
     action: [dx, dy, dz, w] in [-1, 1]^4 (Eq. 16); reward: Eq. 22.
 
     info of step: ``terms`` (R1..R6 unweighted), ``violations`` and ``length_mm`` of the route so

@@ -167,6 +167,9 @@ class PPO:
                     kl = ((ratio - 1) - log_ratio).mean()
                     clipped = ((ratio - 1).abs() > cfg.clip).float().mean()
                 stats.append((actor_loss.item(), critic_loss.item(), entropy.item(), kl.item(), clipped.item()))
+        if cfg.min_log_std is not None:
+            with torch.no_grad():
+                self.actor.log_std.clamp_(min=float(cfg.min_log_std))
         mean = np.mean(stats, axis=0)
         return UpdateStats(*map(float, mean))
 
