@@ -4,11 +4,15 @@
              [--rrd FILE.rrd] [--param KEY=VALUE ...] [--no-table-cache]
              [--episodes N] [--config FILE] [--set KEY=VALUE ...] [--save-model DIR]
              [--from-model DIR] [--training-csv FILE]          (methods that train: slpr)
+             [--engine-model DIR]                     (slpr: route with a pretrained engine model)
+  slpr pretrain --scene FILE --out DIR [--budget-min N] [--seed N] [--include-scene-tasks]
+             [--config FILE] [--set KEY=VALUE ...]     (one policy for every pipe of the engine)
   slpr evaluate --scene FILE ROUTE.json [--scenario ID] [--pipes ROUTE.json ...] [--out FILE.json]
              [--no-table-cache]
              (rule by rule: which rule, where (arc length, point), by how much; exit 1 if any fails)
   slpr export ROUTE.json [--scene FILE] --format stl|glb|step|csv [--out FILE]
   slpr demo [--scene FILE] [--out DIR] [--tasks ID ...] [--episodes N] [--finetune-episodes N]
+            [--planners N]
   slpr bench --scene FILE [--methods M ...] [--tasks ID ...] [--scenarios [ID ...]] [--seeds N]
              [--budget-s T] [--episodes N] [--finetune-episodes N] [--quick] --out DIR
   slpr layout --scene FILE --out DIR [--method M] [--seed N] [--scenario ID] [--rrd FILE.rrd]
@@ -17,6 +21,12 @@
 Fine-tuning after a design change (Section 5.4 of the paper): route with --save-model on the
 unchanged scene, then --scenario ID --from-model DIR --episodes 100 (--episodes 0 applies the old
 policy as is). The scenario is applied before planning, so the model trains on the changed table.
+
+An engine model (issue 12): `slpr pretrain` trains one policy on random tasks of the scene's engine
+(the scene's own tasks left out) for a wall-time budget and writes it with its tables; `slpr route
+--method slpr --engine-model DIR` then routes any task of that engine by a batched search of the
+policy's rollouts (`--param rollouts=N`), fine-tuning only when none is valid. A model for another
+scene, layout space or rule set is refused.
 
 route, evaluate and layout read the potential tables of the scene from a per-user cache
 ($SLPR_CACHE_DIR/tables, default ~/.cache/slpr/tables; off: --no-table-cache or
@@ -94,7 +104,7 @@ def _training_settings(args) -> dict:
     """The planner settings of the training flags that were given (slpr's keyword names)."""
     settings = {"episodes": args.episodes, "save_model": args.save_model,
                 "from_model": args.from_model, "training_csv": args.training_csv,
-                "config": args.config}
+                "config": args.config, "engine_model": args.engine_model}
     if args.set:
         settings["overrides"] = _config(args.set, "--set", dotted=True)
     return {key: value for key, value in settings.items() if value is not None}
@@ -259,11 +269,43 @@ def cmd_demo(args) -> int:
 
     try:
         rows = run_demo(Path(args.scene), Path(args.out), args.tasks, args.episodes,
-                        args.finetune_episodes)
+                        args.finetune_episodes, planners=args.planners)
     except (RuntimeError, TimeoutError) as error:  # a node died or never answered: say which, keep the logs
         print(f"slpr demo: {error} (node logs in {args.out})", file=sys.stderr)
         return 1
     return 0 if all(row.success for row in rows) else 1
+
+
+def cmd_pretrain(args) -> int:
+    from slpr_planner.rl.config import load_config
+    from slpr_planner.rl.pretrain import PretrainConfig, pretrain, scene_diameters
+
+    if not args.budget_min > 0:
+        raise CliError(f"--budget-min must be > 0, got {args.budget_min}")
+    _, environment = _load_environment(args.scene, None)
+    diameters = scene_diameters(environment)
+    _cached_tables(environment, diameters, args)
+    config = load_config(args.config, _config(args.set, "--set", dotted=True))
+    settings = PretrainConfig(budget_s=60.0 * args.budget_min,
+                              include_scene_tasks=args.include_scene_tasks)
+    last = [-1.0]
+
+    def progress(p) -> None:
+        if p.time_s - last[0] >= 10.0 or p.heldout_solved is not None:
+            last[0] = p.time_s
+            held = "" if p.heldout_solved is None else f", held-out solved {p.heldout_solved:.0%}"
+            print(f"[{p.time_s:5.0f}/{p.budget_s:.0f} s] {p.episodes} episodes, clean "
+                  f"{p.clean_rate:.0%}{held}", file=sys.stderr)
+
+    model = pretrain(environment, config, settings, args.seed, diameters, progress)
+    model.save(args.out, environment)
+    best = model.heldout[model.chosen]
+    print(f"engine model of '{environment.scene.name}' (pipe diameters "
+          f"{', '.join(f'{d:g}' for d in diameters)} mm) written to {args.out}: "
+          f"{model.checkpoint.episodes} episodes, held-out random tasks solved "
+          f"{best['solved']:.0%} (check at {best['time_s']:.0f} s, the best of "
+          f"{len(model.heldout)}), {model.pretrain['wall_s']:.0f} s")
+    return 0
 
 
 def cmd_bench(args) -> int:
@@ -366,7 +408,24 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--save-model", metavar="DIR", help="write the trained model here")
     train.add_argument("--from-model", metavar="DIR", help="start from this model (fine-tuning)")
     train.add_argument("--training-csv", metavar="FILE", help="write the training curve as CSV")
+    train.add_argument("--engine-model", metavar="DIR", help="route with this engine model "
+                       "(slpr pretrain): rollouts of its policy, no per-pipe training unless none "
+                       "is valid")
     route.set_defaults(run=cmd_route)
+    pretrain = sub.add_parser("pretrain", help="pretrain one routing policy for every pipe of a "
+                              "scene's engine (random tasks; the scene's own left out)")
+    pretrain.add_argument("--scene", required=True, metavar="FILE", help="scene YAML file")
+    pretrain.add_argument("--out", required=True, metavar="DIR", help="model directory to write")
+    pretrain.add_argument("--budget-min", type=float, default=4.0, metavar="N",
+                          help="training wall time in minutes (default 4)")
+    pretrain.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    pretrain.add_argument("--include-scene-tasks", action="store_true",
+                          help="train on the scene's own tasks too (default: held out)")
+    pretrain.add_argument("--config", help="hyperparameter YAML (default: the shipped defaults)")
+    pretrain.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                          help="hyperparameter override, dotted, e.g. ppo.actor_lr=3e-4")
+    _add_table_cache_flag(pretrain)
+    pretrain.set_defaults(run=cmd_pretrain)
     evaluate = sub.add_parser("evaluate", help="re-evaluate a route JSON on a scene")
     evaluate.add_argument("route", help="route JSON file")
     evaluate.add_argument("--scene", required=True, help="scene YAML file")
@@ -398,6 +457,8 @@ def build_parser() -> argparse.ArgumentParser:
                       help="training episodes per task (default 0: the planner's config)")
     demo.add_argument("--finetune-episodes", type=int, default=100,
                       help="fine-tuning episodes after each scenario (default 100)")
+    demo.add_argument("--planners", type=int, default=1, help="planner processes routing the "
+                      "layout (they share the env_server's layout queue; default 1)")
     demo.set_defaults(run=cmd_demo)
     bench = sub.add_parser("bench", help="run methods x tasks x seeds and the scenarios; write "
                            "results.csv, report.md, PNG plots and a Rerun recording")

@@ -7,6 +7,11 @@ better of the best clean training route and the final policy's route is polished
 (reward weight mu_3, step limit, best-route tracking, polishing) are documented in
 configs/slpr.yaml and ``rl.config``. Fine-tuning on a design change: ``from_model`` (a directory
 written with ``save_model``) plus a small ``episodes``; ``episodes=0`` applies the old policy.
+
+With ``engine_model`` (a directory written by `slpr pretrain`, ``rl.engine_model``) nothing is
+trained per pipe unless it must be: ``rollouts`` samples of the engine policy, the shortest valid
+one polished (``rl.engine_routing``); only when none is valid, a fine-tune of
+``finetune_episodes`` from the engine policy.
 """
 from __future__ import annotations
 
@@ -25,14 +30,18 @@ class SlprPlanner:
     shipped defaults), overrides (dotted keys, e.g. {"ppo.num_envs": 32}), seed, episodes (None:
     the config's), from_model / save_model (checkpoint directories), training_csv (write the
     training curve), recording (a rerun RecordingStream to log the curve to), polish (None: the
-    config's), training_progress (called with each TrainingProgress: the ROS action feedback)."""
+    config's), training_progress (called with each TrainingProgress: the ROS action feedback),
+    engine_model (an engine model directory; loaded once, checked against each environment),
+    rollouts (K samples per task with it), finetune_episodes (when none of them is valid)."""
 
     name = "slpr"
 
     def __init__(self, config=None, overrides: dict | None = None, seed: int = 0,
                  episodes: int | None = None, from_model: str | Path | None = None,
                  save_model: str | Path | None = None, training_csv: str | Path | None = None,
-                 recording=None, polish: bool | None = None, training_progress=None) -> None:
+                 recording=None, polish: bool | None = None, training_progress=None,
+                 engine_model: str | Path | None = None, rollouts: int = 256,
+                 finetune_episodes: int = 300) -> None:
         from dataclasses import replace
 
         from slpr_planner.rl.config import AgentConfig, load_config
@@ -52,12 +61,28 @@ class SlprPlanner:
         self.recording = recording
         self.training_progress = training_progress
         self.last_result = None  # the TrainResult of the last plan (curve, timings, checkpoint)
+        self.engine_model = engine_model
+        self.rollouts = int(rollouts)
+        self.finetune_episodes = int(finetune_episodes)
+        if engine_model is not None and from_model is not None:
+            raise ValueError("pass engine_model or from_model, not both")
+
+    def engine_policy(self, environment):
+        """The engine policy of ``engine_model`` (loaded once per process, as a planner is made
+        per goal) with its cached tables loaded into environment; CheckpointError when it was
+        pretrained for another engine."""
+        from slpr_planner.rl.engine_routing import load_policy
+
+        engine = load_policy(self.engine_model)
+        engine.model.check_compatible(environment, self.engine_model)
+        engine.model.load_tables(self.engine_model, environment)
+        return engine
 
     def create_plan(self, task, environment, *, cancel_checker=lambda: False,
                     progress=None) -> Route:
         from slpr_planner.rl.agent import train_route
-        from slpr_planner.polish import polish_route
 
+        started = time.perf_counter()
         total = self.config.episodes if self.episodes is None else int(self.episodes)
 
         def report(p) -> None:
@@ -69,9 +94,36 @@ class SlprPlanner:
                          f"{p.best_return:.2f}, clean {100 * p.clean_success_rate:.0f}%, "
                          f"best clean {clean}", p.episodes / max(p.total_episodes, 1))
 
-        result = train_route(environment, task, self.config, self.seed, total, self.from_model,
-                             report, cancel_checker)
+        if self.engine_model is None:
+            result = train_route(environment, task, self.config, self.seed, total, self.from_model,
+                                 report, cancel_checker)
+            route = self._finish(result, task, environment, cancel_checker)
+        else:
+            engine = self.engine_policy(environment)
+            result = engine.search_route(environment, task, self.rollouts, self.seed)
+            route = self._finish(result, task, environment, cancel_checker, required=False)
+            if route is None or not route.success:
+                if progress is not None:
+                    progress(f"no valid route among {self.rollouts} rollouts: fine-tuning the "
+                             f"engine policy for {self.finetune_episodes} episodes", 0.0)
+                result = engine.finetune_route(environment, task, self.finetune_episodes,
+                                               self.seed, report, cancel_checker)
+                route = self._finish(result, task, environment, cancel_checker)
         self.last_result = result
+        if self.save_model is not None and route.success:
+            # Only a model that produced a valid route replaces what is there: a failed or
+            # cancelled fine-tune must not overwrite the model the next fine-tune starts from.
+            result.checkpoint.save(self.save_model)
+        route.metrics.time_s = time.perf_counter() - started
+        return route
+
+    def _finish(self, result, task, environment, cancel_checker, required: bool = True
+                ) -> Route | None:
+        """The route of a training (or search) result: its chosen route, or the polished
+        first of its starts that is valid. Raises NoValidRouteFound when there is nothing to
+        polish (None instead when not required: the engine search falls back to a fine-tune)."""
+        from slpr_planner.polish import polish_route
+
         if self.training_csv is not None:
             result.curve.to_csv(self.training_csv)
         if self.recording is not None:
@@ -80,10 +132,11 @@ class SlprPlanner:
             raise PlanningCancelled(f"routing of {task.id} cancelled")
         starts = self._starts(result)
         if not starts:
+            if not required:
+                return None
             raise NoValidRouteFound(
                 f"no training episode and not the final policy reached the target within "
                 f"{self.config.env.max_steps} steps ({result.episodes} episodes)")
-        started = time.perf_counter()
         route = result.chosen
         if self.config.polish.enabled:
             for points, weights in starts:
@@ -93,15 +146,9 @@ class SlprPlanner:
                     route = polished
                 if route.success:
                     break
-        elif route is None:
+        elif route is None and required:
             raise NoValidRouteFound(f"no clean training route of {task.id} passed the rules "
                                     f"(polishing is off)")
-        if self.save_model is not None and route.success:
-            # Only a model that produced a valid route replaces what is there: a failed or
-            # cancelled fine-tune must not overwrite the model the next fine-tune starts from.
-            result.checkpoint.save(self.save_model)
-        route.metrics.time_s = result.train_time_s + result.verify_time_s + \
-            time.perf_counter() - started
         return route
 
     @staticmethod

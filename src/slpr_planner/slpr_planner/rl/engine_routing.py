@@ -1,0 +1,79 @@
+"""Routing one task with an engine model: best-of-K rollouts, then a short fine-tune if needed.
+
+``search_route`` runs K stochastic rollouts of the pretrained policy on the task at once
+(``rollout_search``), checks the table-clean arrivals shortest first with the exact check (the
+same `choose_route` as per-pipe training), and returns a `TrainResult`, so the planner polishes
+and judges it exactly as a trained route. When no rollout gives a valid route,
+``finetune_route`` trains from the engine policy for a few hundred episodes with its action
+spread reset (issue 12's experiment: that fixed every remaining failure).
+"""
+from __future__ import annotations
+
+import time
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from slpr_planner.rl.agent import Candidate, TrainingCurve, TrainResult, choose_route, train_route
+from slpr_planner.rl.batched_env import ACTION_SIZE, STATE_SIZE, RoutingTask
+from slpr_planner.rl.engine_model import ENGINE_FILE, EngineModel
+from slpr_planner.rl.ppo import Actor
+from slpr_planner.rl.rollout_search import rollout_search
+
+
+class EnginePolicy:
+    """An engine model's actor, loaded once and kept for every task a planner routes."""
+
+    def __init__(self, model: EngineModel) -> None:
+        self.model = model
+        self.config = model.checkpoint.config
+        self.actor = Actor(STATE_SIZE, ACTION_SIZE, self.config.ppo)
+        self.actor.load_state_dict(model.checkpoint.ppo_state["actor"])
+        self.actor.eval()
+
+    def search_route(self, environment, task, rollouts: int, seed: int = 0,
+                     min_std: float = 0.3) -> TrainResult:
+        """K = rollouts samples of the policy on task; the shortest that passes the exact check
+        is ``chosen`` (None if none did; ``candidates`` then holds the arrivals the shaping
+        polish may still mend)."""
+        started = time.perf_counter()
+        torch.set_num_threads(self.config.ppo.torch_threads)
+        routing_task = RoutingTask.for_environment(environment, task)
+        search = rollout_search(self.actor, environment.table(task.diameter), environment.layout,
+                                [routing_task], int(rollouts), self.config,
+                                self.model.checkpoint.scales,
+                                torch.Generator().manual_seed(int(seed)), min_std)
+        arrivals = search.arrivals[0][: self.config.candidates]
+        candidates = [Candidate(a.length_mm, a.free_points, a.free_weights, 0) for a in arrivals]
+        search_time = time.perf_counter() - started
+        started = time.perf_counter()
+        best_clean, final, chosen, chosen_free = choose_route(
+            environment, task, [c for c, a in zip(candidates, arrivals) if a.bendable], None,
+            "slpr")
+        curve = TrainingCurve()
+        curve.append(np.zeros(len(arrivals)), np.ones(len(arrivals), bool),
+                     [a.bendable for a in arrivals], [a.length_mm for a in arrivals])
+        return TrainResult(best_clean, final, chosen, chosen_free, candidates, curve,
+                           self.model.checkpoint, 0, search.steps, search_time,
+                           time.perf_counter() - started)
+
+    def finetune_route(self, environment, task, episodes: int, seed: int = 0, progress=None,
+                       cancel_checker=lambda: False) -> TrainResult:
+        """A short per-pipe training from the engine policy, its spread reset."""
+        return train_route(environment, task, self.config, seed, int(episodes),
+                           self.model.checkpoint, progress, cancel_checker, reset_spread=True)
+
+
+def load_policy(directory: str | Path) -> EnginePolicy:
+    """The EnginePolicy of a model directory, loaded once per process and again only when its
+    engine.json changed (a model pretrained again in place)."""
+    path = Path(directory).resolve()
+    stamp = (path / ENGINE_FILE).stat().st_mtime_ns if (path / ENGINE_FILE).is_file() else 0
+    return _load(path, stamp)
+
+
+@lru_cache(maxsize=4)
+def _load(path: Path, stamp: int) -> EnginePolicy:
+    return EnginePolicy(EngineModel.load(path))

@@ -1,0 +1,232 @@
+"""Pretraining an engine-level policy (issue 12; beyond the paper, which trains one pipe at a time).
+
+One PPO policy learns on a stream of random tasks of one engine (`task_sampler`), of every pipe
+diameter at once: one batched environment per diameter (each on its own potential table), their
+episode slots concatenated for PPO, and every slot that ends gets a fresh task from its diameter's
+pool. The state already carries the task (Eq. 15's P_{t-2} - P_a), so the policy is
+goal-conditioned as it stands. Beyond the per-pipe defaults:
+
+- state and step in the annulus' own frame (``env.cylindrical_frame``), so going towards the
+  goal goes round the engine, not through its core;
+- an arrival must close into the end stub within the bend rule (``env.closable_arrival``), at a
+  lead-in point before the stub (``env.arrival_lead_mm``): one policy for many tasks must learn
+  every approach, and the state tells it which (``batched_env``'s a_t);
+- the action spread has a floor (``ppo.min_log_std``): long pretraining otherwise collapses it and
+  the best-of-K search (``rollout_search``) stops sampling detours;
+- every ``eval_every_s`` the policy is scored on held-out random tasks (the share with a clean
+  arrival among ``heldout_rollouts`` samples) and the best-scoring weights are the ones saved,
+  not the last;
+- the budget is wall time (the issue's "pretrained in <= 5 min").
+"""
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import asdict, dataclass, field, replace
+from typing import Callable
+
+import numpy as np
+import torch
+
+from slpr_planner.rl.agent import Checkpoint
+from slpr_planner.rl.batched_env import (ACTION_SIZE, STATE_SIZE, BatchedRoutingEnv, RoutingTask,
+                                         StateScales)
+from slpr_planner.rl.config import AgentConfig
+from slpr_planner.rl.engine_model import (ENGINE_TASK, EngineModel, engine_signature,
+                                          obstacles_sha256)
+from slpr_planner.rl.ppo import PPO, Trainer
+from slpr_planner.rl.rollout_search import rollout_search
+from slpr_planner.rl.task_sampler import TaskDistribution, TaskSampler
+
+
+@dataclass(frozen=True)
+class PretrainConfig:
+    """budget_s: wall time of training (held-out checks included). envs_per_diameter: episode
+    slots per pipe diameter. pool_per_diameter: random tasks drawn per diameter up front (slots
+    draw from the pool with replacement). heldout_per_diameter / heldout_rollouts: the held-out
+    check's tasks and samples per task. eval_every_s: time between held-out checks.
+    actor_lr / critic_lr: 3x the per-pipe rates (many tasks, a fixed wall budget).
+    arrival_lead_mm: ``env.arrival_lead_mm`` of the engine policy.
+    min_log_std: the spread floor (std 0.3). search_min_std: the rollouts' std floor in the
+    held-out check and in routing. include_scene_tasks: put the scene's own tasks in the pool
+    too (by default they stay unseen, so routing them measures generalisation)."""
+
+    budget_s: float = 240.0
+    envs_per_diameter: int = 64
+    pool_per_diameter: int = 2000
+    heldout_per_diameter: int = 16
+    heldout_rollouts: int = 32
+    eval_every_s: float = 30.0
+    min_log_std: float = -1.2
+    actor_lr: float = 3e-4
+    critic_lr: float = 1e-3
+    arrival_lead_mm: float = 100.0
+    search_min_std: float = 0.3
+    include_scene_tasks: bool = False
+    distribution: TaskDistribution = field(default_factory=TaskDistribution)
+
+
+@dataclass
+class PretrainProgress:
+    """Sent after every PPO update: wall time, episodes, clean rate of the recent episodes,
+    the latest and the best held-out score (None before the first check)."""
+
+    time_s: float
+    budget_s: float
+    episodes: int
+    clean_rate: float
+    heldout_solved: float | None
+    best_heldout_solved: float | None
+
+
+@dataclass
+class _EngineStep:
+    obs: np.ndarray
+    reward: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    ended: int
+    clean: int
+
+
+class EngineTaskEnv:
+    """The per-diameter batched environments as one for PPO (``ppo`` module's protocol); an
+    ended slot gets a fresh task from its diameter's pool at its reset."""
+
+    def __init__(self, envs: list[BatchedRoutingEnv], pools: list[list[RoutingTask]],
+                 rng: np.random.Generator) -> None:
+        self.envs, self.pools, self.rng = envs, pools, rng
+        self.bounds = np.cumsum([0] + [env.num_envs for env in envs])
+        for env, pool in zip(envs, pools):
+            self._draw(env, pool, np.arange(env.num_envs))
+
+    def _draw(self, env: BatchedRoutingEnv, pool: list[RoutingTask], slots: np.ndarray) -> None:
+        env.assign(slots, [pool[i] for i in self.rng.integers(len(pool), size=len(slots))])
+
+    def _parts(self, array: np.ndarray | None):
+        for k, env in enumerate(self.envs):
+            yield env, self.pools[k], (None if array is None else array[self.bounds[k]:self.bounds[k + 1]])
+
+    def reset(self, mask: np.ndarray | None = None) -> np.ndarray:
+        obs = []
+        for env, pool, part in self._parts(mask):
+            slots = np.arange(env.num_envs) if part is None else np.flatnonzero(part)
+            if slots.size:
+                self._draw(env, pool, slots)
+            obs.append(env.reset(part) if part is None or slots.size else env._obs)
+        return np.concatenate(obs)
+
+    def step(self, actions: np.ndarray) -> _EngineStep:
+        results = [env.step(part) for env, _, part in self._parts(actions)]
+        return _EngineStep(np.concatenate([r.obs for r in results]),
+                           np.concatenate([r.reward for r in results]),
+                           np.concatenate([r.terminated for r in results]),
+                           np.concatenate([r.truncated for r in results]),
+                           sum(int(r.ends.env.size) for r in results),
+                           sum(int(r.ends.clean.sum()) for r in results))
+
+
+def engine_config(config: AgentConfig, settings: PretrainConfig) -> AgentConfig:
+    """The per-pipe config with what an engine policy needs (module docstring)."""
+    env = replace(config.env, closable_arrival=True, cylindrical_frame=True,
+                  arrival_lead_mm=settings.arrival_lead_mm)
+    ppo = replace(config.ppo, min_log_std=settings.min_log_std, actor_lr=settings.actor_lr,
+                  critic_lr=settings.critic_lr)
+    return replace(config, env=env, ppo=ppo)
+
+
+def scene_diameters(environment) -> list[float]:
+    """The pipe diameters of the scene's tasks, sorted."""
+    return sorted({float(task.diameter) for task in environment.scene.tasks})
+
+
+def pretrain(environment, config: AgentConfig = AgentConfig(),
+             settings: PretrainConfig = PretrainConfig(), seed: int = 0,
+             diameters: list[float] | None = None,
+             progress: Callable[[PretrainProgress], None] | None = None) -> EngineModel:
+    """Pretrain an engine model on environment (see the module docstring)."""
+    torch.set_num_threads(config.ppo.torch_threads)
+    diameters = diameters or scene_diameters(environment)
+    if not diameters:
+        raise ValueError(f"scene '{environment.scene.name}' has no tasks to take pipe diameters "
+                         f"from; pass the diameters to pretrain for")
+    config = engine_config(config, settings)
+    started = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    envs, pools, heldout = [], [], []
+    scales = StateScales.for_scene(environment.layout, environment.table(diameters[0]), config.env)
+    for diameter in diameters:
+        table = environment.table(diameter)
+        sampler = TaskSampler(environment, diameter, rng, settings.distribution)
+        pool = [RoutingTask.for_environment(environment, t)
+                for t in sampler.sample(settings.pool_per_diameter, f"pool-{diameter:g}")]
+        if settings.include_scene_tasks:
+            pool += [RoutingTask.for_environment(environment, t) for t in environment.scene.tasks
+                     if float(t.diameter) == diameter]
+        held = TaskSampler(environment, diameter, np.random.default_rng(seed + 10_000),
+                           settings.distribution)
+        heldout.append([RoutingTask.for_environment(environment, t)
+                        for t in held.sample(settings.heldout_per_diameter, f"heldout-{diameter:g}")])
+        pools.append(pool)
+        envs.append(BatchedRoutingEnv(table, environment.layout, pool[:1],
+                                      settings.envs_per_diameter, config.env, config.reward, scales))
+    ppo = PPO(STATE_SIZE, ACTION_SIZE, config.ppo, seed)
+    engine_env = EngineTaskEnv(envs, pools, rng)
+    generator = torch.Generator().manual_seed(seed + 20_000)
+    episodes, recent = 0, []
+    evaluations: list[dict] = []
+    best: tuple[float, dict] | None = None
+    last_eval = time.perf_counter()
+
+    def score() -> float:
+        solved = [rollout_search(ppo.actor, environment.table(d), environment.layout, tasks,
+                                 settings.heldout_rollouts, config, scales, generator,
+                                 settings.search_min_std).solved()
+                  for d, tasks in zip(diameters, heldout)]
+        return float(np.concatenate(solved).mean())
+
+    def on_step(result: _EngineStep) -> None:
+        nonlocal episodes
+        episodes += result.ended
+        if result.ended:
+            recent.append((result.ended, result.clean))
+            del recent[:-50]
+
+    def on_update() -> None:
+        nonlocal best, last_eval
+        now = time.perf_counter()
+        solved = None
+        if now - last_eval >= settings.eval_every_s:
+            solved = score()
+            last_eval = time.perf_counter()
+            evaluations.append({"time_s": round(now - started, 1), "episodes": episodes,
+                                "solved": solved})
+            if best is None or solved >= best[0]:
+                best = (solved, {"ppo": copy.deepcopy(ppo.state_dict()), "index": len(evaluations) - 1,
+                                 "episodes": episodes})
+        if progress is not None:
+            n = sum(e for e, _ in recent)
+            progress(PretrainProgress(now - started, settings.budget_s, episodes,
+                                      sum(c for _, c in recent) / max(n, 1), solved,
+                                      None if best is None else best[0]))
+
+    trainer = Trainer(ppo, engine_env)
+    trainer.run(lambda: time.perf_counter() - started >= settings.budget_s, on_step, on_update)
+    solved = score()
+    evaluations.append({"time_s": round(time.perf_counter() - started, 1), "episodes": episodes,
+                        "solved": solved})
+    if best is None or solved >= best[0]:
+        best = (solved, {"ppo": copy.deepcopy(ppo.state_dict()), "index": len(evaluations) - 1,
+                         "episodes": episodes})
+    state = best[1]
+    checkpoint = Checkpoint(state["ppo"], scales, environment.scene.name, ENGINE_TASK,
+                            int(environment.version), config, seed, int(state["episodes"]))
+    return EngineModel(checkpoint, engine_signature(environment), obstacles_sha256(environment),
+                       int(environment.version), list(diameters),
+                       {"settings": _plain(settings), "wall_s": round(time.perf_counter() - started, 1),
+                        "steps": trainer.steps},
+                       evaluations, int(state["index"]))
+
+
+def _plain(settings: PretrainConfig) -> dict:
+    return asdict(settings)

@@ -1,0 +1,80 @@
+"""Best-of-K search with a learned proposal: many stochastic rollouts of a trained policy at once.
+
+A pretrained engine-level policy's mean action reaches a clean arrival on only about half of new
+tasks; its samples do far better (issue 12's experiment: the shortest checked arrival among 256
+rollouts routed 10 of 10). So routing with it is a search: K episodes per task in one batched
+environment, every episode's first end recorded, the table-clean arrivals kept shortest first
+(bendable ones before those that only bend too sharply, as in training) for the exact check.
+The rollout spread is the policy's own std, floored at ``min_std``: the detours next to a port
+live in the tails.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from slpr_planner.rl.batched_env import BatchedRoutingEnv, RoutingTask, StateScales
+
+
+@dataclass
+class Arrival:
+    """One table-clean arrival: free control points (k, 3) mm, weights (k,), length (mm) and
+    whether it keeps the bend rule on the dense samples too."""
+
+    length_mm: float
+    free_points: np.ndarray
+    free_weights: np.ndarray
+    bendable: bool
+
+
+@dataclass
+class SearchResult:
+    """Per task (in the order given): its arrivals, bendable first then by length; and the
+    fraction of each task's rollouts that arrived clean (table-clean and bendable)."""
+
+    arrivals: list[list[Arrival]]
+    clean_rate: np.ndarray
+    steps: int
+
+    def solved(self) -> np.ndarray:
+        """(T,) bool: a bendable table-clean arrival exists (the held-out success measure)."""
+        return np.array([any(a.bendable for a in task) for task in self.arrivals], dtype=bool)
+
+
+@torch.no_grad()
+def rollout_search(actor, table, layout, tasks: list[RoutingTask], rollouts: int, config,
+                   scales: StateScales, generator: torch.Generator,
+                   min_std: float = 0.0) -> SearchResult:
+    """Run `rollouts` stochastic episodes of each task (actor: the PPO Actor; config: the
+    AgentConfig it was trained with) for exactly one episode per slot; see the module docs."""
+    slots = len(tasks) * rollouts
+    env = BatchedRoutingEnv(table, layout, tasks[:1], slots, config.env, config.reward, scales)
+    env.assign(np.arange(slots), [task for task in tasks for _ in range(rollouts)])
+    obs = env.reset()
+    std = torch.clamp(actor.log_std.exp(), min=float(min_std))
+    done = np.zeros(slots, dtype=bool)
+    arrivals: list[list[Arrival]] = [[] for _ in tasks]
+    clean = np.zeros(len(tasks))
+    steps = 0
+    for _ in range(config.env.max_steps):
+        mean = actor.mean(torch.as_tensor(obs, dtype=torch.float32))
+        action = mean + std * torch.randn(mean.shape, generator=generator)
+        result = env.step(action.numpy().astype(np.float64))
+        steps += int((~done).sum())
+        ends = result.ends
+        first = ~done[ends.env]
+        np.add.at(clean, ends.env[first] // rollouts, ends.clean[first])
+        lengths = dict(zip(ends.env.tolist(), ends.length_mm.tolist()))
+        for slot, points, weights, bendable in ends.routes:
+            if not done[slot]:
+                arrivals[slot // rollouts].append(Arrival(lengths[slot], points, weights, bendable))
+        done[ends.env] = True
+        if done.all():
+            break
+        ended = result.terminated | result.truncated
+        obs = env.reset(ended) if ended.any() else result.obs
+    for task_arrivals in arrivals:
+        task_arrivals.sort(key=lambda a: (not a.bendable, a.length_mm))
+    return SearchResult(arrivals, clean / rollouts, steps)

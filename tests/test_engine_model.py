@@ -1,0 +1,95 @@
+"""The engine-level model: a small real pretrain on the toy scene, its metadata, refusal of a
+model for another engine, and routing tasks it never saw (issue 12)."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import yaml
+
+from slpr_env_server.environment import EngineEnvironment
+from slpr_env_server.scene import load_scene
+from slpr_planner.planners import get_planner, run_planner
+from slpr_planner.rl.agent import CheckpointError
+from slpr_planner.rl.engine_model import ENGINE_FILE, TABLES_DIR, EngineModel
+from slpr_planner.rl.pretrain import PretrainConfig, pretrain
+from slpr_planner.rl.task_sampler import TaskSampler
+from slpr_planner.validity import check_route
+
+from conftest import REPO
+
+SMALL = REPO / "configs" / "scenes" / "test-small.yaml"
+SETTINGS = PretrainConfig(budget_s=25.0, pool_per_diameter=300, heldout_per_diameter=8,
+                          heldout_rollouts=16, eval_every_s=8.0)
+
+
+@pytest.fixture(scope="module")
+def small_model(tmp_path_factory):
+    environment = EngineEnvironment.from_scene(load_scene(SMALL))
+    model = pretrain(environment, settings=SETTINGS, seed=0)
+    directory = model.save(tmp_path_factory.mktemp("engine"), environment)
+    return environment, model, directory
+
+
+def _scene_with(tmp_path, change) -> EngineEnvironment:
+    data = yaml.safe_load(SMALL.read_text())
+    change(data)
+    path = tmp_path / "scene.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return EngineEnvironment.from_scene(load_scene(path))
+
+
+def test_saved_model_carries_its_engine_and_held_out_scores(small_model):
+    environment, model, directory = small_model
+    meta = json.loads((directory / ENGINE_FILE).read_text())
+    assert meta["signature"]["scene"] == "test-small" and meta["diameters"] == [19.0]
+    scores = [entry["solved"] for entry in meta["heldout"]]
+    assert len(scores) >= 2 and scores[meta["chosen"]] == max(scores)  # the best, not the last
+    assert any((directory / TABLES_DIR).iterdir())
+    loaded = EngineModel.load(directory)
+    loaded.check_compatible(environment)  # the same engine: no error
+    assert loaded.checkpoint.episodes == model.checkpoint.episodes > 0
+    assert not loaded.stale_for(environment)
+
+
+def test_model_for_another_scene_or_rule_set_is_refused(small_model, tmp_path):
+    _, _, directory = small_model
+    model = EngineModel.load(directory)
+    other = EngineEnvironment.from_scene(load_scene(REPO / "configs" / "scenes" / "engine-default.yaml"))
+    with pytest.raises(CheckpointError, match="pretrained for scene 'test-small'.*slpr pretrain"):
+        model.check_compatible(other)
+    stricter = _scene_with(tmp_path, lambda d: d["rules"][-1].update(diameters=2.0))
+    with pytest.raises(CheckpointError, match="the rules differ"):
+        model.check_compatible(stricter)
+    planner = get_planner("slpr", engine_model=str(directory))
+    task = stricter.scene.tasks[0]
+    with pytest.raises(CheckpointError, match="rules differ"):
+        planner.create_plan(task, stricter)
+
+
+def test_a_design_change_keeps_the_model_but_marks_it_stale(small_model):
+    _, _, directory = small_model
+    changed = EngineEnvironment.from_scene(load_scene(SMALL))
+    changed.apply_scenario("moved-block")
+    model = EngineModel.load(directory)
+    model.check_compatible(changed)
+    assert model.stale_for(changed)
+
+
+def test_loading_a_directory_that_is_not_an_engine_model_names_the_fix(tmp_path):
+    with pytest.raises(CheckpointError, match="slpr pretrain --out DIR"):
+        EngineModel.load(tmp_path)
+
+
+def test_small_pretrain_routes_held_out_tasks(small_model):
+    """Tasks it never trained on: the scene's own (kept out of the pool) and a fresh random one."""
+    environment, _, directory = small_model
+    fresh = TaskSampler(environment, 19.0, np.random.default_rng(12345)).sample(1, "unseen")[0]
+    tasks = [environment.scene.tasks[0], environment.scene.tasks[1], fresh]
+    for task in tasks:
+        planner = get_planner("slpr", engine_model=str(directory), rollouts=128)
+        route = run_planner(planner, task, environment)
+        assert route.success, f"{task.id}: {route.message}"
+        assert check_route(environment, task, route.curve).valid
+        assert route.metrics.time_s > 0.0
