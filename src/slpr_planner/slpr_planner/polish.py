@@ -533,8 +533,8 @@ def _drop_points(polisher: _Polisher, clock: _Clock, x: np.ndarray) -> list[tupl
             # at most half the time left: a try that cannot make it leaves room for the next
             now = time.perf_counter()
             y, _ = _descend(batch, clock, fewer[i], now + 0.5 * (deadline - now), config.drop_evaluations)
-            if _short_enough(there := clock.evaluate(batch, y[None]), 0, current, config.drop_tolerance):
-                found, costs = y, there
+            if _short_enough(clock.evaluate(batch, y[None]), 0, current, config.drop_tolerance):
+                found = y
                 break
         if found is None:
             break
