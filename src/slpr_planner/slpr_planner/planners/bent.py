@@ -60,14 +60,16 @@ class CellGraph:
         Each of the 13 offsets (one of each +/- pair: the graph is undirected) pairs a block of
         the grid with the block shifted by it (theta rolled), so the free-free test, the centre
         distance and the penalty are computed on those blocks and only the kept edges are
-        gathered (about 4x faster on the default scene's 19 mm table: 0.2 s). The length is
+        gathered (2-3x faster than gathering every cell pair by index, 0.1-0.2 s for the
+        default scene's 19 mm table on 2 cores). The length is
         summed as np.linalg.norm sums (x, then y, then z) without its slow reduction over a
         length-3 axis, so the matrix, and every shortest path on it, is bit for bit that of a
         cell-pair-by-pair build (tests/test_bent_pipe.py checks it against one).
         """
-        index = np.arange(np.prod(shape)).reshape(shape)
-        axes = [np.ascontiguousarray(self.centers[:, i]).reshape(shape) for i in range(3)]
-        free, near = free.reshape(shape), near.reshape(shape)
+        grids = [np.arange(np.prod(shape)).reshape(shape), free.reshape(shape), near.reshape(shape),
+                 *(np.ascontiguousarray(self.centers[:, i]).reshape(shape) for i in range(3))]
+        rolled = {dt: [np.roll(grid, -dt, axis=2) for grid in grids] if dt else grids
+                  for dt in (-1, 0, 1)}  # each theta shift once, not once per offset
         offsets = [(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)]
         rows, cols, costs = [], [], []
         for dz, dr, dt in offsets[14:]:
@@ -75,17 +77,15 @@ class CellGraph:
                    slice(max(0, -dr), shape[1] - max(0, dr)))
             dst = (slice(max(0, dz), shape[0] - max(0, -dz)),
                    slice(max(0, dr), shape[1] - max(0, -dr)))
-
-            def shifted(grid: np.ndarray) -> np.ndarray:
-                return np.roll(grid, -dt, axis=2)[dst]
-
-            keep = free[src] & shifted(free)
-            rows.append(index[src][keep])
-            cols.append(shifted(index)[keep])
-            squares = [(axis[src][keep] - shifted(axis)[keep]) ** 2 for axis in axes]
+            index, free_a, near_a, *axes_a = (grid[src] for grid in grids)
+            shifted, free_b, near_b, *axes_b = (grid[dst] for grid in rolled[dt])
+            keep = free_a & free_b
+            rows.append(index[keep])
+            cols.append(shifted[keep])
+            squares = [(a[keep] - b[keep]) ** 2 for a, b in zip(axes_a, axes_b)]
             cost = np.sqrt(squares[0] + squares[1] + squares[2])
-            costs.append(cost * np.where(near[src][keep] | shifted(near)[keep], NEAR_PENALTY, 1.0))
-        n = free.size
+            costs.append(cost * np.where(near_a[keep] | near_b[keep], NEAR_PENALTY, 1.0))
+        n = grids[0].size
         return coo_matrix((np.concatenate(costs), (np.concatenate(rows), np.concatenate(cols))),
                           shape=(n, n)).tocsr()
 
