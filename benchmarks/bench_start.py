@@ -3,8 +3,8 @@
     .venv/bin/python benchmarks/bench_start.py [--scene FILE] [--task ID] [--repeat N]
 
 Prints the wall time of whole `slpr` processes (Python start-up included), the median of
---repeat runs, and beside it their CPU time (user + system): on a machine shared with other work
-the wall time grows with the load, the CPU time hardly. The runs: `slpr --help`, `slpr evaluate`, and `slpr route --method bent|straight` with a
+--repeat runs and the fastest run (the least disturbed one on a machine shared with other work),
+and the median CPU time (user + system). The runs: `slpr --help`, `slpr evaluate`, and `slpr route --method bent|straight` with a
 cold table cache (an empty cache folder for every run) and a warm one (a folder filled by one
 run before). The cache folder is a temporary one ($SLPR_CACHE_DIR), so the user's own
 ~/.cache/slpr is neither read nor written. To time another version of the code with the same
@@ -40,11 +40,14 @@ def run_s(command: list[str], cache_dir: Path) -> tuple[float, float]:
     return wall, after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime
 
 
-def median_s(command: list[str], repeat: int, cold: bool, cache_dir: Path) -> tuple[float, float]:
-    """Median (wall, CPU) seconds over repeat runs; cold: each run gets an empty cache folder."""
+def timings_s(command: list[str], repeat: int, cold: bool, cache_dir: Path
+              ) -> tuple[float, float, float]:
+    """(median wall, fastest wall, median CPU) seconds over repeat runs; cold: each run gets an
+    empty cache folder."""
     runs = [run_s(command, Path(tempfile.mkdtemp(dir=cache_dir)) if cold else cache_dir)
             for _ in range(repeat)]
-    return statistics.median(w for w, _ in runs), statistics.median(c for _, c in runs)
+    walls = [w for w, _ in runs]
+    return statistics.median(walls), min(walls), statistics.median(c for _, c in runs)
 
 
 def main() -> None:
@@ -71,12 +74,12 @@ def main() -> None:
                 ("slpr route --method straight", route("straight"), (True, False))]
         print(f"median of {args.repeat} runs, {args.scene} task {args.task}, load average "
               f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
-        print(f"{'':<45} {'wall':>8} {'CPU':>8}")
+        print(f"{'':<45} {'wall':>8} {'fastest':>8} {'CPU':>8}")
         for name, command, modes in rows:
             for cold in modes:
                 label = name if len(modes) == 1 else f"{name} ({'cold' if cold else 'warm'} cache)"
-                wall, cpu = median_s(command, args.repeat, cold, work if cold else warm)
-                print(f"{label:<45} {wall:6.2f} s {cpu:6.2f} s")
+                wall, fastest, cpu = timings_s(command, args.repeat, cold, work if cold else warm)
+                print(f"{label:<45} {wall:6.2f} s {fastest:6.2f} s {cpu:6.2f} s")
 
 
 if __name__ == "__main__":
