@@ -190,7 +190,31 @@ def test_slpr_training_flags_then_fine_tuning_from_the_model(tmp_path):
     assert "50/50" in result.stderr
 
 
+def test_pretrain_then_route_with_the_engine_model(tmp_path):
+    """The real commands: a small pretrain writes an engine model; a route uses it; a scene
+    with other rules refuses it in one line."""
+    model = tmp_path / "engine"
+    result = _slpr("pretrain", "--scene", SMALL, "--out", str(model), "--budget-min", "0.25",
+                   timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert "held-out random tasks solved" in result.stdout and "episodes, clean" in result.stderr
+    assert json.loads((model / "engine.json").read_text())["signature"]["scene"] == "test-small"
+    out = tmp_path / "r.json"
+    result = _slpr("route", "--scene", SMALL, "--task", "free-short", "--method", "slpr",
+                   "--engine-model", str(model), "--out", str(out), timeout=300)
+    assert result.returncode == 0, result.stderr
+    route = json.loads(out.read_text())
+    assert route["success"] and route["method"] == "slpr" and route["metrics"]["time_s"] > 0
+    other = tmp_path / "other.yaml"
+    other.write_text(open(SMALL).read().replace("diameters: 0.5}", "diameters: 1.0}"))
+    result = _slpr("route", "--scene", str(other), "--task", "free-short", "--method", "slpr",
+                   "--engine-model", str(model), timeout=300)
+    assert result.returncode == 2 and "the rules differ" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+
+
 @pytest.mark.parametrize("argv, needle", [
+    (["--method", "slpr", "--engine-model", "{tmp}", "--episodes", "5"], "leave out --from-model"),
     (["--method", "slpr", "--from-model", "{tmp}"], "--save-model"),
     (["--method", "slpr", "--set", "ppo.gama=1"], "unknown key 'gama'"),
     (["--method", "slpr", "--set", "ppo.num_envs"], "--set expects KEY=VALUE"),

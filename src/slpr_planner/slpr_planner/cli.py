@@ -167,6 +167,10 @@ def _write_recording(rec, route, environment) -> None:
 def cmd_route(args) -> int:
     from slpr_planner.planners import get_planner, run_planner
 
+    if args.engine_model and (args.from_model or args.episodes is not None):
+        raise CliError("--engine-model routes with the engine policy (and fine-tunes it only "
+                       "when needed): leave out --from-model and --episodes")
+
     scene, environment = _load_environment(args.scene, args.scenario)
     task = scene.task(args.task)
     _cached_tables(environment, [task.diameter], args)

@@ -10,8 +10,9 @@ written with ``save_model``) plus a small ``episodes``; ``episodes=0`` applies t
 
 With ``engine_model`` (a directory written by `slpr pretrain`, ``rl.engine_model``) nothing is
 trained per pipe unless it must be: ``rollouts`` samples of the engine policy, the shortest valid
-one polished (``rl.engine_routing``); only when none is valid, a fine-tune of
-``finetune_episodes`` from the engine policy.
+one polished (the ``polish_routes`` shortest, the shortest result kept; ``rl.engine_routing``);
+only when none is valid, a fine-tune of ``finetune_episodes`` from the engine policy, and when
+that finds nothing valid either, the pipe trained alone as without an engine model.
 """
 from __future__ import annotations
 
@@ -32,7 +33,12 @@ class SlprPlanner:
     training curve), recording (a rerun RecordingStream to log the curve to), polish (None: the
     config's), training_progress (called with each TrainingProgress: the ROS action feedback),
     engine_model (an engine model directory; loaded once, checked against each environment),
-    rollouts (K samples per task with it), finetune_episodes (when none of them is valid)."""
+    rollouts (K samples per task with it), finetune_episodes (when none of them is valid),
+    polish_routes (the shortest valid rollouts polished, the shortest result kept). With
+    an engine model, from_model is not used (a re-route after a change searches the engine
+    policy again; the routing service offers a task's saved model to every method that takes
+    one), and episodes only bounds the last resort: training the pipe alone when the fine-tune
+    found nothing valid either."""
 
     name = "slpr"
 
@@ -41,7 +47,7 @@ class SlprPlanner:
                  save_model: str | Path | None = None, training_csv: str | Path | None = None,
                  recording=None, polish: bool | None = None, training_progress=None,
                  engine_model: str | Path | None = None, rollouts: int = 256,
-                 finetune_episodes: int = 300) -> None:
+                 finetune_episodes: int = 1500, polish_routes: int = 2) -> None:
         from dataclasses import replace
 
         from slpr_planner.rl.config import AgentConfig, load_config
@@ -64,8 +70,7 @@ class SlprPlanner:
         self.engine_model = engine_model
         self.rollouts = int(rollouts)
         self.finetune_episodes = int(finetune_episodes)
-        if engine_model is not None and from_model is not None:
-            raise ValueError("pass engine_model or from_model, not both")
+        self.polish_routes = int(polish_routes)
 
     def engine_policy(self, environment):
         """The engine policy of ``engine_model`` (loaded once per process, as a planner is made
@@ -100,7 +105,8 @@ class SlprPlanner:
             route = self._finish(result, task, environment, cancel_checker)
         else:
             engine = self.engine_policy(environment)
-            result = engine.search_route(environment, task, self.rollouts, self.seed)
+            result = engine.search_route(environment, task, self.rollouts, self.seed,
+                                         keep=self.polish_routes)
             route = self._finish(result, task, environment, cancel_checker, required=False)
             if route is None or not route.success:
                 if progress is not None:
@@ -108,6 +114,13 @@ class SlprPlanner:
                              f"engine policy for {self.finetune_episodes} episodes", 0.0)
                 result = engine.finetune_route(environment, task, self.finetune_episodes,
                                                self.seed, report, cancel_checker)
+                route = self._finish(result, task, environment, cancel_checker, required=False)
+            if route is None or not route.success:
+                if progress is not None:
+                    progress("the fine-tune found no valid route either: training this pipe "
+                             "alone", 0.0)
+                result = train_route(environment, task, self.config, self.seed, total, None,
+                                     report, cancel_checker)
                 route = self._finish(result, task, environment, cancel_checker)
         self.last_result = result
         if self.save_model is not None and route.success:
@@ -119,9 +132,10 @@ class SlprPlanner:
 
     def _finish(self, result, task, environment, cancel_checker, required: bool = True
                 ) -> Route | None:
-        """The route of a training (or search) result: its chosen route, or the polished
-        first of its starts that is valid. Raises NoValidRouteFound when there is nothing to
-        polish (None instead when not required: the engine search falls back to a fine-tune)."""
+        """The route of a training (or search) result: the polished first of its starts that is
+        valid (with alternatives: the shortest of all polished), else its chosen route. Raises
+        NoValidRouteFound when there is nothing to polish (None instead when not required: the
+        engine search falls back to a fine-tune, the fine-tune to training the pipe alone)."""
         from slpr_planner.polish import polish_route
 
         if self.training_csv is not None:
@@ -139,13 +153,16 @@ class SlprPlanner:
                 f"{self.config.env.max_steps} steps ({result.episodes} episodes)")
         route = result.chosen
         if self.config.polish.enabled:
+            best, first = None, None
             for points, weights in starts:
                 polished = polish_route(environment, task, points, weights, self.config.polish,
                                         self.config.env).route
-                if route is None or polished.success:
-                    route = polished
-                if route.success:
-                    break
+                first = first or polished
+                if polished.success and (best is None or polished.metrics.length < best.metrics.length):
+                    best = polished
+                if best is not None and not result.alternatives:
+                    break  # the first valid polish; with alternatives, the shortest of them all
+            route = best or route or first
         elif route is None and required:
             raise NoValidRouteFound(f"no clean training route of {task.id} passed the rules "
                                     f"(polishing is off)")
@@ -157,7 +174,7 @@ class SlprPlanner:
         otherwise the shortest clean training routes and the policy's (the shaping polish may
         make one of them meet the bend rule)."""
         if result.chosen is not None and result.chosen.success:
-            return [result.chosen_free]
+            return [result.chosen_free, *result.alternatives]
         starts = [(c.free_points, c.free_weights) for c in result.candidates[:SHAPE_TRIES]]
         return starts + ([result.chosen_free] if result.chosen_free is not None else [])
 

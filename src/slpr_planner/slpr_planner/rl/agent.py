@@ -193,6 +193,8 @@ class TrainResult:
     steps: int
     train_time_s: float
     verify_time_s: float
+    alternatives: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
+    # further valid routes (free points, weights) after chosen_free, to polish too (engine search)
 
     @property
     def steps_per_s(self) -> float:
@@ -251,16 +253,26 @@ def choose_route(environment, task, candidates: list[Candidate],
     arrive) and the better of the two (valid first, then length); routes judged by the
     evaluation as method."""
     final = None if final_free is None else _judge(environment, task, *final_free, method)
-    best_clean, best_free = None, None
-    for candidate in candidates:
-        route = _judge(environment, task, candidate.free_points, candidate.free_weights, method)
-        if route.success:
-            best_clean, best_free = route, (candidate.free_points, candidate.free_weights)
-            break
+    best_clean, best_free = (valid_candidates(environment, task, candidates, 1, method) or
+                             [(None, None)])[0]
     chosen, chosen_free = best_clean, best_free
     if final is not None and (chosen is None or _better(final, chosen)):
         chosen, chosen_free = final, final_free
     return best_clean, final, chosen, chosen_free
+
+
+def valid_candidates(environment, task, candidates: list[Candidate], limit: int, method: str
+                     ) -> list[tuple[Route, tuple[np.ndarray, np.ndarray]]]:
+    """The first `limit` of candidates (in their order) that pass the exact check, each as
+    (route judged as method, (free points, free weights))."""
+    valid = []
+    for candidate in candidates:
+        if len(valid) >= limit:
+            break
+        route = _judge(environment, task, candidate.free_points, candidate.free_weights, method)
+        if route.success:
+            valid.append((route, (candidate.free_points, candidate.free_weights)))
+    return valid
 
 
 def train_route(

@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from slpr_planner.rl.agent import Candidate, TrainingCurve, TrainResult, choose_route, train_route
+from slpr_planner.rl.agent import (Candidate, TrainingCurve, TrainResult, train_route,
+                                   valid_candidates)
 from slpr_planner.rl.batched_env import ACTION_SIZE, STATE_SIZE, RoutingTask
 from slpr_planner.rl.engine_model import ENGINE_FILE, EngineModel
 from slpr_planner.rl.ppo import Actor
@@ -34,10 +35,11 @@ class EnginePolicy:
         self.actor.eval()
 
     def search_route(self, environment, task, rollouts: int, seed: int = 0,
-                     min_std: float = 0.3) -> TrainResult:
+                     min_std: float = 0.3, keep: int = 1) -> TrainResult:
         """K = rollouts samples of the policy on task; the shortest that passes the exact check
         is ``chosen`` (None if none did; ``candidates`` then holds the arrivals the shaping
-        polish may still mend)."""
+        polish may still mend), the next keep - 1 valid ones ``alternatives`` (another way
+        round may polish shorter)."""
         started = time.perf_counter()
         torch.set_num_threads(self.config.ppo.torch_threads)
         routing_task = RoutingTask.for_environment(environment, task)
@@ -49,15 +51,16 @@ class EnginePolicy:
         candidates = [Candidate(a.length_mm, a.free_points, a.free_weights, 0) for a in arrivals]
         search_time = time.perf_counter() - started
         started = time.perf_counter()
-        best_clean, final, chosen, chosen_free = choose_route(
-            environment, task, [c for c, a in zip(candidates, arrivals) if a.bendable], None,
-            "slpr")
+        valid = valid_candidates(environment, task,
+                                 [c for c, a in zip(candidates, arrivals) if a.bendable],
+                                 max(int(keep), 1), "slpr")
+        chosen, chosen_free = valid[0] if valid else (None, None)
         curve = TrainingCurve()
         curve.append(np.zeros(len(arrivals)), np.ones(len(arrivals), bool),
                      [a.bendable for a in arrivals], [a.length_mm for a in arrivals])
-        return TrainResult(best_clean, final, chosen, chosen_free, candidates, curve,
+        return TrainResult(chosen, None, chosen, chosen_free, candidates, curve,
                            self.model.checkpoint, 0, search.steps, search_time,
-                           time.perf_counter() - started)
+                           time.perf_counter() - started, [free for _, free in valid[1:]])
 
     def finetune_route(self, environment, task, episodes: int, seed: int = 0, progress=None,
                        cancel_checker=lambda: False) -> TrainResult:

@@ -143,18 +143,25 @@ def scene_diameters(environment) -> list[float]:
 def pretrain(environment, config: AgentConfig = AgentConfig(),
              settings: PretrainConfig = PretrainConfig(), seed: int = 0,
              diameters: list[float] | None = None,
-             progress: Callable[[PretrainProgress], None] | None = None) -> EngineModel:
-    """Pretrain an engine model on environment (see the module docstring)."""
+             progress: Callable[[PretrainProgress], None] | None = None,
+             init_from: EngineModel | None = None) -> EngineModel:
+    """Pretrain an engine model on environment (see the module docstring). init_from: go on
+    from this model's weights, config and state scales (a fine-tune after a design change:
+    the environment is the changed one, settings.budget_s a short budget)."""
     torch.set_num_threads(config.ppo.torch_threads)
+    if init_from is not None:
+        init_from.check_compatible(environment)
+        diameters = diameters or init_from.diameters
     diameters = diameters or scene_diameters(environment)
     if not diameters:
         raise ValueError(f"scene '{environment.scene.name}' has no tasks to take pipe diameters "
                          f"from; pass the diameters to pretrain for")
-    config = engine_config(config, settings)
+    config = engine_config(config, settings) if init_from is None else init_from.checkpoint.config
     started = time.perf_counter()
     rng = np.random.default_rng(seed)
     envs, pools, heldout = [], [], []
-    scales = StateScales.for_scene(environment.layout, environment.table(diameters[0]), config.env)
+    scales = StateScales.for_scene(environment.layout, environment.table(diameters[0]), config.env) \
+        if init_from is None else init_from.checkpoint.scales
     for diameter in diameters:
         table = environment.table(diameter)
         sampler = TaskSampler(environment, diameter, rng, settings.distribution)
@@ -171,6 +178,8 @@ def pretrain(environment, config: AgentConfig = AgentConfig(),
         envs.append(BatchedRoutingEnv(table, environment.layout, pool[:1],
                                       settings.envs_per_diameter, config.env, config.reward, scales))
     ppo = PPO(STATE_SIZE, ACTION_SIZE, config.ppo, seed)
+    if init_from is not None:
+        ppo.load_state_dict(init_from.checkpoint.ppo_state)
     engine_env = EngineTaskEnv(envs, pools, rng)
     generator = torch.Generator().manual_seed(seed + 20_000)
     episodes, recent = 0, []
@@ -219,12 +228,15 @@ def pretrain(environment, config: AgentConfig = AgentConfig(),
         best = (solved, {"ppo": copy.deepcopy(ppo.state_dict()), "index": len(evaluations) - 1,
                          "episodes": episodes})
     state = best[1]
+    before = 0 if init_from is None else init_from.checkpoint.episodes
     checkpoint = Checkpoint(state["ppo"], scales, environment.scene.name, ENGINE_TASK,
-                            int(environment.version), config, seed, int(state["episodes"]))
+                            int(environment.version), config, seed, before + int(state["episodes"]))
     return EngineModel(checkpoint, engine_signature(environment), obstacles_sha256(environment),
                        int(environment.version), list(diameters),
                        {"settings": _plain(settings), "wall_s": round(time.perf_counter() - started, 1),
-                        "steps": trainer.steps},
+                        "steps": trainer.steps,
+                        "fine_tuned_from_version": None if init_from is None
+                        else init_from.environment_version},
                        evaluations, int(state["index"]))
 
 

@@ -46,7 +46,7 @@ class TaskDistribution:
 
     local_fraction: float = 0.6
     accessory_fraction: float = 0.2
-    obstructed_fraction: float = 0.3
+    obstructed_fraction: float = 0.0
 
 
 class TaskSampler:
