@@ -391,3 +391,31 @@ def test_scenario_applied_by_parameter_at_run_time(env_server):
         assert event.version == 1 and list(event.changed_ids) == ["wall"]
         assert graph.wait(lambda: states and states[-1].version == 1, 20.0, env_server)
         assert "wall" in {o.id for o in states[-1].obstacles}
+
+
+def test_planner_fine_tunes_a_stale_engine_model_after_an_obstacle_update(tmp_path, env_server):
+    from slpr_env_server.environment import EngineEnvironment
+    from slpr_planner.rl.engine_model import EngineModel, obstacles_sha256
+    from slpr_planner.rl.pretrain import PretrainConfig, pretrain
+
+    scene = load_scene(SCENE)
+    settings = PretrainConfig(budget_s=4.0, pool_per_diameter=150, heldout_per_diameter=4, heldout_rollouts=8,
+                              eval_every_s=2.0)
+    model = pretrain(EngineEnvironment.from_scene(scene), settings=settings).save(tmp_path / "engine")
+    moved = EngineEnvironment.from_scene(scene)
+    moved.apply_scenario("moved-block")
+    tuned = tmp_path / "engine.tuned"
+    command = planner_command(tmp_path, **{"slpr.engine_model": model, "engine_finetune_s": "4.0"})
+    with process(command) as planner, ros_node("user") as (node, executor):
+        graph = Graph(node, executor)
+        assert graph.wait(lambda: graph.updates.get_subscription_count() > 0, 30.0, env_server, planner)
+        for update in scenario_updates(scene, "moved-block"):
+            graph.updates.publish(update)
+        assert graph.wait(lambda: sum(e.accepted for e in graph.user_events()) == 2, 30.0, env_server, planner)
+        assert graph.wait(lambda: any(tuned.glob(f"v2-{obstacles_sha256(moved)[:12]}/engine.json")), 60.0,
+                          env_server, planner)
+        assert graph.wait(lambda: not any(tuned.glob(".staging-*")), 10.0, env_server, planner)  # logged, cleaned
+    log = planner.stdout.read()
+    fine_tuned = EngineModel.load(next(tuned.glob("v2-*")))
+    assert not fine_tuned.stale_for(moved) and fine_tuned.environment_version == 2
+    assert "fine-tuning" in log and "engine fine-tune for version 2 done" in log, log

@@ -12,6 +12,11 @@ planner:
     episodes: 0             # training episodes for a new route; 0 = configs/slpr.yaml's
     finetune_episodes: 100  # after a change (Section 5.4)
     goal_budget_s: 0.0      # wall-clock limit of one RoutePipe goal's plan (then TIMED_OUT); 0 = none
+    # With slpr.engine_model (below): after a change of the engine's obstacles, fine-tune the engine
+    # policy for this many seconds in a background process (a float: 60.0, not 60) while routes go on
+    # with the current model; the result goes to <engine_model>.tuned/v<version>-<digest>/ (the
+    # model given is never written) and is used from the next plan on. 0.0 = off.
+    engine_finetune_s: 60.0
     seed: 0
     frame_id: engine
     # Settings of one method as <method>.<option> ('-' in a method's name becomes '_'), checked at
@@ -22,3 +27,4 @@ planner:
     #   budget_s: 10.0
     # slpr:
     #   config: configs/slpr-paper.yaml
+    #   engine_model: results/engine   # a directory written by `slpr pretrain --out DIR`

@@ -21,6 +21,10 @@ Goals are checked on arrival (`goals.checked_goal`): one out of bounds is accept
 once with its code, never queued. Only a successful goal changes the latched topics. On its first
 state the planner restores every route saved in model_dir (whatever route_on_start says),
 re-checks it and republishes or re-routes it before it plans any goal.
+
+With an engine model (`slpr.engine_model`), a state whose obstacles no model knows starts a
+background fine-tune of it (`engine_tuner`, `engine_finetune_s`); plans go on with the model in
+use and switch to the fine-tuned one at the first job after it is written.
 """
 
 from __future__ import annotations
@@ -73,6 +77,7 @@ MAX_REACTIONS = 4  # re-check rounds per change (a round that moves pipes is che
 CLAIM_WAIT_S = 10.0  # how long the env_server's layout queue may take to answer a claim
 MAX_REFUSALS = 5  # times one claimed task is routed again after a refused registration
 REFUSALS = (EnvironmentEvent.PIPE_CLASH, EnvironmentEvent.NOT_OWNER)
+ENGINE_METHOD = "slpr"  # the method whose engine_model the planner fine-tunes after a change
 
 
 def latched(depth: int) -> QoSProfile:
@@ -120,6 +125,10 @@ class PlannerNode(Node):
         self.layout_queue = p("layout_queue", False, "take the start tasks one at a time from the env_server's "
                                                      "layout queue, so that several planners route one layout")
         serve_goals = p("serve_goals", True, f"serve {ACTION_ROUTE} (one planner of several serves it)")
+        engine_finetune_s = p("engine_finetune_s", 60.0, "with slpr.engine_model: seconds of background "
+                                                         "fine-tuning of the engine policy after a change of "
+                                                         "its obstacles (routes use the current model "
+                                                         "meanwhile); 0 = off")
 
         self.scene = load_scene(scene_path)
         try:
@@ -133,6 +142,12 @@ class PlannerNode(Node):
             episodes=episodes or None, finetune_episodes=finetune, seed=seed, recording=self.recording,
             register_pipes=register_pipes, order=order, method_options=self._method_options())
         self.start_tasks = [self.scene.task(t) for t in tasks if t] or list(self.scene.tasks)
+        self.tuner = None  # an engine_tuner.EngineTuner when the engine model is fine-tuned after changes
+        engine_model = self.service.method_options.get(ENGINE_METHOD, {}).get("engine_model")
+        if engine_model and engine_finetune_s > 0.0:
+            from slpr_planner.engine_tuner import EngineTuner  # imports torch: only for an engine model
+
+            self.tuner = EngineTuner(engine_model, scene_path, engine_finetune_s, seed=seed, logger=self.get_logger())
 
         self.routes_pub = self.create_publisher(PipeRoute, TOPIC_ROUTES, latched(100))
         self.markers_pub = self.create_publisher(MarkerArray, TOPIC_MARKERS, latched(1))
@@ -165,6 +180,12 @@ class PlannerNode(Node):
         self.worker = threading.Thread(target=self._work, daemon=True)
         self.worker.start()
         self.get_logger().info(f"planner ready: method {method}, {len(self.scene.tasks)} tasks in {self.scene.name!r}")
+
+    def destroy_node(self) -> None:
+        """A fine-tune in flight is a child process: it ends with the node."""
+        if self.tuner is not None:
+            self.tuner.close()
+        super().destroy_node()
 
     def _param(self, name: str, default, description: str):
         return self.declare_parameter(name, default, ParameterDescriptor(description=description)).value
@@ -283,6 +304,7 @@ class PlannerNode(Node):
                 job = self.jobs.get(timeout=0.2)
             except queue.Empty:
                 continue
+            self._adopt_tuned_model()
             try:
                 if job == "sync":
                     self._sync()
@@ -296,6 +318,11 @@ class PlannerNode(Node):
             finally:
                 if isinstance(job, RouteJob):
                     job.done.set()
+
+    def _adopt_tuned_model(self) -> None:
+        """Plan with the engine model the tuner has now (a fine-tune that finished since the last job)."""
+        if self.tuner is not None:
+            self.service.method_options[ENGINE_METHOD]["engine_model"] = str(self.tuner.model)
 
     def _await_first_state(self, timeout_s: float = FIRST_STATE_WAIT_S) -> None:
         """Plan on the env_server's environment, not the scene file's: wait for its first state."""
@@ -369,7 +396,10 @@ class PlannerNode(Node):
                                               version=int(state.version))
             self.recording.flush(timeout_sec=5.0)
         self._check_tables(int(state.version))
-        self.pending = change if self.pending is None else self.pending.merge(change)
+        if self.tuner is not None:
+            self.tuner.on_change(self.service.environment)  # a fine-tune when the engine model is stale
+        if change:  # a state that changed nothing here (the echo of this planner's own pipe) asks for no re-check
+            self.pending = change if self.pending is None else self.pending.merge(change)
 
     def _check_tables(self, version: int) -> None:
         """Compare each table of the mirror with the one the env_server published for this version."""
