@@ -9,7 +9,8 @@ Tasks: the scene's own (kept out of pretraining) and --random fresh random tasks
 engine (a sampler seed the pretraining never used). Per task it prints the engine route's
 planning time (`metrics.time_s`: rollouts, exact checks, polish, and the fine-tune when no
 rollout was valid), whether it needed the fine-tune, its length and bend radius; with --ompl,
-BIT* given the same wall budget (at least 1 s); with --per-pipe, slpr trained for that task
+BIT* given the same search budget (at least 1 s; its wall time, fit and polish included, is
+printed beside); with --per-pipe, slpr trained for that task
 alone (the default config). Then median / p95 time, the valid shares, and the length ratios.
 """
 from __future__ import annotations
@@ -76,7 +77,7 @@ def main() -> int:
 
     rows = []
     header = (f"{'task':12s} {'engine':>7s} {'time s':>7s} {'tuned':>5s} {'length':>7s} {'bend D':>6s}"
-              + (f" {'bit*':>6s} {'length':>7s}" if args.ompl else "")
+              + (f" {'bit*':>6s} {'length':>7s} {'wall s':>6s}" if args.ompl else "")
               + (f" {'per-pipe':>8s} {'length':>7s} {'time s':>7s}" if args.per_pipe else ""))
     print(header)
     for task in tasks:
@@ -91,10 +92,11 @@ def main() -> int:
                 f"{'yes' if tuned else 'no':>5s} {row['length_mm']:7.0f} {row['bend_d']:6.2f}")
         if args.ompl:
             budget = max(1.0, row["time_s"] if np.isfinite(row["time_s"]) else 1.0)
-            ompl, _, _ = _route("ompl-bitstar", task, environment, budget_s=budget)
-            row |= {"ompl_valid": ompl.success, "ompl_budget_s": budget,
+            ompl, ompl_wall, _ = _route("ompl-bitstar", task, environment, budget_s=budget)
+            row |= {"ompl_valid": ompl.success, "ompl_budget_s": budget, "ompl_wall_s": ompl_wall,
                     "ompl_length_mm": ompl.metrics.length if ompl.success else float("nan")}
-            line += f" {'valid' if ompl.success else 'FAIL':>6s} {row['ompl_length_mm']:7.0f}"
+            line += (f" {'valid' if ompl.success else 'FAIL':>6s} {row['ompl_length_mm']:7.0f}"
+                     f" {ompl_wall:6.1f}")
         if args.per_pipe:
             alone, wall, _ = _route("slpr", task, environment)
             row |= {"per_pipe_valid": alone.success, "per_pipe_time_s": wall,

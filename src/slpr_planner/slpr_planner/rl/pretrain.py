@@ -201,32 +201,36 @@ def pretrain(environment, config: AgentConfig = AgentConfig(),
             recent.append((result.ended, result.clean))
             del recent[:-50]
 
+    def check() -> float:
+        """Score the weights now on the held-out tasks; keep them if none scored better (a
+        tie goes to the later, longer-trained weights)."""
+        nonlocal best
+        solved = score()
+        evaluations.append({"time_s": round(time.perf_counter() - started, 1),
+                            "episodes": episodes, "solved": solved})
+        if best is None or solved >= best[0]:
+            best = (solved, {"ppo": copy.deepcopy(ppo.state_dict()),
+                             "index": len(evaluations) - 1, "episodes": episodes})
+        return solved
+
     def on_update() -> None:
-        nonlocal best, last_eval
+        nonlocal last_eval
         now = time.perf_counter()
         solved = None
         if now - last_eval >= settings.eval_every_s:
-            solved = score()
+            solved = check()
             last_eval = time.perf_counter()
-            evaluations.append({"time_s": round(now - started, 1), "episodes": episodes,
-                                "solved": solved})
-            if best is None or solved >= best[0]:
-                best = (solved, {"ppo": copy.deepcopy(ppo.state_dict()), "index": len(evaluations) - 1,
-                                 "episodes": episodes})
         if progress is not None:
             n = sum(e for e, _ in recent)
             progress(PretrainProgress(now - started, settings.budget_s, episodes,
                                       sum(c for _, c in recent) / max(n, 1), solved,
                                       None if best is None else best[0]))
 
+    if init_from is not None:
+        check()  # the weights it starts from stay if the fine-tune never beats them
     trainer = Trainer(ppo, engine_env)
     trainer.run(lambda: time.perf_counter() - started >= settings.budget_s, on_step, on_update)
-    solved = score()
-    evaluations.append({"time_s": round(time.perf_counter() - started, 1), "episodes": episodes,
-                        "solved": solved})
-    if best is None or solved >= best[0]:
-        best = (solved, {"ppo": copy.deepcopy(ppo.state_dict()), "index": len(evaluations) - 1,
-                         "episodes": episodes})
+    check()
     state = best[1]
     before = 0 if init_from is None else init_from.checkpoint.episodes
     checkpoint = Checkpoint(state["ppo"], scales, environment.scene.name, ENGINE_TASK,
