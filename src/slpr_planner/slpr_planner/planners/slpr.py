@@ -47,7 +47,7 @@ class SlprPlanner:
                  save_model: str | Path | None = None, training_csv: str | Path | None = None,
                  recording=None, polish: bool | None = None, training_progress=None,
                  engine_model: str | Path | None = None, rollouts: int = 256,
-                 finetune_episodes: int = 1500, polish_routes: int = 2) -> None:
+                 finetune_episodes: int = 1500, polish_routes: int = 1) -> None:
         from dataclasses import replace
 
         from slpr_planner.rl.config import AgentConfig, load_config

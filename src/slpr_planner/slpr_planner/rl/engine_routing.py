@@ -10,6 +10,7 @@ spread reset (issue 12's experiment: that fixed every remaining failure).
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from functools import lru_cache
 from pathlib import Path
 
@@ -22,6 +23,9 @@ from slpr_planner.rl.batched_env import ACTION_SIZE, STATE_SIZE, RoutingTask
 from slpr_planner.rl.engine_model import ENGINE_FILE, EngineModel
 from slpr_planner.rl.ppo import Actor
 from slpr_planner.rl.rollout_search import rollout_search
+
+
+FINETUNE_PATIENCE = 300  # episodes; a fine-tune starts from a policy that already routes nearby
 
 
 class EnginePolicy:
@@ -64,8 +68,10 @@ class EnginePolicy:
 
     def finetune_route(self, environment, task, episodes: int, seed: int = 0, progress=None,
                        cancel_checker=lambda: False) -> TrainResult:
-        """A short per-pipe training from the engine policy, its spread reset."""
-        return train_route(environment, task, self.config, seed, int(episodes),
+        """A short per-pipe training from the engine policy, its spread reset; it stops once a
+        clean route has had FINETUNE_PATIENCE episodes without a shorter one."""
+        config = replace(self.config, patience=FINETUNE_PATIENCE)
+        return train_route(environment, task, config, seed, int(episodes),
                            self.model.checkpoint, progress, cancel_checker, reset_spread=True)
 
 
