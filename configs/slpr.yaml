@@ -17,6 +17,12 @@ env:
   dense_samples: 64       # parameter samples per segment for the arc-length estimate
   bend_margin: 1.25       # beyond the paper: steps turned so each polygon joint bends at >= 1.25 x
                           # the bend-radius rule (0: the paper's free steps)
+  closable_arrival: false # beyond the paper, on for an engine policy (slpr pretrain): arrive only
+                          # where the closing bend into the end stub meets the bend rule
+  arrival_lead_mm: 0.0    # beyond the paper (engine policy: 100): arrive at a lead-in point this
+                          # far before the end stub, lined up with it
+  cylindrical_frame: false  # beyond the paper (engine policy: true): state and step in the
+                          # annulus' radial / tangential / axial frame
 reward:                   # mu_1..mu_6 of Eq. 22 (mu_6: bend, beyond the paper)
   progress: 0.01          # Table 1
   length: 0.002           # Table 1
@@ -40,6 +46,8 @@ ppo:
   hidden_layers: 2        # Table 1
   hidden_size: 256        # Table 1
   init_log_std: -0.5      # initial action std 0.61 (actions are clipped to [-1, 1])
+  min_log_std: null       # floor of the log std (engine policy: -1.2, std 0.3: its search keeps
+                          # sampling detours)
   entropy_coef: 0.0
   max_grad_norm: 0.5
   normalize_advantages: true
