@@ -12,7 +12,7 @@
              (rule by rule: which rule, where (arc length, point), by how much; exit 1 if any fails)
   slpr export ROUTE.json [--scene FILE] --format stl|glb|step|csv [--out FILE]
   slpr demo [--scene FILE] [--out DIR] [--tasks ID ...] [--episodes N] [--finetune-episodes N]
-            [--planners N]
+            [--planners N] [--engine-model DIR]
   slpr bench --scene FILE [--methods M ...] [--tasks ID ...] [--scenarios [ID ...]] [--seeds N]
              [--budget-s T] [--episodes N] [--finetune-episodes N] [--quick] --out DIR
   slpr layout --scene FILE --out DIR [--method M] [--seed N] [--scenario ID] [--rrd FILE.rrd]
@@ -273,7 +273,8 @@ def cmd_demo(args) -> int:
 
     try:
         rows = run_demo(Path(args.scene), Path(args.out), args.tasks, args.episodes,
-                        args.finetune_episodes, planners=args.planners)
+                        args.finetune_episodes, planners=args.planners,
+                        engine_model=args.engine_model)
     except (RuntimeError, TimeoutError) as error:  # a node died or never answered: say which, keep the logs
         print(f"slpr demo: {error} (node logs in {args.out})", file=sys.stderr)
         return 1
@@ -463,6 +464,8 @@ def build_parser() -> argparse.ArgumentParser:
                       help="fine-tuning episodes after each scenario (default 100)")
     demo.add_argument("--planners", type=int, default=1, help="planner processes routing the "
                       "layout (they share the env_server's layout queue; default 1)")
+    demo.add_argument("--engine-model", metavar="DIR", help="route with this engine model "
+                      "(slpr pretrain) instead of training every pipe")
     demo.set_defaults(run=cmd_demo)
     bench = sub.add_parser("bench", help="run methods x tasks x seeds and the scenarios; write "
                            "results.csv, report.md, PNG plots and a Rerun recording")

@@ -281,9 +281,11 @@ def format_table(rows: list[RouteRow]) -> str:
 
 
 def run_demo(scene_path: Path, out_dir: Path, tasks: list[str] | None = None, episodes: int = 0,
-             finetune_episodes: int = 100, timeout_s: float = 1800.0, log=print, planners: int = 1) -> list[RouteRow]:
-    """Run the whole service on a scene with `planners` planner processes (start_planners); returns
-    (and writes) the results table."""
+             finetune_episodes: int = 100, timeout_s: float = 1800.0, log=print, planners: int = 1,
+             engine_model: Path | None = None) -> list[RouteRow]:
+    """Run the whole service on a scene with `planners` planner processes (start_planners), routing
+    with `engine_model` (an `slpr pretrain` directory) when given; returns (and writes) the results
+    table."""
     scene = load_scene(scene_path)
     task_ids = tasks or [t.id for t in scene.tasks]
     for task_id in task_ids:
@@ -294,9 +296,12 @@ def run_demo(scene_path: Path, out_dir: Path, tasks: list[str] | None = None, ep
     _isolated_domain()
     env_server = _start("env_server", {"scene": scene_path, "rrd": out_dir / "env_server.rrd"},
                         out_dir / "env_server.log")
-    children = [env_server, *start_planners(planners, {
+    params: dict[str, object] = {
         "scene": scene_path, "route_on_start": "true", "model_dir": out_dir / "models", "episodes": episodes,
-        "finetune_episodes": finetune_episodes, "tasks": "[" + ",".join(task_ids) + "]"}, out_dir)]
+        "finetune_episodes": finetune_episodes, "tasks": "[" + ",".join(task_ids) + "]"}
+    if engine_model is not None:
+        params["slpr.engine_model"] = Path(engine_model).resolve()
+    children = [env_server, *start_planners(planners, params, out_dir)]
     client = DemoClient()
     rows: list[RouteRow] = []
     summaries: list[str] = []
