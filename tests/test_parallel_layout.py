@@ -46,6 +46,12 @@ def curve_of(route) -> NurbsCurve:
     return NurbsCurve(route.degree, list(route.knots), points, list(route.weights))
 
 
+def _along(centerline: np.ndarray, route) -> bool:
+    """The registered centreline is the route's, sampled as the planner registers it."""
+    samples = curve_of(route).sample_by_arc_length(CENTRELINE_STEP_MM)
+    return centerline.shape == samples.shape and np.allclose(centerline, samples, atol=1e-6)
+
+
 def test_two_planners_never_register_clashing_pipes(tmp_path):
     scene = load_scene(SCENE)
     tasks = [t.id for t in scene.tasks]
@@ -61,13 +67,16 @@ def test_two_planners_never_register_clashing_pipes(tmp_path):
         with process(node_command("env_server", scene=SCENE)) as env_server, process(planners[0]) as first, \
                 process(planners[1]) as second:
             def settled() -> bool:
-                """Every task's route published for the newest state, which holds each valid one's pipe."""
+                """Every task's route published for the newest state, which holds each valid one's
+                pipe along that very route (a re-plan published before its pipe is registered is
+                not settled yet)."""
                 if not states:
                     return False
                 routes = [graph.latest(t) for t in tasks]
                 pipes = pipes_from_msg(states[-1])
                 return all(r is not None and r.environment_version == states[-1].version
-                           and (pipe_id(r.task_id) in pipes) == r.success for r in routes)
+                           and (pipe_id(r.task_id) in pipes) == r.success
+                           and (not r.success or _along(pipes[pipe_id(r.task_id)][0], r)) for r in routes)
 
             assert graph.wait(settled, 60.0, env_server, first, second), "the layout did not settle"
             routes = {t: graph.latest(t) for t in tasks}
@@ -109,7 +118,7 @@ def test_two_planners_never_register_clashing_pipes(tmp_path):
     mirror.sync(obstacles_from_msg(final), int(final.version), pipes_from_msg(final))
     for task in scene.tasks:
         registered = mirror.environment.pipe(pipe_id(task.id)).centerline
-        assert np.allclose(registered, curve_of(routes[task.id]).sample_by_arc_length(CENTRELINE_STEP_MM), atol=1e-6)
+        assert _along(registered, routes[task.id])
         verdict = check_route(mirror.environment, task, curve_of(routes[task.id]))
         assert verdict.valid, f"{task.id}: {verdict.describe()}"
 

@@ -298,7 +298,8 @@ def cmd_pretrain(args) -> int:
     def progress(p) -> None:
         if p.time_s - last[0] >= 10.0 or p.heldout_solved is not None:
             last[0] = p.time_s
-            held = "" if p.heldout_solved is None else f", held-out solved {p.heldout_solved:.0%}"
+            held = "" if p.heldout_solved is None else \
+                f", held-out solved {p.heldout_solved:.0%} (best {p.best_heldout_solved:.0%})"
             print(f"[{p.time_s:5.0f}/{p.budget_s:.0f} s] {p.episodes} episodes, clean "
                   f"{p.clean_rate:.0%}{held}", file=sys.stderr)
 

@@ -37,9 +37,11 @@ class EnginePolicy:
         self.actor = Actor(STATE_SIZE, ACTION_SIZE, self.config.ppo)
         self.actor.load_state_dict(model.checkpoint.ppo_state["actor"])
         self.actor.eval()
+        # the rollouts' spread floor, as the held-out checks of its pretraining sampled
+        self.min_std = float(model.pretrain.get("settings", {}).get("search_min_std", 0.3))
 
     def search_route(self, environment, task, rollouts: int, seed: int = 0,
-                     min_std: float = 0.3, keep: int = 1) -> TrainResult:
+                     keep: int = 1) -> TrainResult:
         """K = rollouts samples of the policy on task; the shortest that passes the exact check
         is ``chosen`` (None if none did; ``candidates`` then holds the arrivals the shaping
         polish may still mend), the next keep - 1 valid ones ``alternatives`` (another way
@@ -50,7 +52,7 @@ class EnginePolicy:
         search = rollout_search(self.actor, environment.table(task.diameter), environment.layout,
                                 [routing_task], int(rollouts), self.config,
                                 self.model.checkpoint.scales,
-                                torch.Generator().manual_seed(int(seed)), min_std)
+                                torch.Generator().manual_seed(int(seed)), self.min_std)
         arrivals = search.arrivals[0][: self.config.candidates]
         candidates = [Candidate(a.length_mm, a.free_points, a.free_weights, 0) for a in arrivals]
         search_time = time.perf_counter() - started

@@ -237,12 +237,8 @@ def pretrain(environment, config: AgentConfig = AgentConfig(),
                             int(environment.version), config, seed, before + int(state["episodes"]))
     return EngineModel(checkpoint, engine_signature(environment), obstacles_sha256(environment),
                        int(environment.version), list(diameters),
-                       {"settings": _plain(settings), "wall_s": round(time.perf_counter() - started, 1),
+                       {"settings": asdict(settings), "wall_s": round(time.perf_counter() - started, 1),
                         "steps": trainer.steps,
                         "fine_tuned_from_version": None if init_from is None
                         else init_from.environment_version},
                        evaluations, int(state["index"]))
-
-
-def _plain(settings: PretrainConfig) -> dict:
-    return asdict(settings)
