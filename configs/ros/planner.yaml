@@ -3,6 +3,7 @@ planner:
   ros__parameters:
     scene: configs/scenes/engine-default.yaml   # the same scene file as env_server's (task list, rules)
     method: slpr            # default method for goals that name none
+    fallback_method: ""     # tried when a task's own method finds no valid route (e.g. ompl-bitstar)
     model_dir: results/models   # each task's model and route; empty = not saved
     rrd: results/planner.rrd
     route_on_start: true    # route every task (or `tasks`) once the first environment state arrives

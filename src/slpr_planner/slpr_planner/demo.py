@@ -38,6 +38,7 @@ from slpr_planner.error_codes import ErrorCode
 from slpr_planner.nurbs import NurbsCurve
 
 MM_PER_M = 1000.0
+DEMO_FALLBACK = "ompl-bitstar"  # a pipe slpr cannot route is routed by BIT* (the results table names it)
 ON_ROUTE_MM = 0.5  # a registered pipe lies on its route: every centreline point this close to the route's path
 
 
@@ -298,7 +299,8 @@ def run_demo(scene_path: Path, out_dir: Path, tasks: list[str] | None = None, ep
                         out_dir / "env_server.log")
     params: dict[str, object] = {
         "scene": scene_path, "route_on_start": "true", "model_dir": out_dir / "models", "episodes": episodes,
-        "finetune_episodes": finetune_episodes, "tasks": "[" + ",".join(task_ids) + "]"}
+        "finetune_episodes": finetune_episodes, "tasks": "[" + ",".join(task_ids) + "]",
+        "fallback_method": DEMO_FALLBACK}
     if engine_model is not None:
         params["slpr.engine_model"] = Path(engine_model).resolve()
     children = [env_server, *start_planners(planners, params, out_dir)]

@@ -107,6 +107,8 @@ class PlannerNode(Node):
         p = self._param
         scene_path = p("scene", DEFAULT_SCENE, "scene YAML file (for its task list and rules)")
         method = p("method", "slpr", "default routing method (slpr, bent, straight, ...)")
+        fallback = p("fallback_method", "", "method tried when a task's own finds no valid route (e.g. "
+                                            "ompl-bitstar; the route names it); empty = none")
         model_dir = p("model_dir", "", "where each task's model and route are saved; empty = not saved")
         rrd = p("rrd", "", "Rerun recording path; empty = none")
         self.route_on_start = p("route_on_start", False, "route every task of the scene once the first state arrives")
@@ -140,7 +142,8 @@ class PlannerNode(Node):
         self.service = RoutingService(
             environment, method=method, model_dir=Path(model_dir) if model_dir else None,
             episodes=episodes or None, finetune_episodes=finetune, seed=seed, recording=self.recording,
-            register_pipes=register_pipes, order=order, method_options=self._method_options())
+            register_pipes=register_pipes, order=order, method_options=self._method_options(),
+            fallback_method=fallback or None)
         self.start_tasks = [self.scene.task(t) for t in tasks if t] or list(self.scene.tasks)
         self.tuner = None  # an engine_tuner.EngineTuner when the engine model is fine-tuned after changes
         engine_model = self.service.method_options.get(ENGINE_METHOD, {}).get("engine_model")

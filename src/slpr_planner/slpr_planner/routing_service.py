@@ -67,13 +67,16 @@ class RoutingService:
     def __init__(self, environment: EngineEnvironment, *, method: str = "slpr", model_dir: Path | None = None,
                  episodes: int | None = None, finetune_episodes: int = 100, seed: int = 0,
                  influence_mm: float = 100.0, recording=None, register_pipes: bool = True,
-                 order: list[str] | None = None, method_options: dict[str, dict] | None = None) -> None:
+                 order: list[str] | None = None, method_options: dict[str, dict] | None = None,
+                 fallback_method: str | None = None) -> None:
         self.mirror = EnvironmentMirror(environment, register_pipes=register_pipes)
         self.store = RouteStore(model_dir)
         self.policy = ReroutePolicy(influence_mm)
         self.recording = recording  # a rerun RecordingStream for the training curves, or None
         self.method = method
         self.method_options = dict(method_options or {})  # method -> its settings (ROS `<method>.<option>`)
+        # tried when a task's own method finds no valid route; the route then names it as its method
+        self.fallback_method = fallback_method or None
         self.episodes = episodes
         self.finetune_episodes = finetune_episodes
         self.seed = seed
@@ -176,10 +179,20 @@ class RoutingService:
             left = None if budget_s is None else budget_s - (time.perf_counter() - started)
             route = self._plan(task, method, episodes=episodes, progress=progress, training_progress=training_progress,
                                cancel_checker=cancel_checker, budget_s=left)
+        if self._falls_back(route, method):
+            left = None if budget_s is None else budget_s - (time.perf_counter() - started)
+            method = self.fallback_method
+            route = self._plan(task, method, progress=progress, cancel_checker=cancel_checker, budget_s=left)
         if route.success:
             self.methods[task.id] = method
             self._remember(task, route, keep_valid=True)
         return route
+
+    def _falls_back(self, route: Route, method: str) -> bool:
+        """Whether to try the fallback method: the task's own found no valid route (not cancelled,
+        not out of time, not a refused goal)."""
+        return (self.fallback_method is not None and method != self.fallback_method and not route.success
+                and route.code in (ErrorCode.NO_VALID_ROUTE, ErrorCode.RULE_VIOLATED))
 
     def _can_fine_tune(self, task_id: str, method: str) -> bool:
         return accepts(method, "from_model") and self.has_model(task_id)
@@ -259,6 +272,8 @@ class RoutingService:
                            from_model=self.task_dir(task.id) if fine_tune else None, save_model=kept)
         if fine_tune and not route.success:  # the old policy cannot adapt: train anew (a probe
             route = self._plan(task, method, save_model=kept)  # too, or rip-up would never start)
+        if self._falls_back(route, method):
+            route = self._plan(task, self.fallback_method, save_model=kept)
         if kept and route.success:
             self.store.save(task, route)  # on disk at once: a planner stopped mid-layout restores it
         return route
