@@ -118,11 +118,14 @@ class EngineEnvironment:
         without building it, and later changes update it like a built one."""
         if not Path(directory).is_dir():
             return 0
-        found = table_cache.read_tables(directory, self, diameters)
-        loaded = [diameter for diameter in found if diameter not in self._tables]
-        for diameter in loaded:
-            self._tables[diameter] = self._new_table(diameter, found[diameter])
-        return len(loaded)
+        wanted = table_cache.cached_diameters(directory) if diameters is None else diameters
+        missing = sorted({float(d) for d in wanted} - set(self._tables))
+        if not missing:  # nothing to read: keying a table hashes every component
+            return 0
+        found = table_cache.read_tables(directory, self, missing)
+        for diameter, fields in found.items():
+            self._tables[diameter] = self._new_table(diameter, fields)
+        return len(found)
 
     # ----- changes ----------------------------------------------------------------------------
     def add_obstacle(self, spec: ObstacleSpec) -> None:
