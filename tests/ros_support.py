@@ -4,6 +4,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -57,21 +58,59 @@ def spin_until(executor: SingleThreadedExecutor, done: Callable[[], bool], timeo
     return done()
 
 
+CHILD_LOGS = Path(tempfile.mkdtemp(prefix="slpr-test-children-"))  # this run's child-process logs
+SHOWN_LINES = 60  # lines of each child's log shown when a test fails
+
+
+class Child(subprocess.Popen):
+    """A child process whose stdout and stderr go to a log file, never to a pipe: a pipe nobody reads
+    fills up and blocks the child at its next log line, and a test that fails shows the log."""
+
+    def __init__(self, args: list[str], **kwargs) -> None:
+        fd, name = tempfile.mkstemp(prefix=f"{Path(args[0]).name}-", suffix=".log", dir=CHILD_LOGS)
+        self.log = Path(name)
+        with os.fdopen(fd, "w") as out:
+            super().__init__(args, stdout=out, stderr=subprocess.STDOUT, text=True, env=dict(os.environ), **kwargs)
+
+    def output(self) -> str:
+        return self.log.read_text(errors="replace")
+
+    def wait_for_line(self, line: str, timeout_s: float) -> bool:
+        """Whether the child printed `line` (a whole line) within the timeout."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if line in self.output().splitlines():
+                return True
+            if self.poll() is not None:
+                break
+            time.sleep(0.02)
+        return line in self.output().splitlines()
+
+
 @contextmanager
-def process(args: list[str], **kwargs) -> Iterator[subprocess.Popen]:
-    """A child process (inherits the test's ROS_DOMAIN_ID); killed on exit if still running."""
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            env=dict(os.environ), **kwargs)
+def process(args: list[str], **kwargs) -> Iterator[Child]:
+    """A child process (inherits the test's ROS_DOMAIN_ID); stopped on exit if still running. When
+    the test fails in it, the end of the child's log is printed (pytest shows it with the failure)."""
+    proc = Child(args, **kwargs)
     try:
         yield proc
+    except BaseException:
+        _stop(proc)
+        shown = "\n".join(proc.output().splitlines()[-SHOWN_LINES:])
+        print(f"--- {' '.join(map(str, args[:1]))} (exit {proc.returncode}), the end of {proc.log}:\n{shown}")
+        raise
     finally:
-        if proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        _stop(proc)
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
 
 
 def peer(script: str, *args: str) -> list[str]:
@@ -108,7 +147,7 @@ class Graph:
     def wait(self, done, timeout_s: float, *children) -> bool:
         def finished():
             for child in children:
-                assert child.poll() is None, f"{child.args[0]} died:\n{child.stdout.read()}"
+                assert child.poll() is None, f"{child.args[0]} died:\n{child.output()}"
             return done()
         return spin_until(self.executor, finished, timeout_s)
 
@@ -129,18 +168,39 @@ class Graph:
         assert result.error_code == result.route.error_code
         return result.route, feedback
 
+    def action_client(self) -> ActionClient:
+        """The RoutePipe client, once a probe has gone through every service of the action both ways.
+        A request sent while discovery is still matching endpoints can be lost, or its answer can:
+        the probe (a goal for a task no scene has, which the planner aborts at once) is sent again
+        until it is answered, so that no real goal is ever sent twice."""
+        if self.client is None:
+            client = ActionClient(self.node, RoutePipe, "/slpr/route_pipe")
+            assert client.wait_for_server(timeout_sec=60.0), "planner's action server never came up"
+            probe = RoutePipe.Goal(task=PipeTask(id="probe-of-the-tests"))
+            handle = self._answered(lambda: client.send_goal_async(probe), "a goal")
+            self._answered(handle.get_result_async, "a result request")
+            self._answered(handle.cancel_goal_async, "a cancel request")
+            self.client = client
+        return self.client
+
+    def _answered(self, request: Callable[[], object], what: str, attempts: int = 6, wait_s: float = 5.0):
+        for _ in range(attempts):
+            future = request()
+            if spin_until(self.executor, future.done, wait_s):
+                return future.result()
+        raise AssertionError(f"the planner answered none of {attempts} probes ({what}) within {wait_s:g} s each")
+
+    def send_goal_handle(self, goal, feedback: list):
+        """Send a RoutePipe goal as is; its accepted goal handle (feedback messages go to `feedback`)."""
+        sent = self.action_client().send_goal_async(goal, feedback_callback=lambda f: feedback.append(f.feedback))
+        assert spin_until(self.executor, sent.done, 30.0), "the planner did not answer the goal"
+        assert sent.result().accepted, "the planner did not accept the goal"
+        return sent.result()
+
     def send_goal(self, goal, timeout_s: float = 120.0):
         """Send a RoutePipe goal as is; (RoutePipe.Result, feedback)."""
-        if self.client is None:
-            self.client = ActionClient(self.node, RoutePipe, "/slpr/route_pipe")
-            assert self.client.wait_for_server(timeout_sec=60.0), "planner's action server never came up"
         feedback: list = []
-        for _ in range(3):  # a request sent while discovery is still matching endpoints can be lost
-            sent = self.client.send_goal_async(goal, feedback_callback=lambda f: feedback.append(f.feedback))
-            if spin_until(self.executor, sent.done, 20.0):
-                break
-        assert sent.done() and sent.result().accepted, "the planner did not accept the goal"
-        result = sent.result().get_result_async()
+        result = self.send_goal_handle(goal, feedback).get_result_async()
         assert spin_until(self.executor, result.done, timeout_s)
         return result.result().result, feedback
 

@@ -100,7 +100,7 @@ def test_killed_planner_restarted_without_route_on_start_republishes_its_routes(
             assert graph.wait(lambda: graph.latest("free-short") is not None, 30.0, env_server, planner)
             elapsed = time.monotonic() - started
             restored = graph.latest("free-short")
-        log = planner.stdout.read()
+        log = planner.output()
     assert restored.success and restored.error_code == PipeRoute.NONE, restored.message
     assert restored.length == pytest.approx(trained.length, abs=1e-9)
     assert "restored the saved route" in log and "episode" not in log, log
@@ -280,7 +280,8 @@ def test_method_settings_are_ros_parameters(tmp_path):
     """`<method>.<option>` parameters reach the method (here bent's die radius); one it does not take
     stops the planner at start with exit code 2 and the sentence; goal_budget_s ends a goal as TIMED_OUT."""
     with process(planner_command(tmp_path / "bad", **{"bent.no_such_option": 1.0})) as bad:
-        out, _ = bad.communicate(timeout=60)
+        bad.wait(timeout=60)
+        out = bad.output()
     assert bad.returncode == 2 and "bent" in out, out
     paper = Path(__file__).resolve().parents[1] / "configs" / "slpr-paper.yaml"  # no early stop: runs to the budget
     settings = {"bent.bend_radius": 200.0, "bent.min_bend_radius": 200.0, "slpr.config": paper, "goal_budget_s": 5.0}

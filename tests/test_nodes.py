@@ -12,7 +12,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 from geometry_msgs.msg import Point
-from rclpy.action import ActionClient
 from shape_msgs.msg import Mesh, MeshTriangle
 from slpr_msgs.action import RoutePipe
 from slpr_msgs.msg import Obstacle, ObstacleUpdate, PipeRoute
@@ -129,7 +128,7 @@ def test_planner_restart_restores_saved_routes_and_records(tmp_path, env_server)
             assert graph.wait(lambda: graph.latest("free-short") is not None, 60.0, env_server, planner)
             restored = graph.latest("free-short")
             elapsed = time.monotonic() - started
-        log = planner.stdout.read()
+        log = planner.output()
     assert restored.success and restored.length == pytest.approx(trained.length, abs=1e-6)
     assert "restored" in log, log
     assert "training" not in log.lower(), log
@@ -347,16 +346,13 @@ def test_cancel_a_long_training_goal(tmp_path, env_server):
 
     scene = load_scene(SCENE)
     with process(planner_command(tmp_path)) as planner, ros_node("user") as (node, executor):
-        client = ActionClient(node, RoutePipe, "/slpr/route_pipe")
-        assert client.wait_for_server(timeout_sec=60.0)
         feedback: list = []
         goal = RoutePipe.Goal(task=task_to_msg(scene.task("around-block")), method="slpr", episodes=1_000_000)
-        sent = client.send_goal_async(goal, feedback_callback=lambda f: feedback.append(f.feedback))
-        assert spin_until(executor, sent.done, 30.0) and sent.result().accepted
+        handle = Graph(node, executor).send_goal_handle(goal, feedback)
         assert spin_until(executor, lambda: bool(feedback), 60.0), "no feedback while training"
-        cancel = sent.result().cancel_goal_async()
+        cancel = handle.cancel_goal_async()
         assert spin_until(executor, cancel.done, 10.0)
-        result = sent.result().get_result_async()
+        result = handle.get_result_async()
         assert spin_until(executor, result.done, 30.0), "training did not stop after the cancel"
         assert result.result().status == GoalStatus.STATUS_CANCELED
         route = result.result().result.route
@@ -415,7 +411,7 @@ def test_planner_fine_tunes_a_stale_engine_model_after_an_obstacle_update(tmp_pa
         assert graph.wait(lambda: any(tuned.glob(f"v2-{obstacles_sha256(moved)[:12]}/engine.json")), 60.0,
                           env_server, planner)
         assert graph.wait(lambda: not any(tuned.glob(".staging-*")), 10.0, env_server, planner)  # logged, cleaned
-    log = planner.stdout.read()
+    log = planner.output()
     fine_tuned = EngineModel.load(next(tuned.glob("v2-*")))
     assert not fine_tuned.stale_for(moved) and fine_tuned.environment_version == 2
     assert "fine-tuning" in log and "engine fine-tune for version 2 done" in log, log

@@ -69,8 +69,10 @@ def test_two_planners_never_register_clashing_pipes(tmp_path):
             def settled() -> bool:
                 """Every task's route published for the newest state, which holds each valid one's
                 pipe along that very route (a re-plan published before its pipe is registered is
-                not settled yet)."""
-                if not states:
+                not settled yet), and the queue's holders of all tasks heard (a latched topic
+                arrives when discovery matches its endpoints: on a loaded machine that was after a
+                bent layout had settled)."""
+                if not states or not queues or set(queues[-1].task_ids) != set(tasks):
                     return False
                 routes = [graph.latest(t) for t in tasks]
                 pipes = pipes_from_msg(states[-1])

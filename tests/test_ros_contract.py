@@ -70,11 +70,11 @@ def test_obstacle_update_crosses_process_boundary():
         vertices=[Point(x=0.5, y=0.0, z=0.1), Point(x=0.6, y=0.0, z=0.1), Point(x=0.5, y=0.1, z=0.2)],
         triangles=[MeshTriangle(vertex_indices=[0, 1, 2])])
     with process(peer("obstacle_listener.py")) as listener, ros_node("publisher") as (node, ex):
-        assert listener.stdout.readline().strip() == "ready"
+        assert listener.wait_for_line("ready", 30.0)
         pub = node.create_publisher(ObstacleUpdate, "/slpr/obstacle_updates", 10)
         assert spin_until(ex, lambda: listener.poll() is not None, 30.0,
                           on_tick=lambda: pub.publish(update))
-        out = listener.stdout.read().strip().splitlines()
+        out = listener.output().strip().splitlines()
     assert listener.returncode == 0, out
     got = json.loads(out[-1])
     assert got["operation"] == ObstacleUpdate.ADD and got["id"] == "bracket"
@@ -87,7 +87,7 @@ def test_route_pipe_action_with_feedback_between_processes():
     from slpr_msgs.action import RoutePipe
 
     with process(peer("route_pipe_server.py")) as server, ros_node("client") as (node, ex):
-        assert server.stdout.readline().strip() == "ready"
+        assert server.wait_for_line("ready", 30.0)
         client = ActionClient(node, RoutePipe, "/slpr/route_pipe")
         assert client.wait_for_server(timeout_sec=20.0)
         goal = RoutePipe.Goal(method="slpr", episodes=4)
@@ -112,7 +112,7 @@ def test_latched_potential_table_reaches_a_late_subscriber():
     from slpr_msgs.msg import PotentialTable
 
     with process(peer("table_latcher.py")) as latcher:
-        assert latcher.stdout.readline().strip() == "published"
+        assert latcher.wait_for_line("published", 30.0)
         with ros_node("late_subscriber") as (node, ex):
             qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
