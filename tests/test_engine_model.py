@@ -6,14 +6,19 @@ import json
 
 import numpy as np
 import pytest
+import torch
 import yaml
 
 from slpr_env_server.environment import EngineEnvironment
 from slpr_env_server.scene import load_scene
 from slpr_planner.planners import get_planner, run_planner
+from slpr_planner.polish import polish_route
 from slpr_planner.rl.agent import CheckpointError
+from slpr_planner.rl.batched_env import RoutingTask
+from slpr_planner.rl.engine_routing import load_policy
 from slpr_planner.rl.engine_model import ENGINE_FILE, TABLES_DIR, EngineModel
 from slpr_planner.rl.pretrain import PretrainConfig, pretrain
+from slpr_planner.rl.rollout_search import rollout_search
 from slpr_planner.rl.task_sampler import TaskSampler
 from slpr_planner.validity import check_route
 
@@ -93,3 +98,24 @@ def test_small_pretrain_routes_held_out_tasks(small_model):
         assert route.success, f"{task.id}: {route.message}"
         assert check_route(environment, task, route.curve).valid
         assert route.metrics.time_s > 0.0
+
+
+def test_a_rollout_that_broke_the_table_is_polished_into_a_valid_route(small_model):
+    """The search keeps arrivals through an obstacle's zone, fewest violations first, after the
+    clean ones; the shaping polish makes a valid route of the best such start."""
+    environment, model, directory = small_model
+    task = environment.scene.task("around-block")
+    policy = load_policy(directory)
+    search = rollout_search(policy.actor, environment.table(task.diameter), environment.layout,
+                            [RoutingTask.for_environment(environment, task)], 256, policy.config,
+                            model.checkpoint.scales, torch.Generator().manual_seed(0), 0.8)
+    arrivals = search.arrivals[0]
+    keys = [(a.violations, not a.bendable, a.length_mm) for a in arrivals]
+    assert keys == sorted(keys)
+    misses = [a for a in arrivals if a.violations > 0]
+    assert misses and not any(a.clean for a in misses)
+    assert search.solved()[0] == any(a.clean for a in arrivals)
+    polished = polish_route(environment, task, misses[0].free_points, misses[0].free_weights,
+                            policy.config.polish, policy.config.env).route
+    assert polished.success, polished.message
+    assert check_route(environment, task, polished.curve).valid

@@ -227,3 +227,28 @@ def test_rays_equal_a_cartesian_march(world):
     np.testing.assert_array_equal(table.rays(points), march(points))
     environment.apply_scenario("blocked")
     np.testing.assert_array_equal(table.rays(points), march(points))
+
+
+@pytest.mark.parametrize("record", [False, True])
+def test_an_arrival_through_an_obstacle_is_a_miss_when_recorded(world, record):
+    """Straight at the target through the block: an arrival that broke the table is no route, and
+    only an environment that records misses returns its free points (the shaping polish's start)."""
+    scene, environment = world
+    task = scene.task("around-block")
+    env = BatchedRoutingEnv(environment.table(task.diameter), environment.layout, [RoutingTask.from_spec(task)],
+                            1, EnvConfig(), record_misses=record)
+    env.reset()
+    for _ in range(env.config.max_steps):
+        result = env.step(_towards_goal(env, np.random.default_rng(1), noise=0.0))
+        if result.terminated[0]:
+            break
+    ends = result.ends
+    assert ends.arrived[0] and ends.violations[0] > 0 and ends.routes == []
+    if not record:
+        assert ends.misses == []
+        return
+    (slot, points, weights, violations), = ends.misses
+    assert slot == 0 and violations == ends.violations[0]
+    n = env.count[0]
+    np.testing.assert_array_equal(points, env.points[0, S:n - S])  # the free points, stubs left out
+    np.testing.assert_array_equal(weights, env.weights[0, S:n - S])

@@ -116,7 +116,9 @@ class EpisodeEnds:
     samples of the whole route; length_mm: (E,) route length (closed route if arrived, else the open
     curve); steps: (E,); clean: (E,) arrived with zero violations and no bend sharper than the
     bend-radius rule (on the dense samples); routes: for each arrival with zero violations, (env,
-    free points (k, 3), free weights (k,), whether it is clean: the bend rule held too).
+    free points (k, 3), free weights (k,), whether it is clean: the bend rule held too); misses:
+    the same for each arrival that broke the table, with its violation samples instead (only
+    when the environment records them: starts for the shaping polish).
     """
 
     env: np.ndarray
@@ -127,6 +129,7 @@ class EpisodeEnds:
     length_mm: np.ndarray
     steps: np.ndarray
     routes: list[tuple[int, np.ndarray, np.ndarray, bool]]
+    misses: list[tuple[int, np.ndarray, np.ndarray, int]]
 
 
 @dataclass
@@ -204,6 +207,7 @@ class BatchedRoutingEnv:
     table: the task diameter's ``PotentialTable`` (query, violations, rays, ray_range,
     max_potential); layout: the ``LayoutSpace`` (rho_min, rho_max) that sets the state scales
     unless ``scales`` is given (a loaded model's). tasks: episode i routes tasks[i % len].
+    record_misses: also return the free points of arrivals that broke the table (``EpisodeEnds.misses``).
     """
 
     def __init__(
@@ -215,8 +219,10 @@ class BatchedRoutingEnv:
         config: EnvConfig = EnvConfig(),
         reward_weights: RewardWeights = RewardWeights(),
         scales: StateScales | None = None,
+        record_misses: bool = False,
     ) -> None:
         self.table = table
+        self.record_misses = record_misses
         self.config = config
         self.reward_weights = reward_weights
         self.num_envs = num_envs
@@ -508,11 +514,14 @@ class BatchedRoutingEnv:
         bendable = self.sharpest[ended] * self.min_bend_radius[ended] <= 1.0
         is_clean = table_clean & bendable
         lead = self.end_points - STUB_POINTS  # a lead-in point is a free point of the route
-        routes = [
-            (int(e), self.points[e, STUB_POINTS:open_count[e] + lead].copy(),
-             self.weights[e, STUB_POINTS:open_count[e] + lead].copy(), bool(b))
-            for e, b in zip(ended[table_clean], bendable[table_clean])
-        ]
+
+        def free(e: int) -> tuple[np.ndarray, np.ndarray]:
+            return (self.points[e, STUB_POINTS:open_count[e] + lead].copy(),
+                    self.weights[e, STUB_POINTS:open_count[e] + lead].copy())
+
+        routes = [(int(e), *free(e), bool(b)) for e, b in zip(ended[table_clean], bendable[table_clean])]
+        missed = ended[arrived[ended] & ~table_clean] if self.record_misses else ended[:0]
+        misses = [(int(e), *free(e), int(self.violations[e])) for e in missed]
         return EpisodeEnds(
             env=ended,
             returns=self.returns[ended].copy(),
@@ -522,4 +531,5 @@ class BatchedRoutingEnv:
             length_mm=self.arc_mm[ended].copy(),
             steps=self.steps[ended].copy(),
             routes=routes,
+            misses=misses,
         )

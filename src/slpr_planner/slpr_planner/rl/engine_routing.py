@@ -58,12 +58,12 @@ class EnginePolicy:
         search_time = time.perf_counter() - started
         started = time.perf_counter()
         valid = valid_candidates(environment, task,
-                                 [c for c, a in zip(candidates, arrivals) if a.bendable],
+                                 [c for c, a in zip(candidates, arrivals) if a.clean],
                                  max(int(keep), 1), "slpr")
         chosen, chosen_free = valid[0] if valid else (None, None)
         curve = TrainingCurve()
         curve.append(np.zeros(len(arrivals)), np.ones(len(arrivals), bool),
-                     [a.bendable for a in arrivals], [a.length_mm for a in arrivals])
+                     [a.clean for a in arrivals], [a.length_mm for a in arrivals])
         return TrainResult(chosen, None, chosen, chosen_free, candidates, curve,
                            self.model.checkpoint, 0, search.steps, search_time,
                            time.perf_counter() - started, [free for _, free in valid[1:]])
