@@ -12,6 +12,7 @@ import yaml
 from slpr_env_server.environment import EngineEnvironment
 from slpr_env_server.scene import load_scene
 from slpr_planner.planners import get_planner, run_planner
+from slpr_planner.planners.slpr import SHAPE_TRIES
 from slpr_planner.polish import polish_route
 from slpr_planner.rl.agent import CheckpointError
 from slpr_planner.rl.batched_env import RoutingTask
@@ -102,7 +103,7 @@ def test_small_pretrain_routes_held_out_tasks(small_model):
 
 def test_a_rollout_that_broke_the_table_is_polished_into_a_valid_route(small_model):
     """The search keeps arrivals through an obstacle's zone, fewest violations first, after the
-    clean ones; the shaping polish makes a valid route of the best such start."""
+    clean ones; the shaping polish makes a valid route of one of the first such starts."""
     environment, model, directory = small_model
     task = environment.scene.task("around-block")
     policy = load_policy(directory)
@@ -115,7 +116,7 @@ def test_a_rollout_that_broke_the_table_is_polished_into_a_valid_route(small_mod
     misses = [a for a in arrivals if a.violations > 0]
     assert misses and not any(a.clean for a in misses)
     assert search.solved()[0] == any(a.clean for a in arrivals)
-    polished = polish_route(environment, task, misses[0].free_points, misses[0].free_weights,
-                            policy.config.polish, policy.config.env).route
-    assert polished.success, polished.message
-    assert check_route(environment, task, polished.curve).valid
+    tries = [polish_route(environment, task, miss.free_points, miss.free_weights, policy.config.polish,
+                          policy.config.env).route for miss in misses[:SHAPE_TRIES]]  # as the planner tries them
+    assert any(route.success for route in tries), [route.message for route in tries]
+    assert all(check_route(environment, task, route.curve).valid for route in tries if route.success)

@@ -23,7 +23,8 @@ from slpr_planner.planners.base import (NoValidRouteFound, PlanningCancelled,
                                         register_planner)
 from slpr_planner.route import Route
 
-SHAPE_TRIES = 3  # clean training routes the shaping polish tries when none meets every rule
+SHAPE_TRIES = 3  # starts the shaping polish tries when no route meets every rule (clean training routes, or an
+# engine search's arrivals, clean ones first, then those that broke the table fewest times)
 
 
 class SlprPlanner:
@@ -171,8 +172,9 @@ class SlprPlanner:
     @staticmethod
     def _starts(result) -> list[tuple]:
         """Free (points, weights) to polish, best first: the chosen route when it is valid;
-        otherwise the shortest clean training routes and the policy's (the shaping polish may
-        make one of them meet the bend rule)."""
+        otherwise the first candidates and the policy's (the shaping polish may make one of them
+        meet the bend rule, or, for an engine search's arrivals that broke the table, leave the
+        obstacle's zone)."""
         if result.chosen is not None and result.chosen.success:
             return [result.chosen_free, *result.alternatives]
         starts = [(c.free_points, c.free_weights) for c in result.candidates[:SHAPE_TRIES]]
