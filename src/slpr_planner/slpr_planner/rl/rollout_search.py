@@ -12,9 +12,9 @@ Arrivals that broke the table (a few samples inside an accessory's zone) are kep
 clean ones and fewest violations first (the polish's own objective, 1000 mm a violation sample,
 orders them so): they are the shaping polish's starts when no clean arrival passes the exact
 check. Measured on the default engine (256 rollouts, the shipped model): 8 of 22 new tasks had
-no clean arrival (pipe-7's every arrival broke the table by 4 samples or more); the shaping polish
-made a valid route of the first such start on 7 of them and of the second on the eighth, where
-the fine-tune that ran instead took 3-24 s.
+no rollout valid by the exact check, 4 of them no table-clean arrival at all (pipe-7's every
+arrival broke the table by 4 samples or more); the shaping polish made a valid route of one of
+its three starts on all 8, where the fine-tune that ran instead took 3-24 s.
 """
 from __future__ import annotations
 
