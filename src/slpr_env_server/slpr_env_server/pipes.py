@@ -57,7 +57,10 @@ class RoutedPipe(ExternalComponent):
         self.bounds = CylindricalBounds(zrt[:, 0].min(), zrt[:, 0].max(), zrt[:, 1].min(), zrt[:, 1].max(), start, width)
 
     def distance(self, points: np.ndarray, cutoff: float = np.inf) -> np.ndarray:
-        axis_distance, _ = self._tree.query(np.asarray(points, dtype=float))
+        """Exact below cutoff, inf where the wall is farther: the tree then stops searching early
+        (a table update of a 1.7 m pipe queries 10^5 cell centres, most of them far away)."""
+        axis_distance, _ = self._tree.query(np.asarray(points, dtype=float),
+                                            distance_upper_bound=cutoff + 0.5 * self.diameter)
         return axis_distance - 0.5 * self.diameter
 
 
