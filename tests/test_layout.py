@@ -1,7 +1,7 @@
 """Layout routing: every pipe an obstacle for the next, the routing order, rip-up and re-route,
 conflicts named, re-checking after a change, and `slpr layout` (configs/scenes/test-layout.yaml)."""
 import json
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pytest
@@ -110,6 +110,60 @@ def test_a_blocking_pipe_is_ripped_up_and_routed_around_the_blocked_one(scene):
     assert not without.success and without.rounds == 0
     assert [(c.task, c.blocking) for c in without.conflicts] == [("short-stub", ["axial"])]
     assert "axial" in without.conflicts[0].message
+
+
+@dataclass
+class StraightThenBent:
+    """A router with a quick try, as the engine model's is: the straight line quickly, in full the
+    bent planner (which goes around what the straight line cannot)."""
+
+    method: str = "straight-then-bent"
+    quick_try: bool = True
+
+    def __call__(self, task, environment, *, quick=False):
+        return PlannerRouter("straight" if quick else "bent")(task, environment)
+
+
+def test_pipes_in_a_quick_trys_way_are_ripped_up_before_any_full_plan(scene):
+    steps = []
+    result = route_layout(EngineEnvironment.from_scene(scene), StraightThenBent(),
+                          tasks=tasks_of(scene, "axial", "short-stub"), progress=steps.append)
+    assert result.success and result.rounds == 1
+    assert [(s.task, s.stage) for s in steps if s.route is not None] == [
+        ("axial", "layout"), ("short-stub", "layout"), ("short-stub", "probe"),
+        ("short-stub", "rip-up"),  # its straight line, once axial was lifted
+        ("axial", "re-route"), ("axial", "probe"), ("axial", "full")]  # axial goes around it in full
+    assert result.routes["short-stub"].metrics.length == pytest.approx(140.0, abs=0.5)
+    assert result.routes["axial"].metrics.length > 740.5
+    assert wall_gap(result.routes["axial"], result.routes["short-stub"]) >= PIPE_GAP_MM
+
+
+def test_a_quick_try_that_pipes_do_not_block_takes_its_probe_or_is_a_conflict(small_scene):
+    steps = []
+    result = route_layout(EngineEnvironment.from_scene(small_scene), StraightThenBent(),
+                          tasks=[small_scene.task("around-block"), small_scene.task("walled-in")],
+                          progress=steps.append)
+    planned = {task: [(s.stage, s.route) for s in steps if s.task == task and s.route is not None]
+               for task in ("around-block", "walled-in")}
+    # around-block: the straight line hits the block, so does the quick probe; the full probe goes
+    # around it and, with no pipe near, is the route (no second full plan)
+    assert [stage for stage, _ in planned["around-block"]] == ["layout", "probe", "probe"]
+    full_probe = planned["around-block"][-1][1]
+    assert full_probe.success and result.routes["around-block"].success
+    assert result.routes["around-block"].metrics.length == pytest.approx(full_probe.metrics.length)
+    # walled-in: its full probe failed too: obstacles alone block it, and nothing more is tried
+    assert [stage for stage, _ in planned["walled-in"]] == ["layout", "probe", "probe"]
+    assert [(c.task, c.blocking) for c in result.conflicts] == [("walled-in", [])]
+    assert "even without the other pipes" in result.conflicts[0].message
+
+
+def test_a_task_rip_up_cannot_help_is_planned_in_full_at_the_end(scene):
+    steps = []
+    result = route_layout(EngineEnvironment.from_scene(scene), StraightThenBent(),
+                          tasks=tasks_of(scene, "axial", "crossing"), max_rounds=0, progress=steps.append)
+    planned = [(s.task, s.stage) for s in steps if s.route is not None]
+    assert planned[-1] == ("crossing", "full") and result.rounds == 0
+    assert result.success and result.routes["crossing"].metrics.length > 400.5  # bent, around axial
 
 
 def test_pipes_that_cannot_both_exist_are_named_after_the_bounded_rounds(scene):

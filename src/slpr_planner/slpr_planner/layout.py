@@ -14,6 +14,14 @@ is the likeliest to be cut off, whereas a short pipe between nearby ports finds 
 explicit order puts the listed tasks first, in that order, and the rest after them in the default
 order.
 
+Quick tries: a router with one (`Router.quick_try`: the engine model's rollouts and polish without
+the slow fine-tune, training alone and fallback method) plans each task quickly first. When that
+fails, the probe below decides what comes next: pipes block the task (rip-up moves them, in about
+a second a plan, where the slow chain would spend up to half a minute going around them), nothing
+blocks it (the probe's route is taken when it holds, else the task is planned in full), or obstacles
+alone do (no plan can help). A ripped-up pipe whose quick re-route fails is planned in full (it
+must go around the task that took its room), and so is a task that rip-up leaves blocked, at the end.
+
 Rip-up and re-route: a task that finds no valid route is planned once more on the environment with
 every other pipe lifted (its *probe*). No valid probe: obstacles alone block it, and no rip-up can
 help. Otherwise its blockers are the registered pipes the probe comes within the pipes gap plus one
@@ -37,7 +45,7 @@ planned again once, and its new route is kept only when it is valid and shorter.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Collection, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from itertools import combinations
@@ -50,7 +58,7 @@ from slpr_env_server.environment import EngineEnvironment
 from slpr_env_server.pipes import pipe_id, pipes_gap
 from slpr_env_server.scene import TaskSpec
 from slpr_planner.evaluation import judged_route
-from slpr_planner.planners import get_planner, run_planner
+from slpr_planner.planners import accepts, get_planner, run_planner
 from slpr_planner.route import Route
 
 CENTRELINE_STEP_MM = 5.0  # registered centreline spacing: chord error 0.08 mm on a 38 mm bend
@@ -66,31 +74,40 @@ class LayoutError(ValueError):
 
 
 class Router(Protocol):
-    """Routes one task on the environment as it is now (registered pipes included)."""
+    """Routes one task on the environment as it is now (registered pipes included).
+
+    quick_try: whether a quick plan (`quick=True`) can fail where a full plan would not."""
 
     method: str
+    quick_try: bool
 
-    def __call__(self, task: TaskSpec, environment: EngineEnvironment) -> Route: ...
+    def __call__(self, task: TaskSpec, environment: EngineEnvironment, *, quick: bool = False) -> Route: ...
 
 
 @dataclass
 class PlannerRouter:
-    """A Router over the planner registry: a fresh `get_planner(method, **options)` per route."""
+    """A Router over the planner registry: a fresh `get_planner(method, **options)` per route; a
+    quick plan turns off the method's `fallbacks` (a method without them has no quick try)."""
 
     method: str = "bent"
     options: dict = field(default_factory=dict)
     scenario: str | None = None
 
-    def __call__(self, task: TaskSpec, environment: EngineEnvironment) -> Route:
-        planner = get_planner(self.method, **self.options)
+    @property
+    def quick_try(self) -> bool:
+        return accepts(self.method, "fallbacks") and self.options.get("fallbacks", True)
+
+    def __call__(self, task: TaskSpec, environment: EngineEnvironment, *, quick: bool = False) -> Route:
+        options = {**self.options, **({"fallbacks": False} if quick and self.quick_try else {})}
+        planner = get_planner(self.method, **options)
         return run_planner(planner, task, environment, scenario=self.scenario)
 
 
 @dataclass
 class LayoutProgress:
     """One routing step: task `index` of `total` (its place in the order, 1-based).
-    stage: layout, probe (planned with the other pipes lifted), rip-up, re-route, recheck or
-    shorter; route is None when the step starts and the result when it ends."""
+    stage: layout, probe (planned with the other pipes lifted), rip-up, re-route, recheck,
+    shorter or full (planned in full after rip-up left it blocked); route is None when the step starts and the result when it ends."""
 
     index: int
     total: int
@@ -280,15 +297,18 @@ def route_claimed(environment: EngineEnvironment, router: Router, task: TaskSpec
 
 def recheck_layout(environment: EngineEnvironment, router: Router, routes: dict[str, Route], *,
                    tasks: Sequence[TaskSpec] | None = None, order: Sequence[str] | None = None,
-                   max_rounds: int = DEFAULT_MAX_ROUNDS,
+                   max_rounds: int = DEFAULT_MAX_ROUNDS, judged: Collection[str] = (),
                    progress: ProgressCallback | None = None) -> LayoutResult:
     """After an environment change: judge each route (task id -> Route, as route_layout left
     them, their pipes registered) again, re-route the invalid and unrouted tasks in order with
-    rip-up, then give the pipes next to a moved pipe one chance to get shorter."""
+    rip-up, then give the pipes next to a moved pipe one chance to get shorter. judged: tasks
+    whose routes were already judged valid on this environment (kept as they are: a re-routed pipe
+    keeps the gap from every registered pipe, so it cannot make them invalid)."""
     started = time.perf_counter()
     tasks = list(environment.scene.tasks if tasks is None else tasks)
     layout = _Layout(environment, router, tasks, routing_order(tasks, order), progress)
     layout.routes = {task_id: route for task_id, route in routes.items() if task_id in layout.tasks}
+    layout.judged = {task_id: layout.routes[task_id] for task_id in judged if task_id in layout.routes}
     failed = []
     for task_id in layout.order:
         if not layout.recheck(task_id) and not layout.route(task_id, "recheck"):
@@ -319,15 +339,39 @@ class _Layout:
         self.time_s = dict.fromkeys(order, 0.0)
         self.probes: dict[str, Route] = {}  # planned with every pipe lifted: valid for the whole run
         self.moved: dict[str, np.ndarray] = {}  # first centreline (mm) of each pipe moved or removed
+        self.quick_only: set[str] = set()  # failed a quick try with pipes in the way; not planned in full since
+        self.judged: dict[str, Route] = {}  # valid routes `recheck` need not judge again (recheck_layout's)
         self.gap = pipe_gap(environment)
 
     # ----- steps ------------------------------------------------------------------------------
-    def route(self, task_id: str, stage: str) -> bool:
-        """Plan task_id with its own pipe lifted; register the route when valid, else drop its pipe."""
-        route = self._plan(task_id, stage, [pipe_id(task_id)])
-        self.routes[task_id] = route
-        self.register(task_id, route if route.success else None)
-        return route.success
+    def route(self, task_id: str, stage: str, *, quick: bool = True) -> bool:
+        """Plan task_id with its own pipe lifted; register the route when valid, else drop its pipe.
+
+        quick (with a router that has a quick try): when the quick plan fails, the probe decides.
+        Pipes block the task: it fails here and rip-up moves them (`quick_only` remembers it for
+        `plan_in_full`). Nothing blocks it: the probe's route when it holds, else a full plan.
+        Obstacles alone block it: it fails."""
+        own = [pipe_id(task_id)]
+        quick = quick and self.router.quick_try
+        self.quick_only.discard(task_id)
+        if self._settle(task_id, self._plan(task_id, stage, own, quick=quick)) or not quick:
+            return self.routes[task_id].success
+        if not self._probe(task_id).success:
+            return False
+        if self._blockers(task_id):
+            self.quick_only.add(task_id)
+            return False
+        return self._adopt_probe(task_id) or self._settle(task_id, self._plan(task_id, stage, own))
+
+    def route_in_full(self, task_id: str) -> bool:
+        """Plan task_id in full when its last plan was a quick try that pipes blocked: the slow chain
+        may find a way around them (a ripped-up pipe's re-route, or a task rip-up could not help)."""
+        return task_id in self.quick_only and self.route(task_id, "full", quick=False)
+
+    def plan_in_full(self) -> None:
+        """`route_in_full` each task rip-up left blocked (its blockers not movable, or out of rounds)."""
+        for task_id in [t for t in self.order if t in self.quick_only]:
+            self.route_in_full(task_id)
 
     def recheck(self, task_id: str) -> bool:
         """Judge task_id's route on the environment as it is now and register it when it holds;
@@ -335,6 +379,9 @@ class _Layout:
         route = self.routes.get(task_id)
         if route is None or not route.success or route.curve is None:
             return False
+        if self.judged.get(task_id) is route:
+            self.register(task_id, route)
+            return True
         with _lifted(self.environment, [pipe_id(task_id)]):
             judged = judged_route(self.environment, self.tasks[task_id], route.curve, route.method,
                                   scenario=route.scenario,
@@ -365,13 +412,14 @@ class _Layout:
                     self.register(blocker, None)
                 if not self.route(task_id, "rip-up") and not self._adopt_probe(task_id):
                     still.add(task_id)
-                for blocker in blockers:
-                    if not self.route(blocker, "re-route"):
+                for blocker in blockers:  # around the task that took their room
+                    if not self.route(blocker, "re-route") and not self.route_in_full(blocker):
                         still.add(blocker)
             if not ripped:
                 break
             rounds += 1
             pending = [task_id for task_id in self.order if task_id in still]
+        self.plan_in_full()
         return rounds
 
     def shorten_neighbours(self) -> None:
@@ -389,7 +437,7 @@ class _Layout:
                        - 0.5 * (diameter + self.tasks[other].diameter) < NEIGHBOUR_REACH_MM
                        for other, old in moved.items()):
                 continue
-            candidate = self._plan(task_id, "shorter", [pipe_id(task_id)])
+            candidate = self._plan(task_id, "shorter", [pipe_id(task_id)], quick=self.router.quick_try)
             if candidate.success and candidate.metrics.length < route.metrics.length - SHORTER_BY_MM:
                 self.routes[task_id] = candidate
                 self.register(task_id, candidate)
@@ -421,12 +469,28 @@ class _Layout:
         self.routes[task_id] = probe
         return self.recheck(task_id)
 
-    def _plan(self, task_id: str, stage: str, lifted: list[str]) -> Route:
+    def _settle(self, task_id: str, route: Route) -> bool:
+        """Make route task_id's outcome: its pipe registered when valid, else dropped."""
+        self.routes[task_id] = route
+        self.register(task_id, route if route.success else None)
+        return route.success
+
+    def _probe(self, task_id: str) -> Route:
+        """The task planned with every pipe lifted (once per run): quick first, in full when that fails."""
+        if task_id not in self.probes:
+            lifted = self.environment.pipe_ids()
+            probe = self._plan(task_id, "probe", lifted, quick=self.router.quick_try)
+            if not probe.success and self.router.quick_try:
+                probe = self._plan(task_id, "probe", lifted)
+            self.probes[task_id] = probe
+        return self.probes[task_id]
+
+    def _plan(self, task_id: str, stage: str, lifted: list[str], *, quick: bool = False) -> Route:
         index, total = self.order.index(task_id) + 1, len(self.order)
         self.progress(LayoutProgress(index, total, task_id, stage))
         started = time.perf_counter()
         with _lifted(self.environment, lifted):
-            route = self.router(self.tasks[task_id], self.environment)
+            route = self.router(self.tasks[task_id], self.environment, quick=quick)
         self.attempts[task_id] += 1
         self.time_s[task_id] += time.perf_counter() - started
         self.progress(LayoutProgress(index, total, task_id, stage, route))
@@ -465,9 +529,7 @@ class _Layout:
     def _blockers(self, task_id: str) -> list[str]:
         """Task ids of the registered pipes the task's probe route comes within `blocker_reach`
         of, in layout order ([] when it has no valid probe)."""
-        if task_id not in self.probes:
-            self.probes[task_id] = self._plan(task_id, "probe", self.environment.pipe_ids())
-        probe = self.probes[task_id]
+        probe = self._probe(task_id)
         if not probe.success:
             return []
         diameter = self.tasks[task_id].diameter
@@ -481,7 +543,7 @@ class _Layout:
 
     def _conflict(self, task_id: str) -> Conflict:
         blocking = self._blockers(task_id)
-        probe = self.probes[task_id]
+        probe = self._probe(task_id)
         if not probe.success:
             message = f"no valid route even without the other pipes: {probe.message}"
         elif blocking:

@@ -38,19 +38,24 @@ from slpr_planner.reroute_policy import RerouteDecision, ReroutePolicy
 from slpr_planner.route import Route
 from slpr_planner.route_store import RouteStore
 
-KEPT_STAGES = ("layout", "rip-up", "re-route", "recheck")  # layout steps whose valid route becomes the task's
+KEPT_STAGES = ("layout", "rip-up", "re-route", "recheck", "full")  # layout steps whose valid route becomes the task's
 
 
 @dataclass
 class _ServiceRouter:
-    """layout.Router over this service: a saved route restored when still valid, a saved model fine-tuned."""
+    """layout.Router over this service: a saved route restored when still valid, a saved model fine-tuned;
+    a quick plan turns off the method's fallbacks and the service's fallback method."""
 
     service: RoutingService
     method: str
 
-    def __call__(self, task: TaskSpec, environment: EngineEnvironment) -> Route:
+    @property
+    def quick_try(self) -> bool:
+        return accepts(self.method, "fallbacks") or self.service.fallback_method is not None
+
+    def __call__(self, task: TaskSpec, environment: EngineEnvironment, *, quick: bool = False) -> Route:
         try:
-            return self.service._plan_in_layout(task)
+            return self.service._plan_in_layout(task, quick=quick)
         except Exception as error:  # one planner's crash fails its task, not the whole layout
             return Route(task=task.id, method=self.service.methods.get(task.id, self.method),
                          scene=environment.scene.name, diameter=task.diameter, success=False,
@@ -134,14 +139,16 @@ class RoutingService:
 
     def _plan(self, task: TaskSpec, method: str, *, episodes: int | None = None, from_model: Path | None = None,
               save_model: bool = True, progress: Callable | None = None, training_progress: Callable | None = None,
-              cancel_checker: Callable[[], bool] = lambda: False, budget_s: float | None = None) -> Route:
+              cancel_checker: Callable[[], bool] = lambda: False, budget_s: float | None = None,
+              quick: bool = False) -> Route:
         """One plan of `task` with its own pipe lifted (every other pipe is an obstacle); not remembered.
 
         The method gets its configured settings plus each of this service's that it takes (seed,
-        episodes, recording, training feedback, the model to start from and where to save it):
-        no method is special-cased."""
+        episodes, recording, training feedback, the model to start from and where to save it, no
+        fallbacks when quick): no method is special-cased."""
         task_dir = self.task_dir(task.id)
         offered = {"seed": self.seed, "recording": self.recording, "training_progress": training_progress,
+                   "fallbacks": False if quick else None,
                    "episodes": episodes if episodes is not None else self.episodes,
                    "from_model": None if from_model is None else str(from_model),
                    "save_model": str(task_dir) if task_dir is not None and save_model else None}
@@ -261,7 +268,9 @@ class RoutingService:
                 progress(report)
         return step
 
-    def _plan_in_layout(self, task: TaskSpec) -> Route:
+    def _plan_in_layout(self, task: TaskSpec, *, quick: bool = False) -> Route:
+        """A layout step's plan of task (layout.Router); quick: neither training anew after a failed
+        fine-tune nor the fallback method (the layout probes for blocking pipes first)."""
         restored = self._restorable(task) if self._stage == "layout" else None
         if restored is not None:
             return restored
@@ -269,10 +278,10 @@ class RoutingService:
         fine_tune = self._can_fine_tune(task.id, method)
         kept = self._stage in KEPT_STAGES
         route = self._plan(task, method, episodes=self.finetune_episodes if fine_tune else None,
-                           from_model=self.task_dir(task.id) if fine_tune else None, save_model=kept)
-        if fine_tune and not route.success:  # the old policy cannot adapt: train anew (a probe
-            route = self._plan(task, method, save_model=kept)  # too, or rip-up would never start)
-        if self._falls_back(route, method):
+                           from_model=self.task_dir(task.id) if fine_tune else None, save_model=kept, quick=quick)
+        if fine_tune and not route.success and not quick:  # the old policy cannot adapt: train anew
+            route = self._plan(task, method, save_model=kept)  # (a probe too, or rip-up would never start)
+        if self._falls_back(route, method) and not quick:
             route = self._plan(task, self.fallback_method, save_model=kept)
         if kept and route.success:
             self.store.save(task, route)  # on disk at once: a planner stopped mid-layout restores it
@@ -354,8 +363,9 @@ class RoutingService:
             # A failed task is planned again only when the change may have opened a way.
             tasks = [self.tasks[t] for t in order if t in self.routes or decisions[t].action != "kept"]
             try:
-                result = recheck_layout(self.environment, self._router(), dict(self.routes),
-                                        tasks=tasks, order=[t.id for t in tasks], progress=self._tracked(progress))
+                result = recheck_layout(self.environment, self._router(), dict(self.routes), tasks=tasks,
+                                        order=[t.id for t in tasks], progress=self._tracked(progress),
+                                        judged=[t for t, d in decisions.items() if d.still_valid])
             except Exception:  # a planner crashed: an invalid route must not stay a success
                 for decision in decisions.values():
                     if not decision.still_valid and self.routes.pop(decision.task_id, None) is not None:

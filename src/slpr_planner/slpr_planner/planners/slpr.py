@@ -12,7 +12,9 @@ With ``engine_model`` (a directory written by `slpr pretrain`, ``rl.engine_model
 trained per pipe unless it must be: ``rollouts`` samples of the engine policy, the shortest valid
 one polished (the ``polish_routes`` shortest, the shortest result kept; ``rl.engine_routing``);
 only when none is valid, a fine-tune of ``finetune_episodes`` from the engine policy, and when
-that finds nothing valid either, the pipe trained alone as without an engine model.
+that finds nothing valid either, the pipe trained alone as without an engine model. With
+``fallbacks=False`` the search and its polish are all (a layout's quick try: a task that other
+pipes block is found by its probe and ripped up in about a second, not after the slow fallbacks).
 """
 from __future__ import annotations
 
@@ -35,7 +37,8 @@ class SlprPlanner:
     config's), training_progress (called with each TrainingProgress: the ROS action feedback),
     engine_model (an engine model directory; loaded once, checked against each environment),
     rollouts (K samples per task with it), finetune_episodes (when none of them is valid),
-    polish_routes (the shortest valid rollouts polished, the shortest result kept). With
+    polish_routes (the shortest valid rollouts polished, the shortest result kept), fallbacks
+    (False: no fine-tune and no training alone when the rollouts find nothing valid). With
     an engine model, from_model is not used (a re-route after a change searches the engine
     policy again; the routing service offers a task's saved model to every method that takes
     one), and episodes only bounds the last resort: training the pipe alone when the fine-tune
@@ -48,7 +51,7 @@ class SlprPlanner:
                  save_model: str | Path | None = None, training_csv: str | Path | None = None,
                  recording=None, polish: bool | None = None, training_progress=None,
                  engine_model: str | Path | None = None, rollouts: int = 256,
-                 finetune_episodes: int = 1500, polish_routes: int = 1) -> None:
+                 finetune_episodes: int = 1500, polish_routes: int = 1, fallbacks: bool = True) -> None:
         from dataclasses import replace
 
         from slpr_planner.rl.config import AgentConfig, load_config
@@ -72,6 +75,7 @@ class SlprPlanner:
         self.rollouts = int(rollouts)
         self.finetune_episodes = int(finetune_episodes)
         self.polish_routes = int(polish_routes)
+        self.fallbacks = bool(fallbacks)
 
     def engine_policy(self, environment):
         """The engine policy of ``engine_model`` (loaded once per process, as a planner is made
@@ -108,15 +112,15 @@ class SlprPlanner:
             engine = self.engine_policy(environment)
             result = engine.search_route(environment, task, self.rollouts, self.seed,
                                          keep=self.polish_routes)
-            route = self._finish(result, task, environment, cancel_checker, required=False)
-            if route is None or not route.success:
+            route = self._finish(result, task, environment, cancel_checker, required=not self.fallbacks)
+            if self.fallbacks and (route is None or not route.success):
                 if progress is not None:
                     progress(f"no valid route among {self.rollouts} rollouts: fine-tuning the "
                              f"engine policy for {self.finetune_episodes} episodes", 0.0)
                 result = engine.finetune_route(environment, task, self.finetune_episodes,
                                                self.seed, report, cancel_checker)
                 route = self._finish(result, task, environment, cancel_checker, required=False)
-            if route is None or not route.success:
+            if self.fallbacks and (route is None or not route.success):
                 if progress is not None:
                     progress("the fine-tune found no valid route either: training this pipe "
                              "alone", 0.0)
