@@ -114,15 +114,21 @@ def pipe_update(operation: str, pipe_id: str, centerline_mm: np.ndarray | None, 
     return update
 
 
+def _path_points(route: Route) -> list[Point]:
+    """The centreline (m) every PATH_STEP_MM, none for a route without a curve."""
+    if route.curve is None:
+        return []
+    return [Point(x=float(x), y=float(y), z=float(z))
+            for x, y, z in route.curve.sample_by_arc_length(PATH_STEP_MM) / MM_PER_M]
+
+
 def path_msg(route: Route, frame_id: str, stamp) -> PathMsg:
     path = PathMsg()
     path.header.frame_id, path.header.stamp = frame_id, stamp
-    if route.curve is None:
-        return path
-    for x, y, z in route.curve.sample_by_arc_length(PATH_STEP_MM) / MM_PER_M:
+    for point in _path_points(route):
         pose = PoseStamped()
         pose.header = path.header
-        pose.pose.position = Point(x=float(x), y=float(y), z=float(z))
+        pose.pose.position = point
         pose.pose.orientation.w = 1.0
         path.poses.append(pose)
     return path
@@ -166,7 +172,7 @@ def tube_marker(route: Route, marker_id: int, frame_id: str, stamp) -> Marker:
     marker.color.a = 1.0
     marker.color.r, marker.color.g, marker.color.b = (0.1, 0.8, 0.2) if route.success else (0.9, 0.1, 0.1)
     marker.pose.orientation.w = 1.0
-    marker.points = [pose.pose.position for pose in path_msg(route, frame_id, stamp).poses]
+    marker.points = _path_points(route)
     return marker
 
 

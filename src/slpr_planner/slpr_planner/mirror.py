@@ -10,7 +10,7 @@ update ahead of what the env_server published.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Collection, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 
@@ -47,6 +47,13 @@ class EnvironmentChange:
         for key, pipe in later.previous_pipes.items():
             merged.previous_pipes.setdefault(key, pipe)
         return merged
+
+    def without(self, ids: Collection[str]) -> EnvironmentChange:
+        """This change less the given ids (the pipes of a layout being routed: placing them is the
+        layout, not a design change its routes must react to)."""
+        return EnvironmentChange(self.version, [i for i in self.changed_ids if i not in ids],
+                                 {k: m for k, m in self.previous_meshes.items() if k not in ids},
+                                 {k: p for k, p in self.previous_pipes.items() if k not in ids})
 
 
 @dataclass

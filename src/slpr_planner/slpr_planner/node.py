@@ -53,7 +53,7 @@ from slpr_env_server.errors import SceneError
 from slpr_env_server.node_main import run_node
 from slpr_env_server.node import (DEFAULT_SCENE, SERVICE_CLAIM, TOPIC_EVENTS, TOPIC_LAYOUT_QUEUE, TOPIC_OBSTACLES,
                                   TOPIC_TABLE, TOPIC_UPDATES)
-from slpr_env_server.pipes import task_of_pipe
+from slpr_env_server.pipes import pipe_id, task_of_pipe
 from slpr_env_server.scene import load_scene
 from slpr_planner import messages
 from slpr_planner.error_codes import ErrorCode, PlannerConfigError
@@ -540,10 +540,9 @@ class PlannerNode(Node):
         self._apply_state()
         if self.refusal and self.route_on_start and not self.started and self.announced != self.refusal:
             self.announced = self.refusal  # say on the topics why the layout is not routed
-            for task in self.start_tasks:
-                self.publish(Route(task=task.id, method=self.service.method, scene=self.scene.name,
-                                   diameter=task.diameter, success=False, message=f"refused: {self.refusal}",
-                                   error_code=ErrorCode.ENVIRONMENT_NOT_READY.name))
+            self.publish(*[Route(task=task.id, method=self.service.method, scene=self.scene.name,
+                                 diameter=task.diameter, success=False, message=f"refused: {self.refusal}",
+                                 error_code=ErrorCode.ENVIRONMENT_NOT_READY.name) for task in self.start_tasks])
         if not self.synced_once or self.refusal:
             return
         if not self.started:
@@ -570,7 +569,10 @@ class PlannerNode(Node):
     def _route_start_tasks(self, tasks: list) -> None:
         if self.layout_queue:
             self._route_from_queue(tasks)
-            self.pending = self.pending or EnvironmentChange(self.service.version)  # judge all on the final layout
+            # the other planners' pipes came in while the layout was routed: they are the layout, as
+            # one planner's own rip-ups are (not a change to re-plan neighbours for); obstacles stay
+            change = self.pending.without({pipe_id(task.id) for task in tasks}) if self.pending else None
+            self.pending = change or EnvironmentChange(self.service.version)  # judge all on the final layout
             return
         result = self.service.route_layout(tasks, progress=self._on_layout_step)
         self._push_pipes()
@@ -609,9 +611,8 @@ class PlannerNode(Node):
                 break  # no state arrived during the round: every route was judged on the current one
         if self.refusal:
             return  # nothing is republished for an environment the planner cannot plan on
-        for task_id in self.service.layout_order():
-            if task_id in self.service.results:  # a task whose layout was cut short has none
-                self.publish(self.service.results[task_id])
+        # a task whose layout was cut short has no result
+        self.publish(*[self.service.results[t] for t in self.service.layout_order() if t in self.service.results])
 
     def _on_layout_step(self, step: LayoutProgress) -> None:
         if step.route is None:
@@ -623,24 +624,28 @@ class PlannerNode(Node):
                 self.get_logger().info(f"{step.task}: restored the saved route (still valid for this environment)")
             self.publish(step.route)
 
-    def publish(self, route: Route) -> None:
-        """Record the route, then publish it (PipeRoute, the task's Path, all tubes as markers)."""
+    def publish(self, *routes: Route) -> None:
+        """Record the routes, then publish each (PipeRoute, its task's Path) and all tubes as markers,
+        once for the batch (13 tubes take about 60 ms to build)."""
         if self.recording is not None:
             from slpr_planner.recording import log_route
 
             self.recording.set_time("env_version", sequence=self.service.version)
-            log_route(self.recording, route, self.service.environment)
-            self.recording.flush(timeout_sec=5.0)  # on disk before anyone hears of it
+            for route in routes:
+                log_route(self.recording, route, self.service.environment)
+            self.recording.flush(timeout_sec=5.0)  # on disk before anyone hears of them
         stamp = self.get_clock().now().to_msg()
-        self.routes_pub.publish(messages.route_to_msg(route, self.service.version, self.frame_id, stamp))
-        topic = f"/slpr/paths/{messages.topic_name(route.task)}"
-        if topic not in self.path_pubs:
-            self.path_pubs[topic] = self.create_publisher(PathMsg, topic, latched(1))
-        self.path_pubs[topic].publish(messages.path_msg(route, self.frame_id, stamp))
+        for route in routes:
+            msg = messages.route_to_msg(route, self.service.version, self.frame_id, stamp)
+            self.routes_pub.publish(msg)
+            topic = f"/slpr/paths/{messages.topic_name(route.task)}"
+            if topic not in self.path_pubs:
+                self.path_pubs[topic] = self.create_publisher(PathMsg, topic, latched(1))
+            self.path_pubs[topic].publish(msg.path)
+            status = "ok" if route.success else f"FAILED: {route.message}"
+            length = f"{route.metrics.length:.1f} mm" if route.metrics else "-"
+            self.get_logger().info(f"route {route.task} ({route.method}) v{self.service.version}: {length} {status}")
         self.markers_pub.publish(messages.markers_msg(list(self.service.routes.values()), self.frame_id, stamp))
-        status = "ok" if route.success else f"FAILED: {route.message}"
-        length = f"{route.metrics.length:.1f} mm" if route.metrics else "-"
-        self.get_logger().info(f"route {route.task} ({route.method}) v{self.service.version}: {length} {status}")
 
 
 def main(args: list[str] | None = None) -> None:
