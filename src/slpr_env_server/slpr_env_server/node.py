@@ -30,7 +30,7 @@ from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-from slpr_msgs.msg import EnvironmentEvent, ObstacleSet, ObstacleUpdate, PotentialTable
+from slpr_msgs.msg import EnvironmentEvent, Obstacle, ObstacleSet, ObstacleUpdate, PotentialTable
 from slpr_msgs.msg import LayoutQueue as LayoutQueueMsg
 from slpr_msgs.srv import ClaimTask
 
@@ -102,6 +102,7 @@ class EnvServer(Node):
         self.obstacles_pub = self.create_publisher(ObstacleSet, TOPIC_OBSTACLES, latched(1))
         self.event_pub = self.create_publisher(EnvironmentEvent, TOPIC_EVENTS, UPDATE_DEPTH)
         self.pending: deque[ObstacleUpdate] = deque()
+        self._messages: dict[str, tuple[object, Obstacle]] = {}  # id -> (its EC, its message): see publish_state
         self.queue_pub = self.create_publisher(LayoutQueueMsg, TOPIC_LAYOUT_QUEUE, latched(1))
         self.create_subscription(ObstacleUpdate, TOPIC_UPDATES, self._on_update, UPDATE_DEPTH)
         self.create_service(ClaimTask, SERVICE_CLAIM, self._on_claim)
@@ -264,13 +265,25 @@ class EnvServer(Node):
                 return SetParametersResult(successful=False, reason=f"{param.name} is read at start only")
         return SetParametersResult(successful=True)
 
+    def _message(self, component_id: str, component, convert) -> Obstacle:
+        """The message of an EC, converted again only when the EC changed (a change replaces the EC
+        object): a state is published for every registered pipe, and converting the scene's meshes
+        each time took 30 ms of it."""
+        cached = self._messages.get(component_id)
+        if cached is None or cached[0] is not component:
+            cached = self._messages[component_id] = (component, convert(component))
+        return cached[1]
+
     def publish_state(self, changed_ids: list[str] = ()) -> None:
         """Latch the obstacle set and one table per task diameter for the current version."""
         stamp = self.get_clock().now().to_msg()
         env = self.environment
-        obstacles = [messages.obstacle_to_msg(i, env.obstacle_mesh(i), env.obstacle(i).attractive)
+        obstacles = [self._message(i, env.obstacle(i), lambda c: messages.obstacle_to_msg(c.id, c.mesh, c.attractive))
                      for i in env.obstacle_ids()]
-        obstacles += [messages.pipe_to_msg(i, env.pipe(i).centerline, env.pipe(i).diameter) for i in env.pipe_ids()]
+        obstacles += [self._message(i, env.pipe(i), lambda c: messages.pipe_to_msg(c.id, c.centerline, c.diameter))
+                      for i in env.pipe_ids()]
+        for gone in set(self._messages) - {*env.obstacle_ids(), *env.pipe_ids()}:
+            del self._messages[gone]
         self.obstacles_pub.publish(messages.obstacle_set_to_msg(env.version, obstacles, self.frame_id, stamp,
                                                                 scene=env.scene.name, cell_size_mm=env.cell_size))
         for diameter in self.diameters:

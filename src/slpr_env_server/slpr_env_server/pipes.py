@@ -90,7 +90,8 @@ def clashing_pipes(candidate: RoutedPipe, registered: Iterable[RoutedPipe], gap_
     for pipe in registered:
         if pipe.id == candidate.id:
             continue
-        clearance = float(pipe.distance(candidate.samples).min()) - candidate.margin
+        # a clash is closer than the gap: the search may stop there (inf when no sample is)
+        clearance = float(pipe.distance(candidate.samples, cutoff=gap_mm + candidate.margin).min()) - candidate.margin
         if clearance < gap_mm - REGISTRATION_TOLERANCE_MM:
             clashes.append(PipeClash(pipe.id, clearance, gap_mm))
     return clashes
