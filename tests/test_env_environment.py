@@ -8,6 +8,7 @@ import trimesh
 
 from slpr_env_server.environment import EngineEnvironment
 from slpr_env_server.errors import SceneError
+from slpr_env_server.pipes import RoutedPipe
 from slpr_env_server.potential_table import PotentialTable
 from slpr_env_server.scene import ObstacleSpec, load_scene
 
@@ -97,6 +98,17 @@ def test_in_memory_mesh_obstacle(small):
     mesh.apply_translation((0.0, -400.0, 80.0))
     small.add_obstacle(ObstacleSpec.from_trimesh("msg-box", mesh))
     assert small.table(19.0).violations(np.array([[0.0, -400.0, 80.0]]))[0]
+
+
+def test_a_pipes_distance_is_exact_below_the_cutoff_and_beyond_it_past_it():
+    """The table asks each EC only as far as its rules reach (the pipe's tree stops searching there)."""
+    centerline = np.array([[375.0 * np.cos(t), 375.0 * np.sin(t), 200.0] for t in np.linspace(-0.5, 0.5, 20)])
+    pipe = RoutedPipe("pipe:a", centerline, 19.0)
+    points = np.random.default_rng(0).uniform([250.0, -250.0, 100.0], [450.0, 250.0, 300.0], (2000, 3))
+    exact, cut = pipe.distance(points), pipe.distance(points, cutoff=30.0)
+    near = exact < 30.0
+    assert 0 < near.sum() < len(points)
+    assert np.allclose(cut[near], exact[near]) and np.all(cut[~near] >= 30.0)
 
 
 def test_routed_pipes_are_ecs_and_removing_them_restores_the_table(small):

@@ -19,7 +19,7 @@ from slpr_env_server.pipes import pipe_id
 from slpr_env_server.scene import load_scene
 from slpr_planner.layout import CENTRELINE_STEP_MM
 from slpr_planner.messages import obstacles_from_msg, pipes_from_msg
-from slpr_planner.mirror import EnvironmentMirror
+from slpr_planner.mirror import EnvironmentChange, EnvironmentMirror
 from slpr_planner.nurbs import NurbsCurve
 from slpr_planner.validity import check_route
 
@@ -150,3 +150,13 @@ def test_a_pipe_closer_than_the_gap_clashes():
     assert clashing_pipes(apart, [registered], GAP_MM) == []
     [clash] = clashing_pipes(close, [registered, close], GAP_MM)
     assert clash.pipe_id == "pipe:a" and abs(clash.clearance - (GAP_MM - 0.5)) < 1e-6
+
+
+def test_a_layouts_own_pipes_are_no_change_to_react_to():
+    """After a layout from the queue, the pipes other planners placed meanwhile are part of it (as one
+    planner's own rip-ups): only the obstacles that changed remain for the re-check."""
+    moved = (np.zeros((2, 3)), 19.0)
+    change = EnvironmentChange(7, ["pipe:axial", "lug"], {"lug": None}, {"pipe:axial": moved})
+    left = change.without({pipe_id("axial"), pipe_id("crossing")})
+    assert (left.version, left.changed_ids, list(left.previous_meshes), left.previous_pipes) == (7, ["lug"], ["lug"], {})
+    assert not EnvironmentChange(7, ["pipe:axial"]).without({pipe_id("axial")})
