@@ -23,12 +23,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from slpr_env_server.layout_space import BoundaryDistances, to_cylindrical
-from slpr_env_server.pipes import pipe_id, task_of_pipe
+from slpr_env_server.pipes import pipe_id, pipes_gap, task_of_pipe
 from slpr_planner.exact_check import mesh_signed_distance
 from slpr_planner.nurbs import NurbsCurve
 from slpr_planner.route import RuleViolation
 
 EXACT_STEP_MM = 1.0
+COARSE_EVERY = 16  # `_pipe_clearances`: the samples that bound the smallest pipe clearance first
 STRAIGHT_STEP_MM = 0.1       # resolution of the port-straight measurement
 STRAIGHT_TOLERANCE_MM = 0.01  # the centreline counts as on the port axis within this distance
 GAP_TOLERANCE_MM = 1e-6
@@ -185,10 +186,19 @@ def _surface_clearances(environment, samples: _Samples) -> dict[str, np.ndarray]
 
 
 def _pipe_clearances(environment, task, samples: _Samples) -> dict[str, np.ndarray]:
-    """Wall-to-wall clearance (N,) mm to every routed pipe but the task's own, by EC id."""
+    """Wall-to-wall clearance (N,) mm to every routed pipe but the task's own, by EC id: exact
+    wherever it is below the pipes gap or is the smallest, inf elsewhere. Every COARSE_EVERY-th
+    sample first bounds the smallest from above, and the search for the others stops beyond that
+    bound (each of 12 pipes cost 20 ms a judgement at 1 mm samples; the verdict is the same)."""
     own = pipe_id(task.id)
-    return {pipe.id: pipe.distance(samples.points) - samples.radius
-            for pipe in environment.pipes() if pipe.id != own}
+    gap = pipes_gap(environment.scene.rules)
+    out = {}
+    for pipe in environment.pipes():
+        if pipe.id != own:
+            bound = float(pipe.distance(samples.points[::COARSE_EVERY]).min())
+            cutoff = max(bound, gap + samples.radius) + 1.0
+            out[pipe.id] = pipe.distance(samples.points, cutoff=cutoff) - samples.radius
+    return out
 
 
 def _port_violation(task, curve: NurbsCurve) -> RuleViolation | None:
