@@ -111,6 +111,19 @@ def test_a_pipes_distance_is_exact_below_the_cutoff_and_beyond_it_past_it():
     assert np.allclose(cut[near], exact[near]) and np.all(cut[~near] >= 30.0)
 
 
+def test_a_lifted_pipe_comes_back_as_it_was(small):
+    """`lifted` (a route judged or planned without its own pipe) puts the same pipe and field back."""
+    table = small.table(19.0)
+    centerline = np.array([[375.0 * np.cos(t), 375.0 * np.sin(t), 200.0] for t in np.linspace(-0.5, 0.5, 20)])
+    small.add_pipe("pipe:a", centerline, 19.0)
+    before, version, pipe = table.data.copy(), small.version, small.pipe("pipe:a")
+    with small.lifted(["pipe:a", "pipe:absent"]):
+        assert small.pipe_ids() == [] and not np.array_equal(table.data, before)
+    assert small.pipe("pipe:a") is pipe and small.version == version + 2
+    assert np.array_equal(table.data, before)
+    _assert_same(table, _rebuilt(small, 19.0))
+
+
 def test_routed_pipes_are_ecs_and_removing_them_restores_the_table(small):
     table = small.table(19.0)
     before = table.data.copy()

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -191,6 +192,20 @@ class EngineEnvironment:
         self.pipe(pipe_id)
         self._remove(pipe_id)
 
+    @contextmanager
+    def lifted(self, pipe_ids: Iterable[str]) -> Iterator[None]:
+        """Take the registered pipes among pipe_ids out for a while, then put the same pipes back
+        (two versions each, as remove and add). Their table fields are kept and reused: computing a
+        pipe's field again took 25 ms a table, on every judgement of a route with its own pipe lifted."""
+        pipes = [self._components[key] for key in dict.fromkeys(pipe_ids)
+                 if key in self._components and self._components[key].kind == "pipe"]
+        fields = [self._remove(pipe.id) for pipe in pipes]
+        try:
+            yield
+        finally:
+            for pipe, kept in zip(pipes, fields):
+                self._set(pipe, kept)
+
     # ----- internals --------------------------------------------------------------------------
     def _obstacle(self, spec: ObstacleSpec, mesh: trimesh.Trimesh) -> Obstacle:
         return Obstacle(spec.id, mesh, spec.attractive, self.sample_spacing, self.max_depth)
@@ -213,16 +228,22 @@ class EngineEnvironment:
             raise SceneError(source, f"{spec.id!r}.{spec.kind}", "the obstacle lies entirely outside the layout space")
         return obstacle
 
-    def _set(self, component: ExternalComponent) -> None:
+    def _set(self, component: ExternalComponent,
+             fields: dict[int, tuple[PotentialTable, ComponentField]] | None = None) -> None:
+        """fields: what `_remove` returned for this very component (reused for the tables it covers)."""
         self._components[component.id] = component
         self.version += 1
         for table in self._tables.values():
-            table.set_component(component)
+            kept = (fields or {}).get(id(table))
+            table.set_component(component, kept[1] if kept is not None and kept[0] is table else None)
             table.version = self.version
 
-    def _remove(self, component_id: str) -> None:
+    def _remove(self, component_id: str) -> dict[int, tuple[PotentialTable, ComponentField]]:
+        """Remove an EC; its field per table (by the table's id) for `_set` to put the same EC back."""
         del self._components[component_id]
         self.version += 1
+        fields = {}
         for table in self._tables.values():
-            table.remove_component(component_id)
+            fields[id(table)] = (table, table.remove_component(component_id))
             table.version = self.version
+        return fields

@@ -359,20 +359,22 @@ class PotentialTable:
         keep = (potential != 0.0) | repulsive | (slack < widest)
         return ComponentField(cells[keep], potential[keep], repulsive[keep], slack[keep])
 
-    def set_component(self, component: ExternalComponent) -> None:
-        """Add an EC (appended) or replace the EC of the same id (in place); recomputes its cells only."""
+    def set_component(self, component: ExternalComponent, field: ComponentField | None = None) -> None:
+        """Add an EC (appended) or replace the EC of the same id (in place); recomputes its cells only.
+        field: the EC's field as `remove_component` returned it (the same EC put back), not computed again."""
         old = self._fields.get(component.id)
-        new = self._component_field(component)
+        new = self._component_field(component) if field is None else field
         if old is None:
             self._order.append(component.id)
         self._fields[component.id] = new
         self._recompute(np.union1d(old.cells, new.cells) if old is not None else new.cells)
 
-    def remove_component(self, component_id: str) -> None:
-        """Remove an EC; recomputes the cells it reached."""
+    def remove_component(self, component_id: str) -> ComponentField:
+        """Remove an EC; recomputes the cells it reached. Returns its field."""
         old = self._fields.pop(component_id)
         self._order.remove(component_id)
         self._recompute(old.cells)
+        return old
 
     def _recompute(self, region: np.ndarray | None) -> None:
         """Re-sum the EC fields (in EC order) on ``region`` (sorted flat indices; None: everywhere)."""

@@ -45,8 +45,7 @@ planned again once, and its new route is kept only when it is valid and shorter.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Collection, Iterator, Mapping, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from itertools import combinations
 from typing import Protocol
@@ -382,7 +381,7 @@ class _Layout:
         if self.judged.get(task_id) is route:
             self.register(task_id, route)
             return True
-        with _lifted(self.environment, [pipe_id(task_id)]):
+        with self.environment.lifted([pipe_id(task_id)]):
             judged = judged_route(self.environment, self.tasks[task_id], route.curve, route.method,
                                   scenario=route.scenario,
                                   free_control_points=route.metrics.control_points,
@@ -489,7 +488,7 @@ class _Layout:
         index, total = self.order.index(task_id) + 1, len(self.order)
         self.progress(LayoutProgress(index, total, task_id, stage))
         started = time.perf_counter()
-        with _lifted(self.environment, lifted):
+        with self.environment.lifted(lifted):
             route = self.router(self.tasks[task_id], self.environment, quick=quick)
         self.attempts[task_id] += 1
         self.time_s[task_id] += time.perf_counter() - started
@@ -565,16 +564,3 @@ class _Layout:
                            closest_pipe=closest,
                            closest_pipe_clearance=None if closest is None else mine[closest])
 
-
-@contextmanager
-def _lifted(environment: EngineEnvironment, pipe_ids: list[str]) -> Iterator[None]:
-    """Take the given registered pipes out of the environment for a while (absent ids: no-op)."""
-    held = set(environment.pipe_ids())
-    pipes = [environment.pipe(key) for key in pipe_ids if key in held]
-    for pipe in pipes:
-        environment.remove_pipe(pipe.id)
-    try:
-        yield
-    finally:
-        for pipe in pipes:
-            environment.add_pipe(pipe.id, pipe.centerline, pipe.diameter)

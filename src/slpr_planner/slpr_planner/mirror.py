@@ -216,13 +216,5 @@ class EnvironmentMirror:
     @contextmanager
     def without_own_pipe(self, task_id: str) -> Iterator[None]:
         """A task's own registered pipe is not an obstacle to itself: lift it while planning or judging."""
-        key = pipe_id(task_id)
-        if key not in self.environment.pipe_ids():
+        with self.environment.lifted([pipe_id(task_id)]):
             yield
-            return
-        pipe = self.environment.pipe(key)
-        self.environment.remove_pipe(key)
-        try:
-            yield
-        finally:
-            self.environment.add_pipe(key, pipe.centerline, pipe.diameter)
