@@ -120,3 +120,22 @@ def test_a_rollout_that_broke_the_table_is_polished_into_a_valid_route(small_mod
                           policy.config.env).route for miss in misses[:SHAPE_TRIES]]  # as the planner tries them
     assert any(route.success for route in tries), [route.message for route in tries]
     assert all(check_route(environment, task, route.curve).valid for route in tries if route.success)
+
+
+def test_a_ladder_of_spreads_widens_only_the_later_rollouts(small_model):
+    """rollout_search's floors run from min_std to max_std over a task's rollouts: a ladder whose
+    ends meet is one floor, and the wide end draws farther from the policy's mean."""
+    environment, model, directory = small_model
+    task = environment.scene.task("free-short")
+    policy = load_policy(directory)
+
+    def search(*spread, rollouts=64):
+        return rollout_search(policy.actor, environment.table(task.diameter), environment.layout,
+                              [RoutingTask.for_environment(environment, task)], rollouts, policy.config,
+                              model.checkpoint.scales, torch.Generator().manual_seed(3), *spread)
+
+    one, ladder = search(0.5), search(0.5, 0.5)
+    assert [(a.length_mm, a.violations) for a in one.arrivals[0]] == \
+        [(a.length_mm, a.violations) for a in ladder.arrivals[0]]
+    narrow, wide = search(0.3, rollouts=128).clean_rate[0], search(0.3, 3.0, rollouts=128).clean_rate[0]
+    assert wide < narrow  # the wide rollouts wander off: fewer of them arrive clean

@@ -26,6 +26,7 @@ from slpr_planner.rl.rollout_search import rollout_search
 
 
 FINETUNE_PATIENCE = 300  # episodes; a fine-tune starts from a policy that already routes nearby
+SEARCH_MAX_STD = 1.2  # the widest rollouts' spread floor (rollout_search: the ladder, measured)
 
 
 class EnginePolicy:
@@ -37,7 +38,7 @@ class EnginePolicy:
         self.actor = Actor(STATE_SIZE, ACTION_SIZE, self.config.ppo)
         self.actor.load_state_dict(model.checkpoint.ppo_state["actor"])
         self.actor.eval()
-        # the rollouts' spread floor, as the held-out checks of its pretraining sampled
+        # the narrowest rollouts' spread floor, as the held-out checks of its pretraining sampled
         self.min_std = float(model.pretrain.get("settings", {}).get("search_min_std", 0.3))
 
     def search_route(self, environment, task, rollouts: int, seed: int = 0,
@@ -52,7 +53,8 @@ class EnginePolicy:
         search = rollout_search(self.actor, environment.table(task.diameter), environment.layout,
                                 [routing_task], int(rollouts), self.config,
                                 self.model.checkpoint.scales,
-                                torch.Generator().manual_seed(int(seed)), self.min_std)
+                                torch.Generator().manual_seed(int(seed)), self.min_std,
+                                max(self.min_std, SEARCH_MAX_STD))
         arrivals = search.arrivals[0][: self.config.candidates]
         candidates = [Candidate(a.length_mm, a.free_points, a.free_weights, 0) for a in arrivals]
         search_time = time.perf_counter() - started

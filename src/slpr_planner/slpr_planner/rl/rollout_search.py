@@ -6,7 +6,12 @@ rollouts routed 10 of 10). So routing with it is a search: K episodes per task i
 environment, every episode's first end recorded, the table-clean arrivals kept shortest first
 (bendable ones before those that only bend too sharply, as in training) for the exact check.
 The rollout spread is the policy's own std, floored at ``min_std``: the detours next to a port
-live in the tails.
+live in the tails. With ``max_std`` the floors form a ladder across each task's rollouts, evenly
+from ``min_std`` to ``max_std``: the wide ones try other ways round, the narrow ones keep the
+clean arrivals coming. Measured on the default engine (22 new tasks, seeds 0-2): a ladder from 0.3
+to 1.2 made 17-19 routes within 3% of per-pipe training and 10-12 shorter than BIT*, where one
+floor of 0.3 made 12-14 and 9 (0.45: 15, 0.6: 16 on seed 0), all 22 valid either way, in the same
+time.
 
 Arrivals that broke the table (a few samples inside an accessory's zone) are kept too, after the
 clean ones and fewest violations first (the polish's own objective, 1000 mm a violation sample,
@@ -60,14 +65,16 @@ class SearchResult:
 @torch.no_grad()
 def rollout_search(actor, table, layout, tasks: list[RoutingTask], rollouts: int, config,
                    scales: StateScales, generator: torch.Generator,
-                   min_std: float = 0.0) -> SearchResult:
+                   min_std: float = 0.0, max_std: float | None = None) -> SearchResult:
     """Run `rollouts` stochastic episodes of each task (actor: the PPO Actor; config: the
-    AgentConfig it was trained with) for exactly one episode per slot; see the module docs."""
+    AgentConfig it was trained with) for exactly one episode per slot; the std floor is min_std,
+    or runs from min_std to max_std over each task's rollouts; see the module docs."""
     slots = len(tasks) * rollouts
     env = BatchedRoutingEnv(table, layout, tasks[:1], slots, config.env, config.reward, scales, record_misses=True)
     env.assign(np.arange(slots), [task for task in tasks for _ in range(rollouts)])
     obs = env.reset()
-    std = torch.clamp(actor.log_std.exp(), min=float(min_std))
+    floors = np.tile(np.linspace(min_std, min_std if max_std is None else max_std, rollouts), len(tasks))
+    std = torch.maximum(actor.log_std.exp()[None, :], torch.as_tensor(floors, dtype=torch.float32)[:, None])
     done = np.zeros(slots, dtype=bool)
     arrivals: list[list[Arrival]] = [[] for _ in tasks]
     clean = np.zeros(len(tasks))
