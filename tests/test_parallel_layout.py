@@ -5,6 +5,7 @@ clashing registration is refused with its reason and the pipe it clashes with.
 """
 from __future__ import annotations
 
+from contextlib import ExitStack
 from itertools import combinations
 from pathlib import Path
 
@@ -125,6 +126,50 @@ def test_two_planners_never_register_clashing_pipes(tmp_path):
         assert verdict.valid, f"{task.id}: {verdict.describe()}"
 
 
+def test_the_tasks_of_a_planner_that_leaves_go_to_the_other(tmp_path):
+    """A planner killed mid-layout: the env_server returns its tasks to the queue once it has been
+    gone planner_timeout_s, and the planner left routes them; the layout ends complete and valid."""
+    scene = load_scene(SCENE)
+    tasks = [t.id for t in scene.tasks]
+    with ros_node("user") as (node, executor), ExitStack() as stack:
+        graph = Graph(node, executor)
+        states: list[ObstacleSet] = []
+        queues: list[LayoutQueue] = []
+        node.create_subscription(ObstacleSet, "/slpr/obstacles", states.append, LATCHED)
+        node.create_subscription(LayoutQueue, "/slpr/layout_queue", queues.append, LATCHED)
+        planners = [planner_command(tmp_path / name, scene=SCENE, method="bent", route_on_start="true",
+                                    layout_queue="true") + ["-r", f"__node:={name}"]
+                    for name in ("planner_1", "planner_2")]
+        held_by = lambda name: [t for t, p in zip(queues[-1].task_ids, queues[-1].planners) if p == name] \
+            if queues else []
+        with process(node_command("env_server", scene=SCENE, planner_timeout_s=3.0)) as env_server, \
+                process(planners[1]) as second:
+            # planner_2 alone first, killed once it holds a task: a planner started beside it may
+            # claim every task before a loaded machine has started planner_2 at all
+            assert graph.wait(lambda: held_by("/planner_2"), 60.0, env_server, second)
+            second.kill()
+            second.wait()
+            first = stack.enter_context(process(planners[0]))
+
+            def settled() -> bool:
+                if not states or sorted(held_by("/planner_1")) != sorted(tasks):
+                    return False
+                pipes = pipes_from_msg(states[-1])
+                routes = [graph.latest(t) for t in tasks]
+                return all(r is not None and r.success and r.environment_version == states[-1].version
+                           and pipe_id(r.task_id) in pipes and _along(pipes[pipe_id(r.task_id)][0], r)
+                           for r in routes)
+
+            assert graph.wait(settled, 60.0, env_server, first), "the layout did not settle on planner_1"
+            assert "/planner_2 left the graph" in env_server.output()
+            final, routes = states[-1], {t: graph.latest(t) for t in tasks}
+    mirror = EnvironmentMirror(EngineEnvironment.from_scene(scene))
+    mirror.sync(obstacles_from_msg(final), int(final.version), pipes_from_msg(final))
+    for task in scene.tasks:
+        verdict = check_route(mirror.environment, task, curve_of(routes[task.id]))
+        assert verdict.valid, f"{task.id}: {verdict.describe()}"
+
+
 def test_layout_queue_hands_each_task_to_one_planner():
     from slpr_env_server.layout_queue import LayoutQueue as Queue
 
@@ -138,6 +183,8 @@ def test_layout_queue_hands_each_task_to_one_planner():
     assert queue.claim("/p1", ["c", "a", "b"]).task_id == ""
     refused = queue.claim("/p1", ["nope"])
     assert refused.task_id == "" and "nope" in refused.message
+    assert sorted(queue.release("/p2")) == ["a", "c"] and queue.holder("a") is None and queue.holder("b") == "/p1"
+    assert queue.claim("/p1", ["c", "a", "b"]).task_id == "c"  # claimed again
 
 
 def test_a_pipe_closer_than_the_gap_clashes():

@@ -4,7 +4,9 @@ Plain Python, owned by the env_server (the one owner of the layout): a planner c
 no planner holds, in the routing order it asks with, and may take over tasks held by others to rip
 up and re-route their pipes. Every task has at most one holder, so no two planners route, register
 or publish the same task. The queue lives as long as the env_server process (it is not journaled:
-a restarted layout is routed again, restoring the planners' saved routes).
+a restarted layout is routed again, restoring the planners' saved routes). A planner that leaves
+the graph loses its tasks (`release`): they are claimed again by the others, their registered
+pipes staying where they are until a new holder moves them.
 """
 
 from __future__ import annotations
@@ -49,6 +51,13 @@ class LayoutQueue:
         if task_id:
             self.holders[task_id] = planner
         return Claim(task_id=task_id, remaining=self._remaining(order))
+
+    def release(self, planner: str) -> list[str]:
+        """The tasks `planner` held, now held by nobody (it left the graph)."""
+        released = [task_id for task_id, holder in self.holders.items() if holder == planner]
+        for task_id in released:
+            del self.holders[task_id]
+        return released
 
     def _remaining(self, order: Sequence[str]) -> int:
         return sum(t not in self.holders for t in order)

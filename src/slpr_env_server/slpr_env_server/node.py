@@ -22,6 +22,7 @@ and counts on from there.
 
 from __future__ import annotations
 
+import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -54,6 +55,7 @@ SERVICE_CLAIM = "/slpr/claim_task"
 # Updates queued between two batches, and events kept for slow readers: a reliable KEEP_LAST writer
 # overwrites samples not yet acknowledged, so a burst larger than either depth loses events.
 UPDATE_DEPTH = 1000
+PRESENCE_CHECK_S = 1.0  # how often the layout queue's holders are looked for in the graph
 
 
 def latched(depth: int) -> QoSProfile:
@@ -83,6 +85,8 @@ class EnvServer(Node):
         self.declare_parameter("rrd", "", ParameterDescriptor(description="Rerun recording path; empty = none"))
         self.declare_parameter("coalesce_s", 0.05, ParameterDescriptor(
             description="updates arriving within this period are applied and published as one batch"))
+        self.declare_parameter("planner_timeout_s", 5.0, ParameterDescriptor(
+            description="a planner gone from the graph this long loses its layout-queue tasks to the others"))
         self.declare_parameter("scenario", "", ParameterDescriptor(
             description="set to a scenario id of the scene file to apply it (at start or at run time)"))
         self.declare_parameter("state_dir", "", ParameterDescriptor(
@@ -106,6 +110,9 @@ class EnvServer(Node):
         self.queue_pub = self.create_publisher(LayoutQueueMsg, TOPIC_LAYOUT_QUEUE, latched(1))
         self.create_subscription(ObstacleUpdate, TOPIC_UPDATES, self._on_update, UPDATE_DEPTH)
         self.create_service(ClaimTask, SERVICE_CLAIM, self._on_claim)
+        self.planner_timeout_s = float(self.get_parameter("planner_timeout_s").value)
+        self.missing_since: dict[str, float] = {}  # holder -> when it was first missing from the graph
+        self.create_timer(PRESENCE_CHECK_S, self.release_vanished)
         self.create_timer(self.get_parameter("coalesce_s").value, self.apply_pending)
         self.add_on_set_parameters_callback(self._on_parameters)
 
@@ -226,6 +233,21 @@ class EnvServer(Node):
         elif claim.message:
             self.get_logger().warning(f"layout queue: claim of {request.planner!r} refused: {claim.message}")
         return response
+
+    def release_vanished(self) -> None:
+        """Return to the queue the tasks of every holder missing from the graph for planner_timeout_s
+        (a crashed or stopped planner: its registered pipes stay, a new holder moves them)."""
+        present = {f"{namespace.rstrip('/')}/{name}" for name, namespace in self.get_node_names_and_namespaces()}
+        now = time.monotonic()
+        for planner in sorted(set(self.queue.holders.values())):
+            if planner in present:
+                self.missing_since.pop(planner, None)
+            elif now - self.missing_since.setdefault(planner, now) >= self.planner_timeout_s:
+                released = self.queue.release(planner)
+                del self.missing_since[planner]
+                self.get_logger().warning(f"layout queue: {planner} left the graph; {', '.join(released)} "
+                                          "back in the queue")
+                self.publish_queue()
 
     def publish_queue(self) -> None:
         """Latch who holds each task of the layout queue."""

@@ -170,6 +170,7 @@ class PlannerNode(Node):
         self.name = self.get_fully_qualified_name()  # this planner in the layout queue and in its pipe updates
         self.refusals: dict[str, EnvironmentEvent] = {}  # pipe id -> the env_server's refusal of its last update
         self.holders: dict[str, str] = {}  # task id -> the planner the layout queue gives it to
+        self.queue_heard = False  # whether the latched layout queue has arrived (it may hold no task)
         group = ReentrantCallbackGroup()
         self.create_subscription(ObstacleSet, TOPIC_OBSTACLES, self._on_state, latched(1), callback_group=group)
         self.create_subscription(PotentialTable, TOPIC_TABLE, self._on_table, latched(10), callback_group=group)
@@ -239,6 +240,7 @@ class PlannerNode(Node):
     def _on_queue(self, msg: LayoutQueue) -> None:
         with self.state_lock:
             self.holders = dict(zip(msg.task_ids, msg.planners))
+            self.queue_heard = True
         self.jobs.put("sync")  # the worker drops what was taken over before it plans again
 
     def _on_goal(self, goal) -> GoalResponse:
@@ -551,7 +553,18 @@ class PlannerNode(Node):
             tasks = self._restart_tasks()
             if tasks:
                 self._route_start_tasks(tasks)
+        elif self._released():
+            self._route_start_tasks(self.start_tasks)  # the tasks of a planner that left the graph
         self._react()
+
+    def _released(self) -> list[str]:
+        """The layout's tasks the queue holds for no planner (the env_server released those of a
+        planner that left the graph); none without a layout queue."""
+        if not (self.layout_queue and self.route_on_start):
+            return []
+        with self.state_lock:
+            heard, holders = self.queue_heard, dict(self.holders)
+        return [task.id for task in self.start_tasks if heard and task.id not in holders]
 
     def _restart_tasks(self) -> list:
         """The start tasks (route_on_start) and every task with a route saved in model_dir: a planner
