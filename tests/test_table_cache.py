@@ -180,3 +180,20 @@ def test_slpr_route_fills_the_user_cache_and_reuses_it(monkeypatch, tmp_path, ca
         route["metrics"].pop("time_s")
     assert routes[0] == routes[1] == routes[2]
     capsys.readouterr()
+
+
+def test_tables_through_the_cache_build_once_then_load(tmp_path, monkeypatch):
+    """What env_server and `slpr` do at start: the first process builds and writes, the next loads."""
+    first = _fresh()
+    first.tables_through_cache(tmp_path / "cache", [19.0, 27.0])
+    assert len(list((tmp_path / "cache").glob("*.npz"))) == 2
+
+    def no_build(*_):
+        raise AssertionError("a cached table computed an EC field")
+
+    monkeypatch.setattr(PotentialTable, "_component_field", no_build)
+    second = _fresh()
+    second.tables_through_cache(tmp_path / "cache", [19.0, 27.0])
+    for diameter in (19.0, 27.0):
+        _same(second.table(diameter), first.table(diameter))
+    _fresh().tables_through_cache(None, [19.0])  # no cache: nothing is built or read

@@ -128,6 +128,19 @@ class EngineEnvironment:
             self._tables[diameter] = self._new_table(diameter, fields)
         return len(found)
 
+    def tables_through_cache(self, directory: str | Path | None, diameters: Iterable[float]) -> None:
+        """Load the tables of these pipe diameters (mm) from the table cache in directory (None:
+        no cache), build the others and write them back, so the next process skips the build (0.3 s
+        for a 19 mm table of the default scene). OSError when the folder cannot be written."""
+        if directory is None:
+            return
+        wanted = {float(diameter) for diameter in diameters}
+        if self.load_tables(directory, wanted) == len(wanted):
+            return
+        for diameter in wanted:
+            self.table(diameter)
+        self.save_tables(directory)
+
     # ----- changes ----------------------------------------------------------------------------
     def add_obstacle(self, spec: ObstacleSpec) -> None:
         if spec.id in self._components:

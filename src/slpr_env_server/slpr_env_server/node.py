@@ -35,7 +35,7 @@ from slpr_msgs.msg import EnvironmentEvent, Obstacle, ObstacleSet, ObstacleUpdat
 from slpr_msgs.msg import LayoutQueue as LayoutQueueMsg
 from slpr_msgs.srv import ClaimTask
 
-from slpr_env_server import messages
+from slpr_env_server import messages, table_cache
 from slpr_env_server.changes import Change, apply_change
 from slpr_env_server.environment import EngineEnvironment
 from slpr_env_server.errors import SceneError
@@ -116,6 +116,10 @@ class EnvServer(Node):
         self.create_timer(self.get_parameter("coalesce_s").value, self.apply_pending)
         self.add_on_set_parameters_callback(self._on_parameters)
 
+        try:  # the user's table cache, as `slpr` uses it: a restart or a second env_server skips the build
+            self.environment.tables_through_cache(table_cache.default_directory(), self.diameters)
+        except OSError as error:
+            self.get_logger().warning(f"the table cache was not written: {error}")
         scenario = self.get_parameter("scenario").value
         self.publish_queue()
         self.publish_state(self._apply_scenario(scenario)[0] if scenario else [])

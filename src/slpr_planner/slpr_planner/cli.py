@@ -75,15 +75,8 @@ def _cached_tables(environment, diameters, args) -> None:
     from slpr_env_server.table_cache import default_directory
 
     directory = None if args.no_table_cache else default_directory()
-    if directory is None:
-        return
-    wanted = {float(diameter) for diameter in diameters}
-    if environment.load_tables(directory, wanted) == len(wanted):
-        return
-    for diameter in wanted:
-        environment.table(diameter)
     try:
-        environment.save_tables(directory)
+        environment.tables_through_cache(directory, diameters)
     except OSError as error:
         print(f"slpr: the table cache {directory} was not written: {error}", file=sys.stderr)
 

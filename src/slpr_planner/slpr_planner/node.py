@@ -632,10 +632,13 @@ class PlannerNode(Node):
             self._push_pipes()  # every pipe placed so far is on the env_server before the next plan
             self._apply_state()  # and every pipe other planners registered meanwhile is in the mirror
             self.get_logger().info(f"layout {step.index}/{step.total}: {step.task} ({step.stage})")
-        elif step.stage in KEPT_STAGES:
+        elif step.stage in KEPT_STAGES and step.route.success:
             if self.service.is_restored(step.task) and step.stage == "layout":
                 self.get_logger().info(f"{step.task}: restored the saved route (still valid for this environment)")
             self.publish(step.route)
+        elif step.stage in KEPT_STAGES:  # a probe and rip-up may follow: the failure goes out with the layout's end
+            self.get_logger().info(f"layout {step.index}/{step.total}: {step.task} ({step.stage}) found no valid "
+                                   f"route yet: {step.route.message}")
 
     def publish(self, *routes: Route) -> None:
         """Record the routes, then publish each (PipeRoute, its task's Path) and all tubes as markers,
