@@ -306,32 +306,35 @@ class EngineTuner:
                          f"{time.monotonic() - run.started:.1f} s: {why}")
 
     def _watch(self, run: _Run) -> None:
-        """Wait for run's child; adopt its model unless it was superseded; log; clean up."""
+        """Wait for run's child; adopt its model unless it was superseded; log; clean up. All of it
+        before `running` says the run is over (a caller that waits may look at once)."""
         code = run.process.wait()
         out, staging = Path(run.job.out), Path(run.job.staging)
-        with self._lock:
-            current = self._run is run
-            if current:
-                self._run = None
-                if code == 0:
-                    self._model = out
-        if current and code == 0:
+        log = staging / LOG_FILE
+        tail = log.read_text(errors="replace")[-1500:] if code != 0 and log.is_file() else ""
+        shutil.rmtree(staging, ignore_errors=True)
+        done = ""
+        if code == 0:
             model = EngineModel.load(out)
             best = model.heldout[model.chosen] if model.heldout else {}
             scores = ", ".join(f"{e['solved']:.0%} at {e['time_s']:g} s" for e in model.heldout)
-            self.logger.info(f"engine fine-tune for version {run.job.version} done in "
-                             f"{time.monotonic() - run.started:.1f} s: held-out random tasks solved "
-                             f"{best.get('solved', float('nan')):.0%} (checks: {scores}); routing with {out}")
-        elif current:
-            tail = (staging / LOG_FILE).read_text(errors="replace")[-1500:] if (staging / LOG_FILE).is_file() else ""
-            self.logger.error(f"engine fine-tune for version {run.job.version} failed (exit code {code}); "
-                              f"routes keep {self.model}:\n{tail}")
-        shutil.rmtree(staging, ignore_errors=True)
-        self._prune()
+            done = (f"engine fine-tune for version {run.job.version} done in {time.monotonic() - run.started:.1f} s: "
+                    f"held-out random tasks solved {best.get('solved', float('nan')):.0%} (checks: {scores}); "
+                    f"routing with {out}")
+        with self._lock:
+            if self._run is run:
+                if code == 0:
+                    self._model = out
+                    self.logger.info(done)
+                else:
+                    self.logger.error(f"engine fine-tune for version {run.job.version} failed (exit code {code}); "
+                                      f"routes keep {self._model}:\n{tail}")
+                self._prune()
+                self._run = None
 
     def _prune(self) -> None:
-        """Keep the KEEP_MODELS newest fine-tuned versions and the one in use."""
-        in_use = self.model
+        """Keep the KEEP_MODELS newest fine-tuned versions and the one in use (called holding the lock)."""
+        in_use = self._model
         versions = sorted((p for p in self.root.glob("v*-*") if p.is_dir()), key=lambda p: p.stat().st_mtime)
         for old in versions[:-KEEP_MODELS]:
             if old != in_use:
