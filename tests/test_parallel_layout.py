@@ -53,17 +53,28 @@ def _along(centerline: np.ndarray, route) -> bool:
     return centerline.shape == samples.shape and np.allclose(centerline, samples, atol=1e-6)
 
 
+def listening(node) -> tuple[list[ObstacleSet], list[LayoutQueue]]:
+    """Every state and layout queue the env_server latches, as they arrive at node."""
+    states: list[ObstacleSet] = []
+    queues: list[LayoutQueue] = []
+    node.create_subscription(ObstacleSet, "/slpr/obstacles", states.append, LATCHED)
+    node.create_subscription(LayoutQueue, "/slpr/layout_queue", queues.append, LATCHED)
+    return states, queues
+
+
+def queue_planner(tmp_path: Path, name: str, **extra) -> list[str]:
+    """A bent planner named name that takes its tasks from the layout queue."""
+    return planner_command(tmp_path / name, scene=SCENE, method="bent", route_on_start="true",
+                           layout_queue="true", **extra) + ["-r", f"__node:={name}"]
+
+
 def test_two_planners_never_register_clashing_pipes(tmp_path):
     scene = load_scene(SCENE)
     tasks = [t.id for t in scene.tasks]
     with ros_node("user") as (node, executor):
         graph = Graph(node, executor)
-        states: list[ObstacleSet] = []
-        queues: list[LayoutQueue] = []
-        node.create_subscription(ObstacleSet, "/slpr/obstacles", states.append, LATCHED)
-        node.create_subscription(LayoutQueue, "/slpr/layout_queue", queues.append, LATCHED)
-        planners = [planner_command(tmp_path / name, scene=SCENE, method="bent", route_on_start="true",
-                                    layout_queue="true", serve_goals=str(i == 0).lower()) + ["-r", f"__node:={name}"]
+        states, queues = listening(node)
+        planners = [queue_planner(tmp_path, name, serve_goals=str(i == 0).lower())
                     for i, name in enumerate(("planner_1", "planner_2"))]
         with process(node_command("env_server", scene=SCENE)) as env_server, process(planners[0]) as first, \
                 process(planners[1]) as second:
@@ -133,13 +144,8 @@ def test_the_tasks_of_a_planner_that_leaves_go_to_the_other(tmp_path):
     tasks = [t.id for t in scene.tasks]
     with ros_node("user") as (node, executor), ExitStack() as stack:
         graph = Graph(node, executor)
-        states: list[ObstacleSet] = []
-        queues: list[LayoutQueue] = []
-        node.create_subscription(ObstacleSet, "/slpr/obstacles", states.append, LATCHED)
-        node.create_subscription(LayoutQueue, "/slpr/layout_queue", queues.append, LATCHED)
-        planners = [planner_command(tmp_path / name, scene=SCENE, method="bent", route_on_start="true",
-                                    layout_queue="true") + ["-r", f"__node:={name}"]
-                    for name in ("planner_1", "planner_2")]
+        states, queues = listening(node)
+        planners = [queue_planner(tmp_path, name) for name in ("planner_1", "planner_2")]
         held_by = lambda name: [t for t, p in zip(queues[-1].task_ids, queues[-1].planners) if p == name] \
             if queues else []
         with process(node_command("env_server", scene=SCENE, planner_timeout_s=3.0)) as env_server, \
