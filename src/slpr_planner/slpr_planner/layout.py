@@ -106,7 +106,8 @@ class PlannerRouter:
 class LayoutProgress:
     """One routing step: task `index` of `total` (its place in the order, 1-based).
     stage: layout, probe (planned with the other pipes lifted), rip-up, re-route, recheck,
-    shorter or full (planned in full after rip-up left it blocked); route is None when the step starts and the result when it ends."""
+    shorter or full (planned in full after rip-up left it blocked); route is None when the step
+    starts and the result when it ends."""
 
     index: int
     total: int
@@ -436,7 +437,7 @@ class _Layout:
                        - 0.5 * (diameter + self.tasks[other].diameter) < NEIGHBOUR_REACH_MM
                        for other, old in moved.items()):
                 continue
-            candidate = self._plan(task_id, "shorter", [pipe_id(task_id)], quick=self.router.quick_try)
+            candidate = self._plan(task_id, "shorter", [pipe_id(task_id)], quick=True)
             if candidate.success and candidate.metrics.length < route.metrics.length - SHORTER_BY_MM:
                 self.routes[task_id] = candidate
                 self.register(task_id, candidate)
@@ -478,13 +479,15 @@ class _Layout:
         """The task planned with every pipe lifted (once per run): quick first, in full when that fails."""
         if task_id not in self.probes:
             lifted = self.environment.pipe_ids()
-            probe = self._plan(task_id, "probe", lifted, quick=self.router.quick_try)
+            probe = self._plan(task_id, "probe", lifted, quick=True)
             if not probe.success and self.router.quick_try:
                 probe = self._plan(task_id, "probe", lifted)
             self.probes[task_id] = probe
         return self.probes[task_id]
 
     def _plan(self, task_id: str, stage: str, lifted: list[str], *, quick: bool = False) -> Route:
+        """One plan of task_id with the pipes `lifted`; quick: the router's quick try (a router
+        without one plans in full)."""
         index, total = self.order.index(task_id) + 1, len(self.order)
         self.progress(LayoutProgress(index, total, task_id, stage))
         started = time.perf_counter()

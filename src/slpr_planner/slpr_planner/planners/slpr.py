@@ -112,7 +112,10 @@ class SlprPlanner:
             engine = self.engine_policy(environment)
             result = engine.search_route(environment, task, self.rollouts, self.seed,
                                          keep=self.polish_routes)
-            route = self._finish(result, task, environment, cancel_checker, required=not self.fallbacks)
+            route = self._finish(result, task, environment, cancel_checker, required=False)
+            if route is None and not self.fallbacks:
+                raise NoValidRouteFound(f"none of {self.rollouts} rollouts of the engine policy reached the "
+                                        f"target (fallbacks off)")
             if self.fallbacks and (route is None or not route.success):
                 if progress is not None:
                     progress(f"no valid route among {self.rollouts} rollouts: fine-tuning the "
