@@ -59,7 +59,11 @@ def test_a_change_is_fine_tuned_in_the_background_into_a_new_version(small_model
     policy = load_policy(tuned)
     assert not policy.model.stale_for(moved) and policy.model.stale_for(blocked)
     assert policy.model.pretrain["fine_tuned_from_version"] == 0 and policy.model.heldout
-    assert policy.model.checkpoint.episodes > EngineModel.load(small_model).checkpoint.episodes
+    checks = policy.model.heldout  # the weights it started from are checked first and kept if never beaten
+    chosen = checks[policy.model.chosen]
+    assert checks[0]["episodes"] == 0 and checks[-1]["episodes"] > 0  # it did train
+    assert chosen["solved"] == max(check["solved"] for check in checks)
+    assert policy.model.checkpoint.episodes == EngineModel.load(small_model).checkpoint.episodes + chosen["episodes"]
     assert (small_model / ENGINE_FILE).stat().st_mtime_ns == base_stamp  # the user's model is never written
 
     tuner.on_change(small_environment())  # back to the original obstacles: the user's model at once
