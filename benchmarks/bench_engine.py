@@ -28,6 +28,7 @@ from slpr_planner.planners import get_planner, run_planner
 
 DEFAULT_SCENE = Path(__file__).resolve().parents[1] / "configs" / "scenes" / "engine-default.yaml"
 RANDOM_SEED = 777_777  # not a seed pretrain uses for its pool or held-out tasks
+TIE_MM = 0.5  # BIT* ahead by less than this: the same route to the polish's precision
 
 
 def _route(method: str, task, environment, **options):
@@ -116,14 +117,16 @@ def main() -> int:
     if args.ompl:
         both = [r for r in rows if r["valid"]]
         shorter = [r["length_mm"] < r["ompl_length_mm"] or not r["ompl_valid"] for r in both]
+        close = [r["length_mm"] < r["ompl_length_mm"] + TIE_MM or not r["ompl_valid"] for r in both]
         print(f"shorter than BIT* at equal wall budget (or BIT* found none): "
-              f"{np.mean(shorter):.0%} of {len(both)} valid engine routes")
+              f"{np.mean(shorter):.0%} of {len(both)} valid engine routes ({sum(shorter)}; "
+              f"{sum(close)} shorter or within {TIE_MM} mm)")
     if args.per_pipe:
         ratio = [r["length_mm"] / r["per_pipe_length_mm"] for r in rows
                  if r["valid"] and r.get("per_pipe_valid")]
         if ratio:
             print(f"length / per-pipe training: median {np.median(ratio):.3f}, "
-                  f"max {np.max(ratio):.3f} ({len(ratio)} tasks)")
+                  f"max {np.max(ratio):.3f}, within 3% on {sum(r <= 1.03 for r in ratio)} of {len(ratio)} tasks")
     if args.out:
         with open(args.out, "w", newline="") as handle:
             writer = csv.DictWriter(handle, fieldnames=sorted({k for r in rows for k in r}))

@@ -25,6 +25,12 @@ removal, with no more table violations and no more bend excess past the rule its
 route has one control point per step (11 on a 1.6 m route with 100 mm steps), far more than the
 shape needs, and every control point is a bend to make (manufacturability).
 
+When a search gives several starts (an engine policy's arrivals, a training's clean routes),
+`rank_starts` chooses among them before the polish by successive halving on the same objective:
+every start descends for a slice of ``screen_ms``, the better half goes on from where it got,
+until one is left. The raw lengths say little (on the default engine a 3087 mm arrival polished
+to 2449 mm and a 2042 mm one to 1799 mm: another way round), a few ms of descent say much more.
+
 `validity.check_route` (through ``evaluation.judged_route``) is the gate, and at tens of ms per
 route the dearest part, so only the end result is judged; when it fails, the route before the
 last removal, and so on back to the first polished shape and that shape pulled back halfway and a
@@ -479,18 +485,67 @@ class _Polisher:
                             free_control_points=len(points), raw_length=raw_length)
 
 
+@dataclass
+class Start:
+    """A route to polish: free points (k, 3) mm and weights (k,), and the length of the route it
+    came from (a screened start has descended from it already)."""
+
+    free_points: np.ndarray
+    free_weights: np.ndarray
+    raw_length_mm: float
+
+
+def rank_starts(environment, task, starts: list[tuple[np.ndarray, np.ndarray]],
+                config: PolishConfig = PolishConfig(), env_config: EnvConfig = EnvConfig()) -> list[Start]:
+    """The starts (free points, weights), most promising first: successive halving within
+    ``config.screen_ms``: each round has an equal share of it, split among the starts still in;
+    every one descends the polish objective from where it got, and the better half by the
+    objective (length and penalties) goes on. The eliminated follow, the later-dropped first."""
+    polisher = _Polisher(environment, task, config, env_config, "slpr")
+    shapes = []
+    for points, weights in starts:
+        points = np.asarray(points, float).reshape(-1, 3)
+        weights = np.ones(len(points)) if weights is None else np.asarray(weights, float)
+        batch = polisher.batch(len(points)) if len(points) else None  # nothing to move: its length ranks it
+        shapes.append((batch, batch.pack(points, weights) if batch else (points, weights),
+                       polisher.curve(points, weights).length()))
+    clock = _Clock(config.screen_ms)
+    alive = [i for i, shape in enumerate(shapes) if shape[0] is not None]
+    values = np.array([np.inf if batch else raw for batch, _, raw in shapes])
+    dropped = sorted(set(range(len(shapes))) - set(alive), key=lambda i: values[i])
+    rounds = max(int(np.ceil(np.log2(max(len(shapes), 1)))), 1)
+    for index in range(rounds if len(shapes) > 1 and alive and config.screen_ms > 0 else 0):
+        round_end = clock.at((index + 1) / rounds)
+        for position, i in enumerate(alive):
+            now = time.perf_counter()
+            batch, x, raw = shapes[i]
+            x, values[i] = _descend(batch, clock, x, now + (round_end - now) / (len(alive) - position),
+                                    config.max_evaluations)
+            shapes[i] = (batch, x, raw)
+        alive.sort(key=lambda i: values[i])
+        dropped = alive[(len(alive) + 1) // 2:] + dropped
+        alive = alive[:(len(alive) + 1) // 2]
+    ranked = []
+    for i in alive + dropped:
+        batch, x, raw = shapes[i]
+        points, weights = batch.unpack(x) if batch else x
+        ranked.append(Start(points, weights, raw))
+    return ranked
+
+
 def polish_route(environment, task, free_points: np.ndarray, free_weights: np.ndarray | None = None,
                  config: PolishConfig = PolishConfig(), env_config: EnvConfig = EnvConfig(),
-                 method: str = "slpr") -> PolishResult:
+                 method: str = "slpr", raw_length_mm: float | None = None) -> PolishResult:
     """Shorten a route (free points (k, 3) mm, weights (k,), default 1) under the rules, making
     it valid where it broke only the bend rule, then drop free control points while it stays
     short (``config.drop_points``); the result is judged by the exact check and never worse
-    than the route given: valid first, then shorter."""
+    than the route given: valid first, then shorter. raw_length_mm: the length of the route a
+    screened start (`rank_starts`) came from, reported as the raw length (default: this one's)."""
     clock = _Clock(config.budget_ms)
     free_points = np.asarray(free_points, float).reshape(-1, 3)
     free_weights = np.ones(len(free_points)) if free_weights is None else np.asarray(free_weights, float)
     polisher = _Polisher(environment, task, config, env_config, method)
-    raw_length = polisher.curve(free_points, free_weights).length()
+    raw_length = polisher.curve(free_points, free_weights).length() if raw_length_mm is None else raw_length_mm
     if not config.enabled or len(free_points) == 0:
         raw = polisher.judge(free_points, free_weights, None)
         raw.metrics.raw_length = raw.metrics.length

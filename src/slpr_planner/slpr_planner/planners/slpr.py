@@ -9,8 +9,9 @@ configs/slpr.yaml and ``rl.config``. Fine-tuning on a design change: ``from_mode
 written with ``save_model``) plus a small ``episodes``; ``episodes=0`` applies the old policy.
 
 With ``engine_model`` (a directory written by `slpr pretrain`, ``rl.engine_model``) nothing is
-trained per pipe unless it must be: ``rollouts`` samples of the engine policy, the shortest valid
-one polished (the ``polish_routes`` shortest, the shortest result kept; ``rl.engine_routing``);
+trained per pipe unless it must be: ``rollouts`` samples of the engine policy, the most promising
+of their arrivals polished (``polish.rank_starts``; the ``polish_routes`` first, the shortest valid
+result kept; ``rl.engine_routing``);
 only when none is valid, a fine-tune of ``finetune_episodes`` from the engine policy, and when
 that finds nothing valid either, the pipe trained alone as without an engine model. With
 ``fallbacks=False`` the search and its polish are all (a layout's quick try: a task that other
@@ -25,8 +26,7 @@ from slpr_planner.planners.base import (NoValidRouteFound, PlanningCancelled,
                                         register_planner)
 from slpr_planner.route import Route
 
-SHAPE_TRIES = 3  # starts the shaping polish tries when no route meets every rule (clean training routes, or an
-# engine search's arrivals, clean ones first, then those that broke the table fewest times)
+SHAPE_TRIES = 3  # ranked starts polished at most while none comes out valid (the first valid one is taken)
 
 
 class SlprPlanner:
@@ -37,7 +37,8 @@ class SlprPlanner:
     config's), training_progress (called with each TrainingProgress: the ROS action feedback),
     engine_model (an engine model directory; loaded once, checked against each environment),
     rollouts (K samples per task with it), finetune_episodes (when none of them is valid),
-    polish_routes (the shortest valid rollouts polished, the shortest result kept), fallbacks
+    polish_routes (the first routes of the ranked starts polished in full, the shortest valid
+    result kept), fallbacks
     (False: no fine-tune and no training alone when the rollouts find nothing valid). With
     an engine model, from_model is not used (a re-route after a change searches the engine
     policy again; the routing service offers a task's saved model to every method that takes
@@ -111,7 +112,7 @@ class SlprPlanner:
         else:
             engine = self.engine_policy(environment)
             result = engine.search_route(environment, task, self.rollouts, self.seed,
-                                         keep=self.polish_routes)
+                                         check=not self.config.polish.enabled)
             route = self._finish(result, task, environment, cancel_checker, required=False)
             if route is None and not self.fallbacks:
                 raise NoValidRouteFound(f"none of {self.rollouts} rollouts of the engine policy reached the "
@@ -140,11 +141,12 @@ class SlprPlanner:
 
     def _finish(self, result, task, environment, cancel_checker, required: bool = True
                 ) -> Route | None:
-        """The route of a training (or search) result: the polished first of its starts that is
-        valid (with alternatives: the shortest of all polished), else its chosen route. Raises
-        NoValidRouteFound when there is nothing to polish (None instead when not required: the
-        engine search falls back to a fine-tune, the fine-tune to training the pipe alone)."""
-        from slpr_planner.polish import polish_route
+        """The route of a training (or search) result: its starts ranked (``polish.rank_starts``),
+        the first that polishes valid (with polish_routes N: the shortest valid of the first N),
+        else its chosen route. Raises NoValidRouteFound when there is nothing to polish (None
+        instead when not required: the engine search falls back to a fine-tune, the fine-tune to
+        training the pipe alone)."""
+        from slpr_planner.polish import polish_route, rank_starts
 
         if self.training_csv is not None:
             result.curve.to_csv(self.training_csv)
@@ -162,14 +164,16 @@ class SlprPlanner:
         route = result.chosen
         if self.config.polish.enabled:
             best, first = None, None
-            for points, weights in starts:
-                polished = polish_route(environment, task, points, weights, self.config.polish,
-                                        self.config.env).route
+            ranked = rank_starts(environment, task, starts, self.config.polish, self.config.env)
+            for tried, start in enumerate(ranked[:max(SHAPE_TRIES, self.polish_routes)], 1):
+                polished = polish_route(environment, task, start.free_points, start.free_weights,
+                                        self.config.polish, self.config.env,
+                                        raw_length_mm=start.raw_length_mm).route
                 first = first or polished
                 if polished.success and (best is None or polished.metrics.length < best.metrics.length):
                     best = polished
-                if best is not None and not result.alternatives:
-                    break  # the first valid polish; with alternatives, the shortest of them all
+                if best is not None and tried >= self.polish_routes:
+                    break  # the first valid polish; with polish_routes N, the shortest of the first N
             route = best or route or first
         elif route is None and required:
             raise NoValidRouteFound(f"no clean training route of {task.id} passed the rules "
@@ -178,14 +182,16 @@ class SlprPlanner:
 
     @staticmethod
     def _starts(result) -> list[tuple]:
-        """Free (points, weights) to polish, best first: the chosen route when it is valid;
-        otherwise the first candidates and the policy's (the shaping polish may make one of them
-        meet the bend rule, or, for an engine search's arrivals that broke the table, leave the
-        obstacle's zone)."""
-        if result.chosen is not None and result.chosen.success:
-            return [result.chosen_free, *result.alternatives]
-        starts = [(c.free_points, c.free_weights) for c in result.candidates[:SHAPE_TRIES]]
-        return starts + ([result.chosen_free] if result.chosen_free is not None else [])
+        """Free (points, weights) to rank and polish: the chosen route when it is valid, then the
+        result's candidates (clean training routes; an engine search's arrivals: the clean ones
+        first, then those that broke the table fewest times, which the shaping polish may take out
+        of the obstacle's zone); without a valid chosen route, the candidates and the policy's."""
+        chosen = result.chosen_free if result.chosen is not None and result.chosen.success else None
+        others = [(c.free_points, c.free_weights) for c in result.candidates
+                  if chosen is None or c.free_points is not chosen[0]]
+        if chosen is not None:
+            return [chosen, *others]
+        return others + ([result.chosen_free] if result.chosen_free is not None else [])
 
 
 register_planner("slpr", SlprPlanner)

@@ -193,8 +193,6 @@ class TrainResult:
     steps: int
     train_time_s: float
     verify_time_s: float
-    alternatives: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
-    # further valid routes (free points, weights) after chosen_free, to polish too (engine search)
 
     @property
     def steps_per_s(self) -> float:

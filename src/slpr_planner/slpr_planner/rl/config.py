@@ -134,6 +134,11 @@ class PolishConfig:
       violations or bend excess past the rule: fewer control points is fewer bends to make
       (manufacturability); the exact check judges the end result. drop_tries:
       removals tried per round (cheapest first); drop_evaluations: shapes per tried removal.
+    screen_ms: wall time (ms) to choose among several starts before polishing them
+      (``polish.rank_starts``: successive halving on the polish objective); 0 keeps their order.
+      Measured on the default engine (22 new tasks, engine model, seeds 0-2; configs/slpr.yaml
+      pays for it with budget_ms 250): 21, 19, 20 routes within 3% of per-pipe training where
+      polishing the shortest valid arrival made 19, 17, 18, in the same planning time.
     """
 
     enabled: bool = True
@@ -146,6 +151,7 @@ class PolishConfig:
     drop_tolerance: float = 0.02
     drop_tries: int = 3
     drop_evaluations: int = 1500
+    screen_ms: float = 100.0
 
 
 @dataclass(frozen=True)
@@ -274,6 +280,7 @@ def _validate(config: AgentConfig, source: str) -> None:
         (config.ppo.minibatches >= 1, "ppo.minibatches must be >= 1"),
         (config.ppo.actor_lr > 0 and config.ppo.critic_lr > 0, "ppo learning rates must be > 0"),
         (config.polish.budget_ms > 0, "polish.budget_ms must be > 0"),
+        (config.polish.screen_ms >= 0, "polish.screen_ms must be >= 0"),
         (config.polish.max_evaluations >= 1 and config.polish.drop_evaluations >= 1,
          "polish.max_evaluations and polish.drop_evaluations must be >= 1"),
         (config.polish.drop_tolerance >= 0, "polish.drop_tolerance must be >= 0"),

@@ -42,11 +42,11 @@ class EnginePolicy:
         self.min_std = float(model.pretrain.get("settings", {}).get("search_min_std", 0.3))
 
     def search_route(self, environment, task, rollouts: int, seed: int = 0,
-                     keep: int = 1) -> TrainResult:
-        """K = rollouts samples of the policy on task; the shortest that passes the exact check
-        is ``chosen`` (None if none did; ``candidates`` then holds the arrivals the shaping
-        polish may still mend), the next keep - 1 valid ones ``alternatives`` (another way
-        round may polish shorter)."""
+                     check: bool = True) -> TrainResult:
+        """K = rollouts samples of the policy on task; ``candidates``: the arrivals, for the
+        planner to rank and polish (another way round may polish shorter; the shaping polish may
+        mend one that broke the table); ``chosen``: the shortest clean one that passes the exact
+        check (None if none did, or without check: a planner that polishes has its gate judge)."""
         started = time.perf_counter()
         torch.set_num_threads(self.config.ppo.torch_threads)
         routing_task = RoutingTask.for_environment(environment, task)
@@ -60,15 +60,14 @@ class EnginePolicy:
         search_time = time.perf_counter() - started
         started = time.perf_counter()
         valid = valid_candidates(environment, task,
-                                 [c for c, a in zip(candidates, arrivals) if a.clean],
-                                 max(int(keep), 1), "slpr")
+                                 [c for c, a in zip(candidates, arrivals) if a.clean and check], 1, "slpr")
         chosen, chosen_free = valid[0] if valid else (None, None)
         curve = TrainingCurve()
         curve.append(np.zeros(len(arrivals)), np.ones(len(arrivals), bool),
                      [a.clean for a in arrivals], [a.length_mm for a in arrivals])
         return TrainResult(chosen, None, chosen, chosen_free, candidates, curve,
                            self.model.checkpoint, 0, search.steps, search_time,
-                           time.perf_counter() - started, [free for _, free in valid[1:]])
+                           time.perf_counter() - started)
 
     def finetune_route(self, environment, task, episodes: int, seed: int = 0, progress=None,
                        cancel_checker=lambda: False) -> TrainResult:
