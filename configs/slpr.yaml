@@ -57,7 +57,8 @@ polish:                   # beyond the paper: shorten the chosen route, exact ch
   enabled: true
   budget_ms: 250.0        # wall time of the search (shortening, then dropping points); the exact
                           # check of the result comes on top (benchmarks/bench_polish.py); 300 before
-                          # the screening below, which gives the start it picks a head start
+                          # the screening below, which gives the start it picks a head start (every
+                          # method's polish has this budget: rl.config.PolishConfig)
   max_evaluations: 3000   # route shapes the shortening may evaluate (batched)
   violation_penalty_mm: 1000.0
   bend_penalty: 200.0     # mm of length per mm of bend excess: the bend-radius rule as a penalty (gate: validity)

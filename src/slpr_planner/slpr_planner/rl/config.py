@@ -121,9 +121,10 @@ class PolishConfig:
 
     enabled: polish at all. budget_ms: wall time (ms) the shortening and the point dropping may
       take; the exact check of the result comes on top (one check, 20-80 ms on 2 cores; a few
-      more only when it fails). 300 ms: lengths on par with the former Powell polish (1-5 s) on
-      the default scene (benchmarks/bench_polish.py), and room for an engine policy's answer in
-      about a second.
+      more only when it fails). 300 ms gave lengths on par with the former Powell polish (1-5 s)
+      on the default scene (benchmarks/bench_polish.py); 250 ms since screen_ms picks the start
+      (it has a head start then), so that an engine policy's answer stays within about a second.
+      Every method's polish has this budget.
     max_evaluations: route shapes the shortening may evaluate (the optimizer evaluates them in
       batches: a line search is a dozen, a compass step eight per free point).
     violation_penalty_mm: length penalty per table violation sample (mm), far above any gain.
@@ -142,7 +143,7 @@ class PolishConfig:
     """
 
     enabled: bool = True
-    budget_ms: float = 300.0
+    budget_ms: float = 250.0
     max_evaluations: int = 3000
     violation_penalty_mm: float = 1000.0
     bend_penalty: float = 200.0
