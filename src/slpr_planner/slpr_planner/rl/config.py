@@ -137,9 +137,10 @@ class PolishConfig:
       removals tried per round (cheapest first); drop_evaluations: shapes per tried removal.
     screen_ms: wall time (ms) to choose among several starts before polishing them
       (``polish.rank_starts``: successive halving on the polish objective); 0 keeps their order.
-      Measured on the default engine (22 new tasks, engine model, seeds 0-2; configs/slpr.yaml
-      pays for it with budget_ms 250): 21, 19, 20 routes within 3% of per-pipe training where
-      polishing the shortest valid arrival made 19, 17, 18, in the same planning time.
+      Measured on the default engine (22 new tasks, engine model, seeds 0-2, with budget_ms 250;
+      off: 300): 21, 19, 20 routes within 3% of the last version's per-pipe training where
+      polishing the shortest valid arrival made 19, 17, 18; median planning time 0.63-0.65 s
+      against 0.59-0.60 s.
     """
 
     enabled: bool = True
