@@ -320,6 +320,43 @@ def test_a_removed_neighbour_pipe_lets_a_route_get_shorter(tmp_path):
     assert straight_registered, "the straight crossing was not registered in place of the detour"
 
 
+def test_a_goal_that_an_own_pipe_blocks_moves_it_and_both_are_registered(tmp_path):
+    """test-layout.yaml, bent pipes: axial runs straight along the engine; short-stub's goal then
+    finds no way past it, so the planner moves axial around short-stub (the layout's rip-up),
+    publishes axial's new route and registers both pipes."""
+    from slpr_msgs.msg import ObstacleSet
+
+    from slpr_planner.messages import pipes_from_msg
+
+    layout_scene = Path(__file__).resolve().parents[1] / "configs" / "scenes" / "test-layout.yaml"
+    scene = load_scene(layout_scene)
+    with process(node_command("env_server", scene=layout_scene)) as env_server, \
+            process(planner_command(tmp_path, scene=layout_scene, method="bent")) as planner, \
+            ros_node("user") as (node, executor):
+        graph = Graph(node, executor)
+        states: list[ObstacleSet] = []
+        node.create_subscription(ObstacleSet, "/slpr/obstacles", lambda m: states.append(m), LATCHED)
+        axial, _ = graph.route_via_action(scene.task("axial"), method="bent")
+        assert axial.success and axial.length == pytest.approx(0.740, abs=1e-3), axial.message
+        assert graph.wait(lambda: bool(states) and states[-1].version >= axial.environment_version, 30.0,
+                          env_server, planner)
+        straight = pipes_from_msg(states[-1])["pipe:axial"][0]
+        stub, _ = graph.route_via_action(scene.task("short-stub"), method="bent")
+        assert stub.success, stub.message
+        assert stub.length == pytest.approx(0.140, abs=1e-3)  # its straight line, where axial ran
+        assert graph.wait(lambda: bool(states) and states[-1].version >= stub.environment_version, 30.0,
+                          env_server, planner)
+        moved = graph.latest("axial")
+        pipes = pipes_from_msg(states[-1])
+    assert moved.success and moved.length > 0.7405, (moved.message, moved.length)  # around short-stub now
+    assert moved.environment_version == stub.environment_version
+    assert wall_gap_mm(moved, stub) >= 5.0 - 0.1
+    assert set(pipes) == {"pipe:axial", "pipe:short-stub"}
+    assert np.allclose(pipes["pipe:axial"][0][[0, -1]], centreline_mm(moved)[[0, -1]], atol=1e-6)
+    registered = pipes["pipe:axial"][0]
+    assert len(registered) != len(straight) or not np.allclose(registered, straight)  # the registration moved too
+
+
 def test_planner_refuses_tables_that_differ_from_the_env_servers(tmp_path):
     """A planner whose scene file builds other tables than the env_server's fails goals and says why."""
     import yaml

@@ -37,6 +37,9 @@ that finds no valid route is ripped up as above, except that its blockers may be
 another planner holds: `take` first hands those tasks over to this planner (the queue's owner
 decides), and a blocker it cannot take stays where it is.
 
+A goal (`make_room`): a task planned on its own that pipes block is ripped up the same way, its
+blockers being the pipes of the tasks the caller holds.
+
 After a design change, `recheck_layout` judges every route again on the new environment, in order,
 and re-routes the invalid ones (rip-up as above). A pipe that moved may leave room for the pipes
 that ran next to it: each pipe within `NEIGHBOUR_REACH_MM` of a moved pipe's old centreline is
@@ -292,6 +295,25 @@ def route_claimed(environment: EngineEnvironment, router: Router, task: TaskSpec
                      others=others, take=take)
     layout.routes = {task_id: route for task_id, route in routes.items() if task_id in layout.tasks}
     rounds = 0 if layout.route(task.id, "layout") else layout.rip_up([task.id], max_rounds)
+    return layout.result(rounds, time.perf_counter() - started, planned_only=True)
+
+
+def make_room(environment: EngineEnvironment, router: Router, task: TaskSpec, failed: Route, *,
+              held: Mapping[str, TaskSpec], routes: Mapping[str, Route], order: Sequence[str] | None = None,
+              max_rounds: int = DEFAULT_MAX_ROUNDS, progress: ProgressCallback | None = None
+              ) -> LayoutResult | None:
+    """A task planned on its own (a goal) found no valid route (`failed`): when pipes of the `held`
+    tasks (their `routes` registered) block it, rip them up and re-route them around it, as a
+    layout does for its tasks. None when none of them blocks it (no valid probe, or the probe
+    clashes with no held pipe): moving them cannot help. The result covers the tasks planned."""
+    started = time.perf_counter()
+    mine = [*held.values(), task]
+    layout = _Layout(environment, router, mine, routing_order(mine, order), progress)
+    layout.routes = {task_id: route for task_id, route in routes.items() if task_id in layout.tasks}
+    layout.routes[task.id] = failed
+    if not layout._blockers(task.id):
+        return None
+    rounds = layout.rip_up([task.id], max_rounds)
     return layout.result(rounds, time.perf_counter() - started, planned_only=True)
 
 

@@ -362,18 +362,30 @@ class PlannerNode(Node):
                 best_return=float(progress.best_return),
                 best_length=float(progress.best_clean_length_mm or 0.0) / MM_PER_M))
 
+        def rip_up_step(step: LayoutProgress) -> None:  # moving this planner's pipes to make room
+            if step.route is None:
+                self._on_layout_step(step)  # the pipes moved so far go to the env_server first
+
+        before = dict(self.service.results)
         job.result = self.service.route(goal.task, method=goal.method, episodes=goal.episodes,
                                         fresh_start=goal.fresh_start, training_progress=feedback,
-                                        cancel_checker=lambda: handle.is_cancel_requested, budget_s=self.goal_budget_s)
+                                        cancel_checker=lambda: handle.is_cancel_requested, budget_s=self.goal_budget_s,
+                                        layout_progress=rip_up_step)
         job.version = self.service.version
+        moved = [route for task_id, route in self.service.results.items()
+                 if task_id != goal.task.id and before.get(task_id) is not route]
         if not job.result.success:  # the latched topics keep what they had; the result and the log say why
+            self._push_pipes()  # pipes moved for it and put back
+            job.version = self.service.version
             self.get_logger().warning(f"goal for {goal.task.id} ({goal.method}) failed ({job.result.code.name}): "
                                       f"{job.result.message}")
             return
         self.service.hold_pipe(goal.task.id)
         self._push_pipes()
         job.version = self.service.version
-        self.publish(job.result)
+        if moved:
+            self.get_logger().info(f"goal for {goal.task.id}: moved {', '.join(r.task for r in moved)} to make room")
+        self.publish(job.result, *moved)
 
     # ----- the environment state ----------------------------------------------------------
     def _apply_state(self) -> None:

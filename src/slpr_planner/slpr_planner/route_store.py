@@ -34,6 +34,13 @@ class RouteStore:
         route.to_json(task_dir / ROUTE_FILE)
         (task_dir / TASK_FILE).write_text(json.dumps(task.model_dump(mode="json"), indent=2) + "\n")
 
+    def forget(self, task_id: str) -> None:
+        """Remove task_id's saved route and task (a route saved during a plan that was undone)."""
+        task_dir = self.task_dir(task_id)
+        if task_dir is not None:
+            for name in (ROUTE_FILE, TASK_FILE):
+                (task_dir / name).unlink(missing_ok=True)
+
     def load(self, task_id: str) -> Route | None:
         """The saved route of task_id with its curve, or None when there is none or it cannot be read."""
         task_dir = self.task_dir(task_id)

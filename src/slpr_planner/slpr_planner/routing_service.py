@@ -18,8 +18,9 @@ route is only ever kept as a success after that judgement passed on the current 
 
 from __future__ import annotations
 
+import re
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,11 +28,12 @@ import numpy as np
 import trimesh
 
 from slpr_env_server.environment import EngineEnvironment
+from slpr_env_server.pipes import pipe_id
 from slpr_env_server.scene import TaskSpec
 from slpr_planner.error_codes import ErrorCode, PlannerConfigError
 from slpr_planner.evaluation import judged_route
-from slpr_planner.layout import (CENTRELINE_STEP_MM, SHORTER_BY_MM, LayoutProgress, LayoutResult, recheck_layout,
-                                 route_claimed, route_layout, routing_order)
+from slpr_planner.layout import (CENTRELINE_STEP_MM, SHORTER_BY_MM, LayoutProgress, LayoutResult, make_room,
+                                 recheck_layout, route_claimed, route_layout, routing_order)
 from slpr_planner.mirror import EnvironmentChange, EnvironmentMirror, PipeUpdate
 from slpr_planner.planners import accepts, get_planner, run_planner
 from slpr_planner.reroute_policy import RerouteDecision, ReroutePolicy
@@ -39,6 +41,7 @@ from slpr_planner.route import Route
 from slpr_planner.route_store import RouteStore
 
 KEPT_STAGES = ("layout", "rip-up", "re-route", "recheck", "full")  # layout steps whose valid route becomes the task's
+_BROKEN_AGAINST = re.compile(r"\((pipe:[^)\s]+)\)")  # "pipe-spacing (pipe:pipe-3) broken by ..."
 
 
 @dataclass
@@ -166,12 +169,18 @@ class RoutingService:
     def route(self, task: TaskSpec, *, method: str | None = None, episodes: int | None = None,
               fresh_start: bool = False, progress: Callable | None = None,
               training_progress: Callable | None = None,
-              cancel_checker: Callable[[], bool] = lambda: False, budget_s: float | None = None) -> Route:
+              cancel_checker: Callable[[], bool] = lambda: False, budget_s: float | None = None,
+              layout_progress: Callable[[LayoutProgress], None] | None = None) -> Route:
         """Plan `task` now (a goal, within budget_s seconds when given), keeping clear of every other
         pipe. A task with a saved model is fine-tuned from it (`episodes`, default finetune_episodes)
         unless fresh_start; a fine-tune that fails (not cancelled, not out of time) trains anew. A successful route is remembered and saved with its model (the node
         then sends its pipe: `hold_pipe`, `pipe_updates`); a failed one changes nothing: the task
         keeps its valid route, and a task not known before is not remembered.
+
+        When all of that finds no valid route and this planner's own pipes block the task, they
+        are moved (`_make_room`: the layout's rip-up, reported step by step to layout_progress).
+        Only as the last resort: a moved pipe can come out much longer (moving pipes after the
+        quick try instead made pipe-11 of the default engine 1975 mm, not 1295, for a 548 mm pipe).
 
         progress(message, fraction) as for every planner; training_progress(TrainingProgress)
         after each training update (methods that take it: the action feedback).
@@ -190,10 +199,40 @@ class RoutingService:
             left = None if budget_s is None else budget_s - (time.perf_counter() - started)
             method = self.fallback_method
             route = self._plan(task, method, progress=progress, cancel_checker=cancel_checker, budget_s=left)
+        if not route.success and method == self.method and not cancel_checker():
+            route = self._make_room(task, route, layout_progress)
         if route.success:
             self.methods[task.id] = method
             self._remember(task, route, keep_valid=True)
         return route
+
+    def _make_room(self, task: TaskSpec, failed: Route,
+                   progress: Callable[[LayoutProgress], None] | None) -> Route:
+        """A goal's task (holding no valid route) whose failure names a rule broken against a pipe
+        of this planner's other tasks (a second search is spent only where pipes are in the way):
+        when they block it, rip them up and re-route them around it (layout.make_room). Kept only
+        when the task and every moved task come out valid; otherwise each moved task takes its old
+        route back and the goal stays `failed` (pipes are not moved for nothing, nor lose a route)."""
+        held = {task_id: self.tasks[task_id] for task_id in self.routes if task_id != task.id}
+        if not self.register_pipes or task.id in self.routes or not _broken_against(failed, held):
+            return failed
+        before = dict(self.routes)
+        result = make_room(self.environment, self._router(), task, failed, held=held, routes=self.routes,
+                           order=[t for t in self.order if t in held or t == task.id],
+                           progress=self._tracked(progress))
+        if result is None:
+            return failed
+        moved = [task_id for task_id in result.order if task_id != task.id]
+        if all(result.routes[task_id].success for task_id in [task.id, *moved]):
+            for task_id in moved:
+                self._remember(self.tasks[task_id], result.routes[task_id], keep_valid=False)
+            return result.routes[task.id]
+        for task_id in moved:  # put back what was there
+            self._remember(self.tasks[task_id], before[task_id], keep_valid=False)
+            self.hold_pipe(task_id)
+        self.mirror.hold_pipe(task.id, None)
+        self.store.forget(task.id)
+        return failed
 
     def _falls_back(self, route: Route, method: str) -> bool:
         """Whether to try the fallback method: the task's own found no valid route (not cancelled,
@@ -414,3 +453,11 @@ class RoutingService:
         self._remember(task, route, keep_valid=False)
         self.hold_pipe(task.id)
         return route
+
+
+def _broken_against(route: Route, task_ids: Collection[str]) -> bool:
+    """Whether a failed route breaks a rule against the pipe of one of task_ids (its violations;
+    a port straight refused at once says so only in its message)."""
+    keys = {pipe_id(task_id) for task_id in task_ids}
+    named = {violation.detail for violation in route.violations} | set(_BROKEN_AGAINST.findall(route.message))
+    return not keys.isdisjoint(named)

@@ -1,0 +1,75 @@
+"""A goal that the planner's own pipes block: they are ripped up and routed around it, as in a
+layout (routing_service.RoutingService.route, layout.make_room; no ROS; configs/scenes/test-layout.yaml)."""
+from pathlib import Path
+
+import pytest
+from scipy.spatial import cKDTree
+
+from slpr_env_server.environment import EngineEnvironment
+from slpr_env_server.pipes import pipe_id
+from slpr_env_server.scene import load_scene
+from slpr_planner.error_codes import ErrorCode
+from slpr_planner.routing_service import RoutingService
+from slpr_planner.validity import check_route
+
+SCENES = Path(__file__).resolve().parents[1] / "configs" / "scenes"
+PIPE_GAP_MM = 5.0
+
+
+def _routed(service: RoutingService, task):
+    route = service.route(task)
+    if route.success:
+        service.hold_pipe(task.id)  # what the node does before sending the pipe to the env_server
+    return route
+
+
+def test_a_goal_blocked_by_an_own_pipe_moves_it_and_every_route_stays_valid():
+    scene = load_scene(SCENES / "test-layout.yaml")
+    service = RoutingService(EngineEnvironment.from_scene(scene), method="bent")
+    axial = _routed(service, scene.task("axial"))
+    assert axial.success and axial.metrics.length == pytest.approx(740.0, abs=0.5)  # straight along the engine
+    steps = []
+    route = service.route(scene.task("short-stub"), layout_progress=steps.append)
+    assert route.success, route.message
+    assert route.metrics.length == pytest.approx(140.0, abs=0.5)  # its straight line, where axial was
+    moved = service.routes["axial"]
+    assert moved is not axial and moved.success and moved.metrics.length > 740.5  # around it now
+    assert [(s.task, s.stage) for s in steps if s.route is not None] == [
+        ("short-stub", "probe"), ("short-stub", "rip-up"), ("axial", "re-route")]
+    service.hold_pipe("short-stub")
+    environment = service.environment
+    assert sorted(environment.pipe_ids()) == [pipe_id("axial"), pipe_id("short-stub")]
+    for task_id in ("axial", "short-stub"):  # each judged again against the other's registered pipe
+        with environment.lifted([pipe_id(task_id)]):
+            assert check_route(environment, scene.task(task_id), service.routes[task_id].curve).valid
+    a = moved.curve.sample_by_arc_length(0.5)
+    b = route.curve.sample_by_arc_length(0.5)
+    assert cKDTree(a).query(b)[0].min() - 0.5 * (moved.diameter + route.diameter) >= PIPE_GAP_MM
+
+
+def test_a_goal_that_no_pipe_blocks_fails_as_before_and_moves_nothing():
+    scene = load_scene(SCENES / "test-small.yaml")
+    service = RoutingService(EngineEnvironment.from_scene(scene), method="bent")
+    free = _routed(service, scene.task("free-short"))
+    assert free.success
+    route = service.route(scene.task("walled-in"))  # its target port sits in a sealed cage
+    assert not route.success and route.code in (ErrorCode.NO_VALID_ROUTE, ErrorCode.TARGET_INVALID)
+    assert service.routes["free-short"] is free and "walled-in" not in service.routes
+    assert service.environment.pipe_ids() == [pipe_id("free-short")]
+
+
+def test_when_moving_the_pipes_cannot_route_them_all_every_route_stays_as_it_was(tmp_path):
+    """Two straight pipes that cross: the goal's route takes the other's room and the other then
+    has none, so both take back what they had, on disk too."""
+    scene = load_scene(SCENES / "test-layout.yaml")
+    service = RoutingService(EngineEnvironment.from_scene(scene), method="straight", model_dir=tmp_path)
+    axial = _routed(service, scene.task("axial"))
+    centreline = service.environment.pipe(pipe_id("axial")).centerline.copy()
+    route = service.route(scene.task("crossing"))
+    assert not route.success and route.code == ErrorCode.RULE_VIOLATED and "pipe:axial" in route.message
+    kept = service.routes["axial"]
+    assert kept.success and kept.metrics.length == pytest.approx(axial.metrics.length)
+    assert service.environment.pipe_ids() == [pipe_id("axial")]
+    assert (service.environment.pipe(pipe_id("axial")).centerline == centreline).all()
+    assert "crossing" not in service.routes and service.store.load("crossing") is None
+    assert service.store.load("axial").metrics.length == pytest.approx(axial.metrics.length)
