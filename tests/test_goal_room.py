@@ -47,6 +47,15 @@ def test_a_goal_blocked_by_an_own_pipe_moves_it_and_every_route_stays_valid():
     assert cKDTree(a).query(b)[0].min() - 0.5 * (moved.diameter + route.diameter) >= PIPE_GAP_MM
 
 
+def test_with_move_pipes_for_goals_off_the_blocked_goal_fails_and_nothing_moves():
+    scene = load_scene(SCENES / "test-layout.yaml")
+    service = RoutingService(EngineEnvironment.from_scene(scene), method="bent", move_pipes_for_goals=False)
+    axial = _routed(service, scene.task("axial"))
+    route = service.route(scene.task("short-stub"))
+    assert not route.success and "pipe:axial" in route.message
+    assert service.routes["axial"] is axial and service.environment.pipe_ids() == [pipe_id("axial")]
+
+
 def test_a_goal_that_no_pipe_blocks_fails_as_before_and_moves_nothing():
     scene = load_scene(SCENES / "test-small.yaml")
     service = RoutingService(EngineEnvironment.from_scene(scene), method="bent")

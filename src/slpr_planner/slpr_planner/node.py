@@ -127,6 +127,9 @@ class PlannerNode(Node):
         self.layout_queue = p("layout_queue", False, "take the start tasks one at a time from the env_server's "
                                                      "layout queue, so that several planners route one layout")
         serve_goals = p("serve_goals", True, f"serve {ACTION_ROUTE} (one planner of several serves it)")
+        move_pipes = p("move_pipes_for_goals", True, "a goal that finds no valid route otherwise moves this "
+                                                   "planner's pipes that block it (rip-up; a moved pipe can "
+                                                   "come out much longer); false = it fails")
         engine_finetune_s = p("engine_finetune_s", 60.0, "with slpr.engine_model: seconds of background "
                                                          "fine-tuning of the engine policy after a change of "
                                                          "its obstacles (routes use the current model "
@@ -143,7 +146,7 @@ class PlannerNode(Node):
             environment, method=method, model_dir=Path(model_dir) if model_dir else None,
             episodes=episodes or None, finetune_episodes=finetune, seed=seed, recording=self.recording,
             register_pipes=register_pipes, order=order, method_options=self._method_options(),
-            fallback_method=fallback or None)
+            fallback_method=fallback or None, move_pipes_for_goals=move_pipes)
         self.start_tasks = [self.scene.task(t) for t in tasks if t] or list(self.scene.tasks)
         self.tuner = None  # an engine_tuner.EngineTuner when the engine model is fine-tuned after changes
         engine_model = self.service.method_options.get(ENGINE_METHOD, {}).get("engine_model")
@@ -384,7 +387,9 @@ class PlannerNode(Node):
         self._push_pipes()
         job.version = self.service.version
         if moved:
-            self.get_logger().info(f"goal for {goal.task.id}: moved {', '.join(r.task for r in moved)} to make room")
+            lengths = ", ".join(f"{r.task} {before[r.task].metrics.length:.0f} -> {r.metrics.length:.0f} mm"
+                                for r in moved)
+            self.get_logger().info(f"goal for {goal.task.id}: moved {lengths} to make room")
         self.publish(job.result, *moved)
 
     # ----- the environment state ----------------------------------------------------------

@@ -69,14 +69,15 @@ class RoutingService:
     """Routes tasks as one layout on a mirrored environment and re-routes them when it changes.
 
     register_pipes False: every task is routed alone and no pipe is held (the behaviour before
-    layouts, for comparisons).
+    layouts, for comparisons). move_pipes_for_goals False: a goal that this planner's pipes block
+    fails instead of moving them.
     """
 
     def __init__(self, environment: EngineEnvironment, *, method: str = "slpr", model_dir: Path | None = None,
                  episodes: int | None = None, finetune_episodes: int = 100, seed: int = 0,
                  influence_mm: float = 100.0, recording=None, register_pipes: bool = True,
                  order: list[str] | None = None, method_options: dict[str, dict] | None = None,
-                 fallback_method: str | None = None) -> None:
+                 fallback_method: str | None = None, move_pipes_for_goals: bool = True) -> None:
         self.mirror = EnvironmentMirror(environment, register_pipes=register_pipes)
         self.store = RouteStore(model_dir)
         self.policy = ReroutePolicy(influence_mm)
@@ -85,6 +86,7 @@ class RoutingService:
         self.method_options = dict(method_options or {})  # method -> its settings (ROS `<method>.<option>`)
         # tried when a task's own method finds no valid route; the route then names it as its method
         self.fallback_method = fallback_method or None
+        self.move_pipes_for_goals = move_pipes_for_goals  # a blocked goal's last resort (`_make_room`)
         self.episodes = episodes
         self.finetune_episodes = finetune_episodes
         self.seed = seed
@@ -214,7 +216,8 @@ class RoutingService:
         when the task and every moved task come out valid; otherwise each moved task takes its old
         route back and the goal stays `failed` (pipes are not moved for nothing, nor lose a route)."""
         held = {task_id: self.tasks[task_id] for task_id in self.routes if task_id != task.id}
-        if not self.register_pipes or task.id in self.routes or not _broken_against(failed, held):
+        if not (self.move_pipes_for_goals and self.register_pipes) or task.id in self.routes \
+                or not _broken_against(failed, held):
             return failed
         before = dict(self.routes)
         result = make_room(self.environment, self._router(), task, failed, held=held, routes=self.routes,
