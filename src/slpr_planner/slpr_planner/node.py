@@ -375,8 +375,8 @@ class PlannerNode(Node):
                                         cancel_checker=lambda: handle.is_cancel_requested, budget_s=self.goal_budget_s,
                                         layout_progress=rip_up_step)
         job.version = self.service.version
-        moved = [route for task_id, route in self.service.results.items()
-                 if task_id != goal.task.id and before.get(task_id) is not route]
+        moved = [route for task_id, route in self.service.results.items()  # to make room (`_make_room`)
+                 if task_id != goal.task.id and task_id in before and before[task_id] is not route]
         if not job.result.success:  # the latched topics keep what they had; the result and the log say why
             self._push_pipes()  # pipes moved for it and put back
             job.version = self.service.version
