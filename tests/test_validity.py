@@ -99,3 +99,29 @@ def test_two_crossing_pipes_fail_the_pipes_rule_and_name_the_other_pipe(environm
     assert verdict.closest_pipe == "free" and verdict.closest_pipe_clearance == pytest.approx(-19.0, abs=0.6)
     # a pipe's own registered centreline never counts against it
     assert check_route(environment, free, route_curve(free)).valid
+
+
+def test_meshes_far_from_a_route_change_no_figure_of_its_verdict(default_scene_path):
+    """check_route measures only the meshes that can matter; its verdict must equal the brute-force
+    libigl distance to every mesh of the default engine (real STL files through trimesh)."""
+    from slpr_env_server.scene import load_scene
+    from slpr_planner.exact_check import mesh_signed_distance
+
+    environment = EngineEnvironment.from_scene(load_scene(default_scene_path))
+    gaps = {r.target: float(r.gap) for r in environment.scene.rules if r.kind == "repulsive"}
+    assert "obstacles" in gaps and len(environment.obstacle_meshes()) > 5
+    for task in environment.scene.tasks:
+        curve = route_curve(task)  # the port stubs joined straight: near some meshes, through others
+        verdict = check_route(environment, task, curve)
+        points = curve.evaluate(curve.arc_length_parameters(np.linspace(0.0, curve.length(), 400)))
+        radius = task.diameter / 2
+        exact = {f"obstacle {key}": float((mesh_signed_distance(points, mesh.vertices, mesh.faces) - radius).min())
+                 for key, mesh in environment.obstacle_meshes().items()}
+        exact["layout boundary"] = float((environment.layout.boundary_clearance(points) - radius).min())
+        nearest = min(exact, key=exact.get)
+        assert verdict.nearest == nearest
+        assert verdict.min_clearance == pytest.approx(exact[nearest], abs=0.5)  # 400 samples against 1 mm ones
+        broken = {v.detail for v in verdict.violations if v.rule == "clearance"}
+        far = {key for key, value in exact.items() if key != "layout boundary" and value > gaps["obstacles"] + 0.5}
+        near = {key for key, value in exact.items() if key != "layout boundary" and value < gaps["obstacles"] - 0.5}
+        assert near <= broken and not broken & far

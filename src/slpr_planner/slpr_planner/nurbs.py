@@ -10,6 +10,7 @@ turns it into the clamped, port-tangent route.
 """
 from __future__ import annotations
 
+from functools import cached_property
 from math import comb
 
 import numpy as np
@@ -19,6 +20,9 @@ from scipy.interpolate import BSpline
 # the smooth cubic spans of a route (checked against a dense polyline in tests).
 _GAUSS_NODES, _GAUSS_WEIGHTS = np.polynomial.legendre.leggauss(16)
 _PIECES_PER_SPAN = 4
+# Within one interval of the dense arc-length grid (1/64 of a span) the speed is nearly constant:
+# 5 nodes are as exact there as 16 (below 1e-12 mm), at a third of the curve evaluations.
+_FINE_NODES, _FINE_WEIGHTS = np.polynomial.legendre.leggauss(5)
 # Parameter samples per knot span used to tabulate arc length and curvature.
 _SAMPLES_PER_SPAN = 64
 
@@ -46,7 +50,11 @@ def clamped_uniform_knots(n_points: int, degree: int = 3) -> np.ndarray:
 
 
 class NurbsCurve:
-    """A NURBS curve of any degree; millimetres, parameter u on [knots[p], knots[n]]."""
+    """A NURBS curve of any degree; millimetres, parameter u on [knots[p], knots[n]].
+
+    The curve is evaluated from the spline built once in __init__, so it is a value: its length
+    and arc-length table are computed once and kept (the exact check asks for them three times).
+    """
 
     def __init__(self, degree: int, knots, control_points, weights) -> None:
         self.degree = int(degree)
@@ -134,6 +142,15 @@ class NurbsCurve:
 
     def length(self, u_start: float | None = None, u_end: float | None = None) -> float:
         """Arc length in mm between two parameters (default: the whole curve)."""
+        if u_start is None and u_end is None:
+            return self._total_length
+        return self._length_between(u_start, u_end)
+
+    @cached_property
+    def _total_length(self) -> float:
+        return self._length_between(None, None)
+
+    def _length_between(self, u_start: float | None, u_end: float | None) -> float:
         d0, d1 = self.domain
         a = d0 if u_start is None else max(float(u_start), d0)
         b = d1 if u_end is None else min(float(u_end), d1)
@@ -152,8 +169,7 @@ class NurbsCurve:
         Tabulates s(u) by quadrature on a dense grid, interpolates, then polishes with two
         Newton steps (ds/du = |C'(u)|), so equal-s samples are equal to ~1e-9 mm.
         """
-        u_grid = self._dense_parameters()
-        s_grid = np.concatenate([[0.0], np.cumsum(self._piece_lengths(u_grid))])
+        u_grid, s_grid = self._arc_table
         s = np.clip(np.atleast_1d(np.asarray(s, dtype=float)), 0.0, s_grid[-1])
         u = np.interp(s, s_grid, u_grid)
         for _ in range(2):
@@ -163,13 +179,19 @@ class NurbsCurve:
             u = self._clip(u - (arc - s) / np.maximum(speed, 1e-12))
         return u
 
+    @cached_property
+    def _arc_table(self) -> tuple[np.ndarray, np.ndarray]:
+        """(u, s(u)) on the dense grid that `arc_length_parameters` interpolates."""
+        u_grid = self._dense_parameters()
+        return u_grid, np.concatenate([[0.0], np.cumsum(self._piece_lengths(u_grid))])
+
     def _segment_lengths(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Arc length from a_k to b_k for each k (both within one dense-grid interval)."""
         half = (b - a)[:, None] / 2
         mid = (a + b)[:, None] / 2
-        nodes = (mid + half * _GAUSS_NODES[None, :]).ravel()
+        nodes = (mid + half * _FINE_NODES[None, :]).ravel()
         speed = np.linalg.norm(self.derivative(nodes), axis=1).reshape(len(half), -1)
-        return (speed * _GAUSS_WEIGHTS[None, :] * half).sum(axis=1)
+        return (speed * _FINE_WEIGHTS[None, :] * half).sum(axis=1)
 
     def sample_by_arc_length(self, step_mm: float = 5.0) -> np.ndarray:
         """Points at equal arc-length spacing <= step_mm, both ends included, shape (K, 3).

@@ -173,16 +173,38 @@ def _selected(target: str, surfaces: dict[str, np.ndarray], pipes: dict[str, np.
 
 
 def _surface_clearances(environment, samples: _Samples) -> dict[str, np.ndarray]:
-    """Pipe-wall clearance (N,) mm to each obstacle mesh and to each boundary surface."""
+    """Pipe-wall clearance (N,) mm to each obstacle mesh and to each boundary surface.
+
+    Exact for every mesh that can matter; a mesh whose bounding box is farther from every sample
+    than both the largest declared gap and the nearest surface measured gets that lower bound
+    instead (a route passes near two or three of the scene's meshes: the libigl signed distance
+    of the others was 40% of a judgement). Outside its box a point is outside the mesh, and the
+    box is nearer than the mesh, so no rule broken and no nearest surface changes."""
     zrt = to_cylindrical(samples.points)
     distances = BoundaryDistances(environment.layout, zrt[:, 0], zrt[:, 1])
     out = {"casing": distances.casing - samples.radius, "nacelle": distances.nacelle - samples.radius,
            "layout": distances.layout - samples.radius}
     out["layout boundary"] = out["layout"]
-    for obstacle_id, mesh in environment.obstacle_meshes().items():
-        out[f"obstacle {obstacle_id}"] = (
-            mesh_signed_distance(samples.points, mesh.vertices, mesh.faces) - samples.radius)
+    largest_gap = max([float(r.gap) for r in environment.scene.rules if r.kind == "repulsive"] + [0.0])
+    nearest = float(out["layout"].min())
+    meshes = environment.obstacle_meshes()
+    bounds = {obstacle_id: _box_distance(samples.points, mesh.bounds) - samples.radius
+              for obstacle_id, mesh in meshes.items()}
+    for obstacle_id in sorted(meshes, key=lambda key: bounds[key]):
+        key = f"obstacle {obstacle_id}"
+        if bounds[obstacle_id] > max(largest_gap, nearest) + GAP_TOLERANCE_MM:
+            out[key] = np.full(len(samples.points), bounds[obstacle_id])
+            continue
+        mesh = meshes[obstacle_id]
+        out[key] = mesh_signed_distance(samples.points, mesh.vertices, mesh.faces) - samples.radius
+        nearest = min(nearest, float(out[key].min()))
     return out
+
+
+def _box_distance(points: np.ndarray, box: np.ndarray) -> float:
+    """The smallest distance (mm) from points (N, 3) to the axis-aligned box [[lo], [hi]]."""
+    outside = np.maximum(np.maximum(box[0] - points, points - box[1]), 0.0)
+    return float(np.sqrt((outside ** 2).sum(axis=1)).min())
 
 
 def _pipe_clearances(environment, task, samples: _Samples) -> dict[str, np.ndarray]:
