@@ -3,6 +3,9 @@ model for another engine, and routing tasks it never saw (issue 12)."""
 from __future__ import annotations
 
 import json
+import shutil
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -15,9 +18,11 @@ from slpr_planner.planners import get_planner, run_planner
 from slpr_planner.planners.slpr import SHAPE_TRIES
 from slpr_planner.polish import polish_route
 from slpr_planner.rl.agent import CheckpointError
-from slpr_planner.rl.batched_env import RoutingTask
+from slpr_planner.rl.batched_env import ACTION_SIZE, STATE_SIZE, RoutingTask
 from slpr_planner.rl.engine_routing import load_policy
 from slpr_planner.rl.engine_model import ENGINE_FILE, TABLES_DIR, EngineModel
+from slpr_planner.rl.policy import POLICY_FILE, GaussianPolicy
+from slpr_planner.rl.ppo import Actor
 from slpr_planner.rl.pretrain import PretrainConfig, pretrain
 from slpr_planner.rl.rollout_search import rollout_search
 from slpr_planner.rl.task_sampler import TaskSampler
@@ -107,9 +112,9 @@ def test_a_rollout_that_broke_the_table_is_polished_into_a_valid_route(small_mod
     environment, model, directory = small_model
     task = environment.scene.task("around-block")
     policy = load_policy(directory)
-    search = rollout_search(policy.actor, environment.table(task.diameter), environment.layout,
+    search = rollout_search(policy.model.policy, environment.table(task.diameter), environment.layout,
                             [RoutingTask.for_environment(environment, task)], 256, policy.config,
-                            model.checkpoint.scales, torch.Generator().manual_seed(0), 0.8)
+                            model.scales, np.random.default_rng(0), 0.8)
     arrivals = search.arrivals[0]
     keys = [(a.violations, not a.bendable, a.length_mm) for a in arrivals]
     assert keys == sorted(keys)
@@ -130,12 +135,47 @@ def test_a_ladder_of_spreads_widens_only_the_later_rollouts(small_model):
     policy = load_policy(directory)
 
     def search(*spread, rollouts=64):
-        return rollout_search(policy.actor, environment.table(task.diameter), environment.layout,
+        return rollout_search(policy.model.policy, environment.table(task.diameter), environment.layout,
                               [RoutingTask.for_environment(environment, task)], rollouts, policy.config,
-                              model.checkpoint.scales, torch.Generator().manual_seed(3), *spread)
+                              model.scales, np.random.default_rng(3), *spread)
 
     one, ladder = search(0.5), search(0.5, 0.5)
     assert [(a.length_mm, a.violations) for a in one.arrivals[0]] == \
         [(a.length_mm, a.violations) for a in ladder.arrivals[0]]
     narrow, wide = search(0.3, rollouts=128).clean_rate[0], search(0.3, 3.0, rollouts=128).clean_rate[0]
     assert wide < narrow  # the wide rollouts wander off: fewer of them arrive clean
+
+
+def test_the_numpy_policy_is_the_actor_and_an_older_model_without_it_still_loads(small_model, tmp_path):
+    """policy.npz holds the actor the checkpoint's tensors hold: the same mean actions and spread;
+    a model directory saved before it existed gets its policy from model.pt."""
+    environment, model, directory = small_model
+    actor = Actor(STATE_SIZE, ACTION_SIZE, model.config.ppo)
+    actor.load_state_dict(model.checkpoint.ppo_state["actor"])
+    obs = np.random.default_rng(0).normal(size=(64, STATE_SIZE))
+    with torch.no_grad():
+        expected = actor.mean(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+    saved = EngineModel.load(directory).policy
+    assert np.allclose(saved.mean(obs), expected, atol=1e-5)
+    assert np.allclose(saved.std, actor.log_std.exp().detach().numpy(), atol=1e-6)
+    older = tmp_path / "older"
+    shutil.copytree(directory, older)
+    (older / POLICY_FILE).unlink()
+    assert GaussianPolicy.load(older) is None
+    assert np.allclose(EngineModel.load(older).policy.mean(obs), expected, atol=1e-5)
+
+
+def test_routing_with_the_engine_model_imports_no_torch(small_model, tmp_path):
+    """`slpr route --engine-model` searches with the numpy actor; torch stays out of the process
+    (1.1 s of start-up), and the task dir gets no copy of the engine checkpoint."""
+    _, _, directory = small_model
+    out = tmp_path / "route.json"
+    code = ("import sys\nfrom slpr_planner.cli import main\ntry:\n    main(sys.argv[1:])\n"
+            "except SystemExit as stop:\n    assert not stop.code, stop.code\n"
+            "print('torch' in sys.modules, file=sys.stderr)")
+    result = subprocess.run([sys.executable, "-c", code, "route", "--scene", str(SMALL), "--task", "free-short",
+                             "--method", "slpr", "--engine-model", str(directory), "--out", str(out)],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stderr.strip().splitlines()[-1] == "False", result.stderr
+    assert json.loads(out.read_text())["success"]

@@ -63,7 +63,7 @@ def test_a_change_is_fine_tuned_in_the_background_into_a_new_version(small_model
     chosen = checks[policy.model.chosen]
     assert checks[0]["episodes"] == 0 and checks[-1]["episodes"] > 0  # it did train
     assert chosen["solved"] == max(check["solved"] for check in checks)
-    assert policy.model.checkpoint.episodes == EngineModel.load(small_model).checkpoint.episodes + chosen["episodes"]
+    assert policy.model.episodes == EngineModel.load(small_model).episodes + chosen["episodes"]
     assert (small_model / ENGINE_FILE).stat().st_mtime_ns == base_stamp  # the user's model is never written
 
     tuner.on_change(small_environment())  # back to the original obstacles: the user's model at once

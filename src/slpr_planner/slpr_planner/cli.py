@@ -301,7 +301,7 @@ def cmd_pretrain(args) -> int:
     best = model.heldout[model.chosen]
     print(f"engine model of '{environment.scene.name}' (pipe diameters "
           f"{', '.join(f'{d:g}' for d in diameters)} mm) written to {args.out}: "
-          f"{model.checkpoint.episodes} episodes, held-out random tasks solved "
+          f"{model.episodes} episodes, held-out random tasks solved "
           f"{best['solved']:.0%} (check at {best['time_s']:.0f} s, the best of "
           f"{len(model.heldout)}), {model.pretrain['wall_s']:.0f} s")
     return 0

@@ -33,6 +33,7 @@ import threading
 import time
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import trimesh
@@ -43,8 +44,9 @@ from slpr_env_server.table_cache import default_directory
 from slpr_planner.mirror import EnvironmentMirror
 from slpr_planner.rl.agent import CheckpointError
 from slpr_planner.rl.engine_model import ENGINE_FILE, TABLES_DIR, EngineModel, obstacles_sha256
-from slpr_planner.rl.pretrain import PretrainConfig, pretrain
-from slpr_planner.rl.task_sampler import TaskDistribution
+
+if TYPE_CHECKING:
+    from slpr_planner.rl.pretrain import PretrainConfig
 
 TUNED_SUFFIX = ".tuned"  # <model>.tuned/: the planner's fine-tuned versions of <model>
 JOB_FILE = "job.json"
@@ -119,6 +121,9 @@ def snapshot_environment(job: TuneJob) -> EngineEnvironment:
 def finetune_settings(model: EngineModel, budget_s: float) -> PretrainConfig:
     """The model's own pretraining settings (task distribution, pools, held-out check) with the
     fine-tune's budget and a held-out check half-way and at the end."""
+    from slpr_planner.rl.pretrain import PretrainConfig  # torch: in the fine-tune's process only
+    from slpr_planner.rl.task_sampler import TaskDistribution
+
     stored = dict(model.pretrain.get("settings", {}))
     known = {f.name for f in fields(PretrainConfig)}
     distribution = {k: v for k, v in dict(stored.pop("distribution", {})).items()
@@ -137,6 +142,8 @@ def run_job(job: TuneJob) -> Path:
     def progress(_) -> None:
         if os.getppid() != parent:
             raise SystemExit("the planner that started this fine-tune exited")
+
+    from slpr_planner.rl.pretrain import pretrain
 
     environment = snapshot_environment(job)
     init = EngineModel.load(job.init_from)

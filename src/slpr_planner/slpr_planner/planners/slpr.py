@@ -132,9 +132,10 @@ class SlprPlanner:
                                      report, cancel_checker)
                 route = self._finish(result, task, environment, cancel_checker)
         self.last_result = result
-        if self.save_model is not None and route.success:
+        if self.save_model is not None and route.success and result.checkpoint is not None:
             # Only a model that produced a valid route replaces what is there: a failed or
             # cancelled fine-tune must not overwrite the model the next fine-tune starts from.
+            # A search with the engine model trained nothing for the task: nothing to save.
             result.checkpoint.save(self.save_model)
         route.metrics.time_s = time.perf_counter() - started
         return route

@@ -11,6 +11,10 @@ route was 30-60% longer than the best clean route seen in training, hence the tr
 Fine-tuning on a design change (Section 5.4) is ``train_route(..., init_from=checkpoint)`` on the
 changed environment: actor, critic and optimizer state continue from the checkpoint, with the
 checkpoint's state scales; ``episodes=0`` applies the old policy as is ("SLPR (old)").
+
+Torch is imported where a network is trained or a checkpoint's tensors are read or written, not
+with this module: a search with an engine model uses its results and candidates without torch
+(``policy``).
 """
 from __future__ import annotations
 
@@ -23,7 +27,6 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
-import torch
 
 from slpr_planner.evaluation import judged_route
 from slpr_planner.error_codes import PlanningCancelled
@@ -31,7 +34,6 @@ from slpr_planner.ports import STUB_POINTS, route_curve
 from slpr_planner.rl.batched_env import (ACTION_SIZE, STATE_SIZE, BatchedRoutingEnv, RoutingTask,
                                          StateScales)
 from slpr_planner.rl.config import AgentConfig, config_from_dict
-from slpr_planner.rl.ppo import PPO, Trainer
 from slpr_planner.route import Route
 
 CHECKPOINT_FILE = "model.pt"
@@ -134,6 +136,8 @@ class Checkpoint:
 
     def save(self, directory: str | Path) -> Path:
         """Write model.pt (tensors) and model.json (readable metadata) into directory."""
+        import torch
+
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
         torch.save({"ppo": self.ppo_state, "metadata": self.metadata()}, directory / CHECKPOINT_FILE)
@@ -152,18 +156,50 @@ class Checkpoint:
         if not path.is_file():
             raise CheckpointError(f"{directory}: no {CHECKPOINT_FILE} here; pass a directory "
                                   f"written by --save-model")
+        import torch
+
         try:
             data = torch.load(path, weights_only=False)
-            meta = data["metadata"]
-            config = config_from_dict(meta["config"], f"{path}: config")
-            if (meta["state_size"], meta["action_size"]) != (STATE_SIZE, ACTION_SIZE):
-                raise CheckpointError(f"{path}: model has state/action sizes "
-                                      f"{meta['state_size']}/{meta['action_size']}, this version "
-                                      f"uses {STATE_SIZE}/{ACTION_SIZE}; retrain it")
-            return cls(data["ppo"], StateScales(**meta["scales"]), meta["scene"], meta["task"],
-                       int(meta["table_version"]), config, int(meta["seed"]), int(meta["episodes"]))
-        except (KeyError, TypeError, RuntimeError, EOFError) as error:
+        except (RuntimeError, EOFError) as error:
             raise CheckpointError(f"{path}: not a readable SLPR model ({error})") from error
+        meta = checkpoint_metadata(data, path)
+        return cls(data["ppo"], meta.scales, meta.scene, meta.task, meta.table_version, meta.config,
+                   meta.seed, meta.episodes)
+
+
+@dataclass(frozen=True)
+class CheckpointMetadata:
+    """A checkpoint's readable part (model.json): what a search with it needs besides the actor."""
+
+    scales: StateScales
+    scene: str
+    task: str
+    table_version: int
+    config: AgentConfig
+    seed: int
+    episodes: int
+
+
+def checkpoint_metadata(source: dict | str | Path, path: str | Path | None = None) -> CheckpointMetadata:
+    """The metadata of a checkpoint: from a directory's model.json (no torch), or from the dict a
+    model.pt holds (path: the file, for messages). CheckpointError when it cannot be used."""
+    if not isinstance(source, dict):
+        path = Path(source) / METADATA_FILE
+        try:
+            source = {"metadata": json.loads(path.read_text())}
+        except (OSError, ValueError) as error:
+            raise CheckpointError(f"{path}: not a readable SLPR model ({error})") from error
+    try:
+        meta = source["metadata"]
+        config = config_from_dict(meta["config"], f"{path}: config")
+        if (meta["state_size"], meta["action_size"]) != (STATE_SIZE, ACTION_SIZE):
+            raise CheckpointError(f"{path}: model has state/action sizes "
+                                  f"{meta['state_size']}/{meta['action_size']}, this version "
+                                  f"uses {STATE_SIZE}/{ACTION_SIZE}; retrain it")
+        return CheckpointMetadata(StateScales(**meta["scales"]), meta["scene"], meta["task"],
+                                  int(meta["table_version"]), config, int(meta["seed"]), int(meta["episodes"]))
+    except (KeyError, TypeError) as error:
+        raise CheckpointError(f"{path}: not a readable SLPR model ({error})") from error
 
 
 @dataclass
@@ -188,7 +224,7 @@ class TrainResult:
     chosen_free: tuple[np.ndarray, np.ndarray] | None
     candidates: list[Candidate]   # the tracked clean training routes, shortest first
     curve: TrainingCurve
-    checkpoint: Checkpoint
+    checkpoint: Checkpoint | None  # None for a search with an engine model: nothing was trained
     episodes: int
     steps: int
     train_time_s: float
@@ -293,6 +329,10 @@ def train_route(
     spread pretraining narrowed, must explore this task's detours again). Raises
     PlanningCancelled when cancel_checker() turns true during training.
     """
+    import torch
+
+    from slpr_planner.rl.ppo import PPO, Trainer
+
     torch.set_num_threads(config.ppo.torch_threads)
     target = config.episodes if episodes is None else int(episodes)
     if isinstance(init_from, (str, Path)):

@@ -1,7 +1,8 @@
 """An engine-level model: one goal-conditioned policy for every pipe of an engine, and its identity.
 
 A model directory holds the policy (``model.pt`` / ``model.json``, an `agent.Checkpoint` whose
-task is ``ENGINE_TASK``), ``engine.json`` (what it was pretrained on and how well it did on
+task is ``ENGINE_TASK``; ``policy.npz``, its actor as numpy arrays, so that routing with the model
+loads no torch: `policy`), ``engine.json`` (what it was pretrained on and how well it did on
 held-out random tasks) and ``tables/`` (the scene's potential tables, so a new process does not
 rebuild them). The model is bound to its engine: the scene name, the layout space, the rules and
 the table cell size must match exactly, or the model is refused with a message that says what
@@ -17,7 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
-from slpr_planner.rl.agent import Checkpoint, CheckpointError
+from slpr_planner.rl.agent import Checkpoint, CheckpointError, checkpoint_metadata
+from slpr_planner.rl.batched_env import StateScales
+from slpr_planner.rl.config import AgentConfig
+from slpr_planner.rl.policy import GaussianPolicy
 
 ENGINE_FILE = "engine.json"
 TABLES_DIR = "tables"
@@ -59,10 +63,14 @@ class EngineModel:
 
     heldout: the held-out evaluations during pretraining, each {"time_s", "episodes",
     "solved": fraction of held-out random tasks with a clean arrival among the rollouts}; the
-    saved policy is the best of them (``chosen``), not the last.
+    saved policy is the best of them (``chosen``), not the last. A loaded model reads its
+    checkpoint's tensors (torch) only when something trains from it (`checkpoint`).
     """
 
-    checkpoint: Checkpoint
+    policy: GaussianPolicy
+    config: AgentConfig
+    scales: StateScales
+    episodes: int
     signature: dict[str, str]
     obstacles_sha256: str
     environment_version: int
@@ -70,6 +78,23 @@ class EngineModel:
     pretrain: dict = field(default_factory=dict)
     heldout: list[dict] = field(default_factory=list)
     chosen: int = -1
+    source: Path | None = None  # the directory it was loaded from
+    trained: Checkpoint | None = field(default=None, repr=False)  # its checkpoint, once read
+
+    @classmethod
+    def of(cls, checkpoint: Checkpoint, signature: dict[str, str], obstacles: str, environment_version: int,
+           diameters: list[float], pretrain: dict, heldout: list[dict], chosen: int) -> EngineModel:
+        """The model of a pretraining's checkpoint."""
+        return cls(GaussianPolicy.from_actor_state(checkpoint.ppo_state["actor"]), checkpoint.config,
+                   checkpoint.scales, checkpoint.episodes, signature, obstacles, environment_version,
+                   diameters, pretrain, heldout, chosen, trained=checkpoint)
+
+    @property
+    def checkpoint(self) -> Checkpoint:
+        """The full checkpoint (networks and optimizers: what a fine-tune starts from); imports torch."""
+        if self.trained is None:
+            self.trained = Checkpoint.load(self.source)
+        return self.trained
 
     def check_compatible(self, environment, source: str | Path = "the engine model") -> None:
         """Raise CheckpointError naming what differs when the model was pretrained for another
@@ -91,6 +116,7 @@ class EngineModel:
         """Write the model (and, given the environment, its tables) into directory."""
         directory = Path(directory)
         self.checkpoint.save(directory)
+        self.policy.save(directory)
         meta = {"format": FORMAT, "signature": self.signature,
                 "obstacles_sha256": self.obstacles_sha256,
                 "environment_version": self.environment_version, "diameters": self.diameters,
@@ -117,11 +143,16 @@ class EngineModel:
             if meta.get("format") != FORMAT:
                 raise CheckpointError(f"{path}: engine model format {meta.get('format')}, this "
                                       f"version reads {FORMAT}; pretrain it again")
-            checkpoint = Checkpoint.load(directory)
-            return cls(checkpoint, dict(meta["signature"]), str(meta["obstacles_sha256"]),
-                       int(meta["environment_version"]), [float(d) for d in meta["diameters"]],
-                       dict(meta.get("pretrain", {})), list(meta.get("heldout", [])),
-                       int(meta.get("chosen", -1)))
+            checkpoint = None
+            policy = GaussianPolicy.load(directory)
+            if policy is None:  # a model saved before policy.npz: its actor comes from the tensors
+                checkpoint = Checkpoint.load(directory)
+                policy = GaussianPolicy.from_actor_state(checkpoint.ppo_state["actor"])
+            info = checkpoint_metadata(directory)
+            return cls(policy, info.config, info.scales, info.episodes, dict(meta["signature"]),
+                       str(meta["obstacles_sha256"]), int(meta["environment_version"]),
+                       [float(d) for d in meta["diameters"]], dict(meta.get("pretrain", {})),
+                       list(meta.get("heldout", [])), int(meta.get("chosen", -1)), directory, checkpoint)
         except (KeyError, TypeError, ValueError) as error:
             if isinstance(error, CheckpointError):
                 raise
@@ -137,5 +168,5 @@ class EngineModel:
         """What `slpr pretrain` prints and the planner logs."""
         best = self.heldout[self.chosen] if self.heldout and self.chosen >= 0 else {}
         return {"scene": self.signature.get("scene"), "diameters": self.diameters,
-                "episodes": self.checkpoint.episodes, "heldout_solved": best.get("solved"),
+                "episodes": self.episodes, "heldout_solved": best.get("solved"),
                 "pretrain": self.pretrain}

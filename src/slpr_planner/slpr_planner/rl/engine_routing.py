@@ -5,7 +5,8 @@
 same `choose_route` as per-pipe training), and returns a `TrainResult`, so the planner polishes
 and judges it exactly as a trained route. When no rollout gives a valid route,
 ``finetune_route`` trains from the engine policy for a few hundred episodes with its action
-spread reset (issue 12's experiment: that fixed every remaining failure).
+spread reset (issue 12's experiment: that fixed every remaining failure). The search runs the
+model's numpy actor (`policy`): torch is imported only when a fine-tune trains.
 """
 from __future__ import annotations
 
@@ -15,13 +16,11 @@ from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from slpr_planner.rl.agent import (Candidate, TrainingCurve, TrainResult, train_route,
                                    valid_candidates)
-from slpr_planner.rl.batched_env import ACTION_SIZE, STATE_SIZE, RoutingTask
+from slpr_planner.rl.batched_env import RoutingTask
 from slpr_planner.rl.engine_model import ENGINE_FILE, EngineModel
-from slpr_planner.rl.ppo import Actor
 from slpr_planner.rl.rollout_search import rollout_search
 
 
@@ -34,10 +33,7 @@ class EnginePolicy:
 
     def __init__(self, model: EngineModel) -> None:
         self.model = model
-        self.config = model.checkpoint.config
-        self.actor = Actor(STATE_SIZE, ACTION_SIZE, self.config.ppo)
-        self.actor.load_state_dict(model.checkpoint.ppo_state["actor"])
-        self.actor.eval()
+        self.config = model.config
         # the narrowest rollouts' spread floor, as the held-out checks of its pretraining sampled
         self.min_std = float(model.pretrain.get("settings", {}).get("search_min_std", 0.3))
 
@@ -48,12 +44,10 @@ class EnginePolicy:
         mend one that broke the table); ``chosen``: the shortest clean one that passes the exact
         check (None if none did, or without check: a planner that polishes has its gate judge)."""
         started = time.perf_counter()
-        torch.set_num_threads(self.config.ppo.torch_threads)
         routing_task = RoutingTask.for_environment(environment, task)
-        search = rollout_search(self.actor, environment.table(task.diameter), environment.layout,
-                                [routing_task], int(rollouts), self.config,
-                                self.model.checkpoint.scales,
-                                torch.Generator().manual_seed(int(seed)), self.min_std,
+        search = rollout_search(self.model.policy, environment.table(task.diameter), environment.layout,
+                                [routing_task], int(rollouts), self.config, self.model.scales,
+                                np.random.default_rng(int(seed)), self.min_std,
                                 max(self.min_std, SEARCH_MAX_STD))
         arrivals = search.arrivals[0][: self.config.candidates]
         candidates = [Candidate(a.length_mm, a.free_points, a.free_weights, 0) for a in arrivals]
@@ -65,8 +59,7 @@ class EnginePolicy:
         curve = TrainingCurve()
         curve.append(np.zeros(len(arrivals)), np.ones(len(arrivals), bool),
                      [a.clean for a in arrivals], [a.length_mm for a in arrivals])
-        return TrainResult(chosen, None, chosen, chosen_free, candidates, curve,
-                           self.model.checkpoint, 0, search.steps, search_time,
+        return TrainResult(chosen, None, chosen, chosen_free, candidates, curve, None, 0, search.steps, search_time,
                            time.perf_counter() - started)
 
     def finetune_route(self, environment, task, episodes: int, seed: int = 0, progress=None,

@@ -34,6 +34,7 @@ from slpr_planner.rl.batched_env import (ACTION_SIZE, STATE_SIZE, BatchedRouting
 from slpr_planner.rl.config import AgentConfig
 from slpr_planner.rl.engine_model import (ENGINE_TASK, EngineModel, engine_signature,
                                           obstacles_sha256)
+from slpr_planner.rl.policy import GaussianPolicy
 from slpr_planner.rl.ppo import PPO, Trainer
 from slpr_planner.rl.rollout_search import rollout_search
 from slpr_planner.rl.task_sampler import TaskDistribution, TaskSampler
@@ -156,12 +157,12 @@ def pretrain(environment, config: AgentConfig = AgentConfig(),
     if not diameters:
         raise ValueError(f"scene '{environment.scene.name}' has no tasks to take pipe diameters "
                          f"from; pass the diameters to pretrain for")
-    config = engine_config(config, settings) if init_from is None else init_from.checkpoint.config
+    config = engine_config(config, settings) if init_from is None else init_from.config
     started = time.perf_counter()
     rng = np.random.default_rng(seed)
     envs, pools, heldout = [], [], []
     scales = StateScales.for_scene(environment.layout, environment.table(diameters[0]), config.env) \
-        if init_from is None else init_from.checkpoint.scales
+        if init_from is None else init_from.scales
     for diameter in diameters:
         table = environment.table(diameter)
         sampler = TaskSampler(environment, diameter, rng, settings.distribution)
@@ -181,15 +182,16 @@ def pretrain(environment, config: AgentConfig = AgentConfig(),
     if init_from is not None:
         ppo.load_state_dict(init_from.checkpoint.ppo_state)
     engine_env = EngineTaskEnv(envs, pools, rng)
-    generator = torch.Generator().manual_seed(seed + 20_000)
+    search_rng = np.random.default_rng(seed + 20_000)
     episodes, recent = 0, []
     evaluations: list[dict] = []
     best: tuple[float, dict] | None = None
     last_eval = time.perf_counter()
 
     def score() -> float:
-        solved = [rollout_search(ppo.actor, environment.table(d), environment.layout, tasks,
-                                 settings.heldout_rollouts, config, scales, generator,
+        policy = GaussianPolicy.from_actor_state(ppo.actor.state_dict())
+        solved = [rollout_search(policy, environment.table(d), environment.layout, tasks,
+                                 settings.heldout_rollouts, config, scales, search_rng,
                                  settings.search_min_std).solved()
                   for d, tasks in zip(diameters, heldout)]
         return float(np.concatenate(solved).mean())
@@ -232,10 +234,10 @@ def pretrain(environment, config: AgentConfig = AgentConfig(),
     trainer.run(lambda: time.perf_counter() - started >= settings.budget_s, on_step, on_update)
     check()
     state = best[1]
-    before = 0 if init_from is None else init_from.checkpoint.episodes
+    before = 0 if init_from is None else init_from.episodes
     checkpoint = Checkpoint(state["ppo"], scales, environment.scene.name, ENGINE_TASK,
                             int(environment.version), config, seed, before + int(state["episodes"]))
-    return EngineModel(checkpoint, engine_signature(environment), obstacles_sha256(environment),
+    return EngineModel.of(checkpoint, engine_signature(environment), obstacles_sha256(environment),
                        int(environment.version), list(diameters),
                        {"settings": asdict(settings), "wall_s": round(time.perf_counter() - started, 1),
                         "steps": trainer.steps,

@@ -26,9 +26,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from slpr_planner.rl.batched_env import BatchedRoutingEnv, RoutingTask, StateScales
+from slpr_planner.rl.policy import GaussianPolicy
 
 
 @dataclass
@@ -62,11 +62,10 @@ class SearchResult:
         return np.array([any(a.clean for a in task) for task in self.arrivals], dtype=bool)
 
 
-@torch.no_grad()
-def rollout_search(actor, table, layout, tasks: list[RoutingTask], rollouts: int, config,
-                   scales: StateScales, generator: torch.Generator,
+def rollout_search(policy: GaussianPolicy, table, layout, tasks: list[RoutingTask], rollouts: int, config,
+                   scales: StateScales, rng: np.random.Generator,
                    min_std: float = 0.0, max_std: float | None = None) -> SearchResult:
-    """Run `rollouts` stochastic episodes of each task (actor: the PPO Actor; config: the
+    """Run `rollouts` stochastic episodes of each task (policy: the PPO actor's; config: the
     AgentConfig it was trained with) for exactly one episode per slot; the std floor is min_std,
     or runs from min_std to max_std over each task's rollouts; see the module docs."""
     slots = len(tasks) * rollouts
@@ -74,15 +73,14 @@ def rollout_search(actor, table, layout, tasks: list[RoutingTask], rollouts: int
     env.assign(np.arange(slots), [task for task in tasks for _ in range(rollouts)])
     obs = env.reset()
     floors = np.tile(np.linspace(min_std, min_std if max_std is None else max_std, rollouts), len(tasks))
-    std = torch.maximum(actor.log_std.exp()[None, :], torch.as_tensor(floors, dtype=torch.float32)[:, None])
+    std = np.maximum(policy.std[None, :], floors[:, None])
     done = np.zeros(slots, dtype=bool)
     arrivals: list[list[Arrival]] = [[] for _ in tasks]
     clean = np.zeros(len(tasks))
     steps = 0
     for _ in range(config.env.max_steps):
-        mean = actor.mean(torch.as_tensor(obs, dtype=torch.float32))
-        action = mean + std * torch.randn(mean.shape, generator=generator)
-        result = env.step(action.numpy().astype(np.float64))
+        mean = policy.mean(obs)
+        result = env.step(mean + std * rng.standard_normal(mean.shape))
         steps += int((~done).sum())
         ends = result.ends
         first = ~done[ends.env]
