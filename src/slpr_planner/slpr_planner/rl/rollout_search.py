@@ -13,6 +13,11 @@ to 1.2 made 17-19 routes within 3% of per-pipe training and 10-12 shorter than B
 floor of 0.3 made 12-14 and 9 (0.45: 15, 0.6: 16 on seed 0), all 22 valid either way, in the same
 time.
 
+The policy is the actor in numpy (`policy`), on one BLAS thread: OpenBLAS threads its matrix
+products of 256 rollouts, and two planners on 2 cores then spin four threads against each other
+(each plan took 0.8-1.3 s instead of 0.65 s in the two-planner layout), as torch's one thread
+(``ppo.torch_threads``) never did.
+
 Arrivals that broke the table (a few samples inside an accessory's zone) are kept too, after the
 clean ones and fewest violations first (the polish's own objective, 1000 mm a violation sample,
 orders them so): they are the shaping polish's starts when no clean arrival passes the exact
@@ -26,6 +31,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from slpr_planner.rl.batched_env import BatchedRoutingEnv, RoutingTask, StateScales
 from slpr_planner.rl.policy import GaussianPolicy
@@ -68,6 +74,12 @@ def rollout_search(policy: GaussianPolicy, table, layout, tasks: list[RoutingTas
     """Run `rollouts` stochastic episodes of each task (policy: the PPO actor's; config: the
     AgentConfig it was trained with) for exactly one episode per slot; the std floor is min_std,
     or runs from min_std to max_std over each task's rollouts; see the module docs."""
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _search(policy, table, layout, tasks, rollouts, config, scales, rng, min_std, max_std)
+
+
+def _search(policy: GaussianPolicy, table, layout, tasks: list[RoutingTask], rollouts: int, config,
+            scales: StateScales, rng: np.random.Generator, min_std: float, max_std: float | None) -> SearchResult:
     slots = len(tasks) * rollouts
     env = BatchedRoutingEnv(table, layout, tasks[:1], slots, config.env, config.reward, scales, record_misses=True)
     env.assign(np.arange(slots), [task for task in tasks for _ in range(rollouts)])
