@@ -5,6 +5,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import pytest
+import yaml
 from scipy.spatial import cKDTree
 
 from slpr_env_server.environment import EngineEnvironment
@@ -12,7 +13,7 @@ from slpr_env_server.pipes import pipe_id
 from slpr_env_server.scene import ObstacleSpec, load_scene
 from slpr_planner.cli import main
 from slpr_planner.layout import (Conflict, LayoutError, PipePair, PlannerRouter, default_order,
-                                 recheck_layout, route_layout, routing_order)
+                                 recheck_layout, route_layout, routing_order, straight_tasks)
 from slpr_planner.ports import route_curve
 
 PIPE_GAP_MM = 5.0  # the scene's pipe-spacing rule
@@ -90,6 +91,25 @@ def test_an_explicit_order_goes_first_and_decides_who_goes_around(scene):
     assert result.routes["crossing"].metrics.length == pytest.approx(400.0, abs=0.5)
     assert result.routes["axial"].metrics.length > 740.5  # now the first one goes around
     assert wall_gap(result.routes["axial"], result.routes["crossing"]) >= PIPE_GAP_MM
+
+
+def test_a_fresh_layout_routes_the_tasks_with_a_valid_straight_tube_first(repo, tmp_path):
+    """A box on axial's line: crossing and short-stub still have their straight tubes, so they go
+    before axial (the default order's first, the longest) and keep them; axial must go round."""
+    data = yaml.safe_load((repo / "configs" / "scenes" / "test-layout.yaml").read_text())
+    data["obstacles"].append({"id": "on-axial", "box": {"center": [390.0, 0.0, 150.0], "size": [30.0, 30.0, 30.0]}})
+    path = tmp_path / "blocked-axial.yaml"
+    path.write_text(yaml.safe_dump(data))
+    blocked = load_scene(path)
+    environment = EngineEnvironment.from_scene(blocked)
+    assert default_order(blocked.tasks) == ["axial", "crossing", "short-stub"]
+    assert straight_tasks(environment, blocked.tasks) == ["crossing", "short-stub"]
+    result = route_layout(environment, PlannerRouter("bent"))
+    assert result.order == ["crossing", "short-stub", "axial"]
+    assert result.routes["crossing"].metrics.length == pytest.approx(400.0, abs=0.5)
+    assert result.routes["short-stub"].metrics.length == pytest.approx(140.0, abs=0.5)
+    attempts = {verdict.task: verdict.attempts for verdict in result.verdicts}
+    assert attempts["crossing"] == attempts["short-stub"] == 1
 
 
 def test_a_blocking_pipe_is_ripped_up_and_routed_around_the_blocked_one(scene):

@@ -12,7 +12,12 @@ annulus and small, flexible pipes fit around it more easily than the other way r
 crosses much of the annulus: once the space is fragmented by other pipes its detours add up and it
 is the likeliest to be cut off, whereas a short pipe between nearby ports finds a local detour. An
 explicit order puts the listed tasks first, in that order, and the rest after them in the default
-order.
+order. A fresh layout (`straight_tasks`) routes before the default order the tasks whose straight
+tube (the port stubs joined with no free control point) is valid among the obstacles: such a task
+has one shortest route and no freedom, and a pipe laid across its line first forces it into a
+detour or a rip-up (on the default engine pipe-13's 1141 mm route took pipe-9's straight line, and
+the layout ripped it up and routed it again), while a long pipe goes round a straight tube for a
+few millimetres.
 
 Quick tries: a router with one (`Router.quick_try`: the engine model's rollouts and polish without
 the slow fine-tune, training alone and fallback method) plans each task quickly first. When that
@@ -61,7 +66,9 @@ from slpr_env_server.pipes import pipe_id, pipes_gap
 from slpr_env_server.scene import TaskSpec
 from slpr_planner.evaluation import judged_route
 from slpr_planner.planners import accepts, get_planner, run_planner
+from slpr_planner.ports import route_curve
 from slpr_planner.route import Route
+from slpr_planner.validity import check_route
 
 CENTRELINE_STEP_MM = 5.0  # registered centreline spacing: chord error 0.08 mm on a 38 mm bend
 CLEARANCE_STEP_MM = 1.0  # centreline samples for pipe-to-pipe clearances (errs high by < 1 mm)
@@ -223,6 +230,15 @@ def default_order(tasks: Sequence[TaskSpec]) -> list[str]:
     return [task.id for task in sorted(tasks, key=key)]
 
 
+def straight_tasks(environment: EngineEnvironment, tasks: Sequence[TaskSpec]) -> list[str]:
+    """The tasks (ids, in the default order) whose straight tube is valid on environment with no
+    pipe of these tasks registered: routed first by a fresh layout (module docs)."""
+    with environment.lifted([pipe_id(task.id) for task in tasks]):
+        straight = {task.id for task in tasks if check_route(environment, task, route_curve(
+            task, straight_mm=environment.manufacturing(task).port_straight_mm)).valid}
+    return [task_id for task_id in default_order(tasks) if task_id in straight]
+
+
 def routing_order(tasks: Sequence[TaskSpec], order: Sequence[str] | None = None) -> list[str]:
     """The listed task ids first, in the given order, then the others in the default order."""
     known = {task.id for task in tasks}
@@ -268,10 +284,12 @@ def route_layout(environment: EngineEnvironment, router: Router, *,
                  max_rounds: int = DEFAULT_MAX_ROUNDS,
                  progress: ProgressCallback | None = None) -> LayoutResult:
     """Route tasks (default: all of the scene's) as one layout and register each valid route as
-    a pipe in environment. Pipes of these tasks already registered are replaced."""
+    a pipe in environment. Pipes of these tasks already registered are replaced. Order: `order`,
+    then the straight tasks, then the default (module docs)."""
     started = time.perf_counter()
     tasks = list(environment.scene.tasks if tasks is None else tasks)
-    layout = _Layout(environment, router, tasks, routing_order(tasks, order), progress)
+    first = list(dict.fromkeys([*(order or []), *straight_tasks(environment, tasks)]))
+    layout = _Layout(environment, router, tasks, routing_order(tasks, first), progress)
     for task_id in layout.order:  # a fresh layout: no stale pipe of these tasks in the way
         layout.register(task_id, None)
     failed = [task_id for task_id in layout.order if not layout.route(task_id, "layout")]

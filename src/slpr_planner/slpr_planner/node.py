@@ -526,7 +526,7 @@ class PlannerNode(Node):
         whose registration was refused is routed again on the state holding the newcomer."""
         started = time.perf_counter()
         layout = {task.id: task for task in tasks}
-        order = routing_order(tasks, [t for t in self.service.order if t in layout])
+        order = self.service.start_order(tasks)
 
         def take(task_ids: list[str]) -> list[str]:
             response = self._claim(order, take=task_ids)

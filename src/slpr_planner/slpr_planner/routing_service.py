@@ -33,7 +33,8 @@ from slpr_env_server.scene import TaskSpec
 from slpr_planner.error_codes import ErrorCode, PlannerConfigError
 from slpr_planner.evaluation import judged_route
 from slpr_planner.layout import (CENTRELINE_STEP_MM, SHORTER_BY_MM, LayoutProgress, LayoutResult, make_room,
-                                 recheck_layout, route_claimed, route_layout, routing_order)
+                                 recheck_layout, route_claimed, route_layout, routing_order,
+                                 straight_tasks)
 from slpr_planner.mirror import EnvironmentChange, EnvironmentMirror, PipeUpdate
 from slpr_planner.planners import accepts, get_planner, run_planner
 from slpr_planner.reroute_policy import RerouteDecision, ReroutePolicy
@@ -91,6 +92,7 @@ class RoutingService:
         self.finetune_episodes = finetune_episodes
         self.seed = seed
         self.order = list(order or [])  # tasks routed first, in this order; the rest in layout.default_order
+        self.straight: list[str] = []  # then the tasks whose straight tube was valid when their layout began
         self.routes: dict[str, Route] = {}  # the valid route of each task that has one
         self.results: dict[str, Route] = {}  # the last outcome of each task: its valid route, or why it has none
         self.tasks: dict[str, TaskSpec] = {}
@@ -138,9 +140,20 @@ class RoutingService:
         return self.store.task_dir(task_id)
 
     def layout_order(self) -> list[str]:
-        """The known tasks in routing order (`order` first, then layout.default_order)."""
+        """The known tasks in routing order (`order` first, then the straight tasks of the last
+        `start_order`, then layout.default_order)."""
         tasks = list(self.tasks.values())
-        return routing_order(tasks, [t for t in self.order if t in self.tasks])
+        return routing_order(tasks, self._first(self.tasks))
+
+    def start_order(self, tasks: list[TaskSpec]) -> list[str]:
+        """The order a fresh layout of `tasks` is routed in: `order` first, then the tasks whose
+        straight tube is valid on the environment now (layout.straight_tasks), then the default."""
+        self.straight = straight_tasks(self.environment, tasks)
+        return routing_order(tasks, self._first({task.id for task in tasks}))
+
+    def _first(self, known: Collection[str]) -> list[str]:
+        listed = [t for t in self.order if t in known]
+        return listed + [t for t in self.straight if t in known and t not in listed]
 
     def _plan(self, task: TaskSpec, method: str, *, episodes: int | None = None, from_model: Path | None = None,
               save_model: bool = True, progress: Callable | None = None, training_progress: Callable | None = None,
@@ -221,7 +234,7 @@ class RoutingService:
             return failed
         before = dict(self.routes)
         result = make_room(self.environment, self._router(), task, failed, held=held, routes=self.routes,
-                           order=[t for t in self.order if t in held or t == task.id],
+                           order=self._first({*held, task.id}),
                            progress=self._tracked(progress))
         if result is None:
             return failed
@@ -252,9 +265,9 @@ class RoutingService:
         that is still valid keeps it. None when pipes are not registered: each task is routed alone."""
         for task in tasks:
             self.tasks[task.id] = task
-        order = [t for t in self.order if t in {task.id for task in tasks}]
+        order = self.start_order(tasks)
         if not self.register_pipes:
-            for task_id in routing_order(tasks, order):
+            for task_id in order:
                 self._remember(self.tasks[task_id], self._plan_in_layout(self.tasks[task_id]), keep_valid=False)
             return None
         result = route_layout(self.environment, self._router(), tasks=tasks, order=order,
@@ -281,7 +294,7 @@ class RoutingService:
         all_ids = {*held, task.id, *others}
         result = route_claimed(self.environment, self._router(), task, held=held,
                                routes={t: r for t, r in self.results.items() if t in held}, others=others,
-                               take=taken, order=[t for t in self.order if t in all_ids],
+                               take=taken, order=self._first(all_ids),
                                progress=self._tracked(progress))
         for task_id in result.order:
             self._remember(self.tasks[task_id], result.routes[task_id], keep_valid=False)
