@@ -173,9 +173,24 @@ def test_routing_with_the_engine_model_imports_no_torch(small_model, tmp_path):
     code = ("import sys\nfrom slpr_planner.cli import main\ntry:\n    main(sys.argv[1:])\n"
             "except SystemExit as stop:\n    assert not stop.code, stop.code\n"
             "print('torch' in sys.modules, file=sys.stderr)")
-    result = subprocess.run([sys.executable, "-c", code, "route", "--scene", str(SMALL), "--task", "free-short",
-                             "--method", "slpr", "--engine-model", str(directory), "--out", str(out)],
+    result = subprocess.run([sys.executable, "-c", code, "route", "--scene", str(SMALL), "--task", "around-block",
+                             "--method", "slpr", "--engine-model", str(directory), "--param", "fallbacks=false",
+                             "--out", str(out)],
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     assert result.stderr.strip().splitlines()[-1] == "False", result.stderr
-    assert json.loads(out.read_text())["success"]
+    route = json.loads(out.read_text())
+    assert route["success"] and route["metrics"]["control_points"] > 0  # searched, not the straight tube
+
+
+def test_a_task_whose_ports_face_on_a_free_line_gets_the_straight_tube_without_a_search(small_model):
+    """free-short's ports face each other 300 mm apart with nothing between: the engine route is
+    that straight tube, with no free control point and no rollout (the search could miss it)."""
+    environment, _, directory = small_model
+    task = environment.scene.task("free-short")
+    planner = get_planner("slpr", engine_model=str(directory), rollouts=128)
+    route = run_planner(planner, task, environment)
+    assert route.success and route.metrics.control_points == 0
+    assert route.metrics.length == pytest.approx(300.0, abs=0.01)
+    assert planner.last_result is None  # nothing was searched
+    assert check_route(environment, task, route.curve).valid

@@ -16,9 +16,14 @@ only when none is valid, a fine-tune of ``finetune_episodes`` from the engine po
 that finds nothing valid either, the pipe trained alone as without an engine model. With
 ``fallbacks=False`` the search and its polish are all (a layout's quick try: a task that other
 pipes block is found by its probe and ripped up in about a second, not after the slow fallbacks).
+The port stubs joined with no free control point (the `straight` tube) are judged first: valid and
+as long as the port distance (facing ports on a free line), they are the shortest route there is
+and no search runs; valid otherwise, they are kept when the search's route is not shorter
+(measured on the default engine: 3 of 9 searches of a 323 mm straight pipe came out 620-809 mm).
 """
 from __future__ import annotations
 
+import math
 import time
 from pathlib import Path
 
@@ -27,6 +32,11 @@ from slpr_planner.planners.base import (NoValidRouteFound, PlanningCancelled,
 from slpr_planner.route import Route
 
 SHAPE_TRIES = 3  # ranked starts polished at most while none comes out valid (the first valid one is taken)
+ON_LINE_MM = 0.01  # a valid straight tube this close to the port distance is the shortest route there is
+
+
+def _port_distance(task) -> float:
+    return math.dist(task.start.point, task.target.point)
 
 
 class SlprPlanner:
@@ -111,9 +121,16 @@ class SlprPlanner:
             route = self._finish(result, task, environment, cancel_checker)
         else:
             engine = self.engine_policy(environment)
+            straight = self._straight(task, environment)
+            if straight.success and straight.metrics.length <= _port_distance(task) + ON_LINE_MM:
+                straight.metrics.time_s = time.perf_counter() - started
+                return straight  # the ports face each other on a free line: no route is shorter
             result = engine.search_route(environment, task, self.rollouts, self.seed,
                                          check=not self.config.polish.enabled)
             route = self._finish(result, task, environment, cancel_checker, required=False)
+            if straight.success and (route is None or not route.success
+                                     or straight.metrics.length < route.metrics.length):
+                route = straight
             if route is None and not self.fallbacks:
                 raise NoValidRouteFound(f"none of {self.rollouts} rollouts of the engine policy reached the "
                                         f"target (fallbacks off)")
@@ -180,6 +197,14 @@ class SlprPlanner:
             raise NoValidRouteFound(f"no clean training route of {task.id} passed the rules "
                                     f"(polishing is off)")
         return route
+
+    def _straight(self, task, environment) -> Route:
+        """The port stubs joined with no free control point (the `straight` method's tube), judged."""
+        from slpr_planner.evaluation import judged_route
+        from slpr_planner.ports import route_curve
+
+        curve = route_curve(task, straight_mm=environment.manufacturing(task).port_straight_mm)
+        return judged_route(environment, task, curve, self.name, free_control_points=0)
 
     @staticmethod
     def _starts(result) -> list[tuple]:
