@@ -28,9 +28,18 @@ def test_a_goal_blocked_by_an_own_pipe_moves_it_and_every_route_stays_valid():
     service = RoutingService(EngineEnvironment.from_scene(scene), method="bent")
     axial = _routed(service, scene.task("axial"))
     assert axial.success and axial.metrics.length == pytest.approx(740.0, abs=0.5)  # straight along the engine
-    steps = []
-    route = service.route(scene.task("short-stub"), layout_progress=steps.append)
+    steps, sent = [], []
+
+    def step(report):  # as the node does: before each plan, what the mirror holds goes to the env_server
+        steps.append(report)
+        if report.route is None:
+            sent.append((report.task, report.stage, [(u.operation, u.pipe_id) for u in service.pipe_updates()]))
+
+    route = service.route(scene.task("short-stub"), layout_progress=step)
     assert route.success, route.message
+    # the goal's pipe reaches the env_server before axial is re-routed round it (else the state that
+    # answers drops it from the mirror, and axial is re-routed through it)
+    assert ("ADD", pipe_id("short-stub")) in next(updates for task, stage, updates in sent if stage == "re-route")
     assert route.metrics.length == pytest.approx(140.0, abs=0.5)  # its straight line, where axial was
     moved = service.routes["axial"]
     assert moved is not axial and moved.success and moved.metrics.length > 740.5  # around it now

@@ -93,6 +93,7 @@ class RoutingService:
         self.seed = seed
         self.order = list(order or [])  # tasks routed first, in this order; the rest in layout.default_order
         self.straight: list[str] = []  # then the tasks whose straight tube was valid when their layout began
+        self.room_for: set[str] = set()  # goals that pipes were moved for and that are not known tasks
         self.routes: dict[str, Route] = {}  # the valid route of each task that has one
         self.results: dict[str, Route] = {}  # the last outcome of each task: its valid route, or why it has none
         self.tasks: dict[str, TaskSpec] = {}
@@ -124,8 +125,12 @@ class RoutingService:
         return self.mirror.sync(obstacles, version, pipes)
 
     def pipe_updates(self) -> list[PipeUpdate]:
-        """What the env_server must apply to hold the known tasks' pipes as the mirror does."""
-        return self.mirror.pipe_updates(self.tasks)
+        """What the env_server must apply to hold the known tasks' pipes as the mirror does, and
+        the pipe of a goal that pipes are moved for (`_make_room`): sent before the moved pipes are
+        re-routed round it, or the env_server's next state drops it from the mirror and they are
+        re-routed through it (the default engine's pipe-11 was then refused, 8.4 mm into pipe-3).
+        A pipe sent for a goal that failed is removed again."""
+        return self.mirror.pipe_updates([*self.tasks, *(self.room_for - set(self.tasks))])
 
     def hold_pipe(self, task_id: str) -> None:
         """Make the mirror hold task_id's valid route as its pipe (or no pipe when it has none)."""
@@ -233,6 +238,7 @@ class RoutingService:
                 or not _broken_against(failed, held):
             return failed
         before = dict(self.routes)
+        self.room_for.add(task.id)  # its pipe goes to the env_server with the moved ones (pipe_updates)
         result = make_room(self.environment, self._router(), task, failed, held=held, routes=self.routes,
                            order=self._first({*held, task.id}),
                            progress=self._tracked(progress))
