@@ -91,3 +91,40 @@ def test_when_moving_the_pipes_cannot_route_them_all_every_route_stays_as_it_was
     assert (service.environment.pipe(pipe_id("axial")).centerline == centreline).all()
     assert "crossing" not in service.routes and service.store.load("crossing") is None
     assert service.store.load("axial").metrics.length == pytest.approx(axial.metrics.length)
+
+
+@pytest.fixture(scope="module")
+def layout_model(tmp_path_factory):
+    """A small engine model of test-layout.yaml (20 s of pretraining)."""
+    from slpr_planner.rl.pretrain import PretrainConfig, pretrain
+
+    environment = EngineEnvironment.from_scene(load_scene(SCENES / "test-layout.yaml"))
+    settings = PretrainConfig(budget_s=20.0, pool_per_diameter=300, heldout_per_diameter=8, heldout_rollouts=16,
+                              eval_every_s=8.0)
+    return pretrain(environment, settings=settings, seed=0).save(tmp_path_factory.mktemp("layout-model"), environment)
+
+
+def test_with_an_engine_model_a_blocked_goal_moves_the_pipe_by_the_search_alone(layout_model):
+    """Through the engine model's search: short-stub's port straight runs beside axial, axial is
+    moved round it by the search alone (no fine-tune, no training) and grows by less than the
+    early move's bound (the same outcome as the last-resort move here: the port check refuses the
+    goal before any search, so both take the same steps; test_layout checks the quick-only rule)."""
+    from slpr_planner.routing_service import EARLY_ROOM_MAX_ADDED
+
+    scene = load_scene(SCENES / "test-layout.yaml")
+    service = RoutingService(EngineEnvironment.from_scene(scene), method="slpr",
+                             method_options={"slpr": {"engine_model": str(layout_model)}})
+    axial = _routed(service, scene.task("axial"))
+    assert axial.success and axial.metrics.length == pytest.approx(740.0, abs=0.5)
+    steps, messages = [], []
+    route = service.route(scene.task("short-stub"), layout_progress=steps.append,
+                          progress=lambda message, fraction: messages.append(message))
+    assert route.success and route.metrics.length == pytest.approx(140.0, abs=0.5), route.message
+    assert [(s.task, s.stage) for s in steps if s.route is not None] == [
+        ("short-stub", "probe"), ("short-stub", "rip-up"), ("axial", "re-route")]
+    assert not [m for m in messages if "fine-tun" in m or "training" in m]  # the slow chain never ran
+    moved = service.routes["axial"]
+    assert 740.5 < moved.metrics.length <= (1.0 + EARLY_ROOM_MAX_ADDED) * axial.metrics.length
+    service.hold_pipe("short-stub")
+    with service.environment.lifted([pipe_id("axial")]):
+        assert check_route(service.environment, scene.task("axial"), moved.curve).valid

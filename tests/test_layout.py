@@ -13,7 +13,7 @@ from slpr_env_server.pipes import pipe_id
 from slpr_env_server.scene import ObstacleSpec, load_scene
 from slpr_planner.cli import main
 from slpr_planner.layout import (Conflict, LayoutError, PipePair, PlannerRouter, default_order,
-                                 recheck_layout, route_layout, routing_order, straight_tasks)
+                                 make_room, recheck_layout, route_layout, routing_order, straight_tasks)
 from slpr_planner.ports import route_curve
 
 PIPE_GAP_MM = 5.0  # the scene's pipe-spacing rule
@@ -265,3 +265,20 @@ def test_cli_exits_1_on_a_conflict_and_2_on_a_bad_order(repo, tmp_path, capsys):
     assert main(["layout", "--scene", scene, "--out", str(tmp_path / "b"),
                  "--order", "nope"]) == 2
     assert "no task 'nope'" in capsys.readouterr().err
+
+
+def test_making_room_with_quick_plans_only_never_plans_in_full(scene):
+    """A goal's early move (make_room quick_only): axial, ripped up for short-stub, gets only its
+    quick try (the straight line, which short-stub now blocks), so it fails and nothing is kept;
+    allowed to plan in full, it goes round short-stub (bent) and the move succeeds."""
+    axial, stub = tasks_of(scene, "axial", "short-stub")
+    outcomes = {}
+    for quick_only in (True, False):
+        environment = EngineEnvironment.from_scene(scene)
+        placed = route_layout(environment, PlannerRouter("bent"), tasks=[axial])
+        failed = PlannerRouter("straight")(stub, environment)
+        assert not failed.success
+        result = make_room(environment, StraightThenBent(), stub, failed, held={"axial": axial},
+                           routes=placed.routes, quick_only=quick_only)
+        outcomes[quick_only] = (result.routes["short-stub"].success, result.routes["axial"].success)
+    assert outcomes == {True: (True, False), False: (True, True)}

@@ -318,15 +318,17 @@ def route_claimed(environment: EngineEnvironment, router: Router, task: TaskSpec
 
 def make_room(environment: EngineEnvironment, router: Router, task: TaskSpec, failed: Route, *,
               held: Mapping[str, TaskSpec], routes: Mapping[str, Route], order: Sequence[str] | None = None,
-              max_rounds: int = DEFAULT_MAX_ROUNDS, progress: ProgressCallback | None = None
-              ) -> LayoutResult | None:
+              max_rounds: int = DEFAULT_MAX_ROUNDS, progress: ProgressCallback | None = None,
+              quick_only: bool = False) -> LayoutResult | None:
     """A task planned on its own (a goal) found no valid route (`failed`): when pipes of the `held`
     tasks (their `routes` registered) block it, rip them up and re-route them around it, as a
     layout does for its tasks. None when none of them blocks it (no valid probe, or the probe
-    clashes with no held pipe): moving them cannot help. The result covers the tasks planned."""
+    clashes with no held pipe): moving them cannot help. The result covers the tasks planned.
+    quick_only: every plan a quick try (a router's), none in full (a first, cheap attempt)."""
     started = time.perf_counter()
     mine = [*held.values(), task]
     layout = _Layout(environment, router, mine, routing_order(mine, order), progress)
+    layout.in_full = not quick_only
     layout.routes = {task_id: route for task_id, route in routes.items() if task_id in layout.tasks}
     layout.routes[task.id] = failed
     if not layout._blockers(task.id):
@@ -381,6 +383,7 @@ class _Layout:
         self.moved: dict[str, np.ndarray] = {}  # first centreline (mm) of each pipe moved or removed
         self.quick_only: set[str] = set()  # failed a quick try with pipes in the way; not planned in full since
         self.judged: dict[str, Route] = {}  # valid routes `recheck` need not judge again (recheck_layout's)
+        self.in_full = True  # whether a task may be planned in full when its quick try fails
         self.gap = pipe_gap(environment)
 
     # ----- steps ------------------------------------------------------------------------------
@@ -392,7 +395,7 @@ class _Layout:
         `plan_in_full`). Nothing blocks it: the probe's route when it holds, else a full plan.
         Obstacles alone block it: it fails."""
         own = [pipe_id(task_id)]
-        quick = quick and self.router.quick_try
+        quick = (quick or not self.in_full) and self.router.quick_try
         self.quick_only.discard(task_id)
         if self._settle(task_id, self._plan(task_id, stage, own, quick=quick)) or not quick:
             return self.routes[task_id].success
@@ -401,12 +404,13 @@ class _Layout:
         if self._blockers(task_id):
             self.quick_only.add(task_id)
             return False
-        return self._adopt_probe(task_id) or self._settle(task_id, self._plan(task_id, stage, own))
+        return self._adopt_probe(task_id) or self._settle(task_id, self._plan(task_id, stage, own,
+                                                                              quick=not self.in_full))
 
     def route_in_full(self, task_id: str) -> bool:
         """Plan task_id in full when its last plan was a quick try that pipes blocked: the slow chain
         may find a way around them (a ripped-up pipe's re-route, or a task rip-up could not help)."""
-        return task_id in self.quick_only and self.route(task_id, "full", quick=False)
+        return self.in_full and task_id in self.quick_only and self.route(task_id, "full", quick=False)
 
     def plan_in_full(self) -> None:
         """`route_in_full` each task rip-up left blocked (its blockers not movable, or out of rounds)."""
@@ -520,7 +524,7 @@ class _Layout:
         if task_id not in self.probes:
             lifted = self.environment.pipe_ids()
             probe = self._plan(task_id, "probe", lifted, quick=True)
-            if not probe.success and self.router.quick_try:
+            if not probe.success and self.router.quick_try and self.in_full:
                 probe = self._plan(task_id, "probe", lifted)
             self.probes[task_id] = probe
         return self.probes[task_id]

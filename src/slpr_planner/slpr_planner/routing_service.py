@@ -41,6 +41,7 @@ from slpr_planner.reroute_policy import RerouteDecision, ReroutePolicy
 from slpr_planner.route import Route
 from slpr_planner.route_store import RouteStore
 
+EARLY_ROOM_MAX_ADDED = 0.15  # an early move for a goal is kept when the moved pipes grow by at most this share
 KEPT_STAGES = ("layout", "rip-up", "re-route", "recheck", "full")  # layout steps whose valid route becomes the task's
 _BROKEN_AGAINST = re.compile(r"\((pipe:[^)\s]+)\)")  # "pipe-spacing (pipe:pipe-3) broken by ..."
 
@@ -199,13 +200,24 @@ class RoutingService:
 
         When all of that finds no valid route and this planner's own pipes block the task, they
         are moved (`_make_room`: the layout's rip-up, reported step by step to layout_progress).
-        Only as the last resort: a moved pipe can come out much longer (moving pipes after the
-        quick try instead made pipe-11 of the default engine 1975 mm, not 1295, for a 548 mm pipe).
+        With an engine model the quick plan comes first, and when own pipes block it they are moved
+        at once with quick plans, kept only when they grow by at most EARLY_ROOM_MAX_ADDED in all:
+        a moved pipe can come out much longer (pipe-11 of the default engine 1975 mm, not 1295, for
+        a 548 mm pipe), and such a move waits for the slow chain, as the last resort.
 
         progress(message, fraction) as for every planner; training_progress(TrainingProgress)
         after each training update (methods that take it: the action feedback).
         """
         method = method or self.method
+        if self._moves_early(task, method):
+            route = self._plan(task, method, quick=True, progress=progress, cancel_checker=cancel_checker,
+                               budget_s=budget_s)
+            if not route.success and not cancel_checker():
+                route = self._make_room(task, route, layout_progress, max_added=EARLY_ROOM_MAX_ADDED)
+            if route.success:
+                self.methods[task.id] = method
+                self._remember(task, route, keep_valid=True)
+                return route
         fine_tune = not fresh_start and self._can_fine_tune(task.id, method)
         started = time.perf_counter()
         route = self._plan(task, method, episodes=(episodes or self.finetune_episodes) if fine_tune else episodes,
@@ -226,13 +238,22 @@ class RoutingService:
             self._remember(task, route, keep_valid=True)
         return route
 
+    def _moves_early(self, task: TaskSpec, method: str) -> bool:
+        """Whether a goal tries its quick plan first and, when own pipes block it, moves them at
+        once (`_make_room` with max_added): with an engine model, whose quick plan is its search
+        (about 0.6 s), so a goal that the early move cannot route pays little for the try."""
+        return (method == self.method and self.move_pipes_for_goals and self.register_pipes
+                and task.id not in self.routes and bool(self.method_options.get(method, {}).get("engine_model")))
+
     def _make_room(self, task: TaskSpec, failed: Route,
-                   progress: Callable[[LayoutProgress], None] | None) -> Route:
+                   progress: Callable[[LayoutProgress], None] | None, max_added: float | None = None) -> Route:
         """A goal's task (holding no valid route) whose failure names a rule broken against a pipe
         of this planner's other tasks (a second search is spent only where pipes are in the way):
         when they block it, rip them up and re-route them around it (layout.make_room). Kept only
         when the task and every moved task come out valid; otherwise each moved task takes its old
-        route back and the goal stays `failed` (pipes are not moved for nothing, nor lose a route)."""
+        route back and the goal stays `failed` (pipes are not moved for nothing, nor lose a route).
+        max_added: the early move (`_moves_early`): quick plans only, and kept only when the moved
+        pipes together come out at most this share longer than they were."""
         held = {task_id: self.tasks[task_id] for task_id in self.routes if task_id != task.id}
         if not (self.move_pipes_for_goals and self.register_pipes) or task.id in self.routes \
                 or not _broken_against(failed, held):
@@ -241,11 +262,15 @@ class RoutingService:
         self.room_for.add(task.id)  # its pipe goes to the env_server with the moved ones (pipe_updates)
         result = make_room(self.environment, self._router(), task, failed, held=held, routes=self.routes,
                            order=self._first({*held, task.id}),
-                           progress=self._tracked(progress))
+                           progress=self._tracked(progress), quick_only=max_added is not None)
         if result is None:
             return failed
         moved = [task_id for task_id in result.order if task_id != task.id]
-        if all(result.routes[task_id].success for task_id in [task.id, *moved]):
+        valid = all(result.routes[task_id].success for task_id in [task.id, *moved])
+        if valid and max_added is not None:
+            old = sum(before[task_id].metrics.length for task_id in moved)
+            valid = sum(result.routes[task_id].metrics.length for task_id in moved) <= (1.0 + max_added) * old
+        if valid:
             for task_id in moved:
                 self._remember(self.tasks[task_id], result.routes[task_id], keep_valid=False)
             return result.routes[task.id]
