@@ -255,8 +255,11 @@ class RoutingService:
         max_added: the early move (`_moves_early`): quick plans only, and kept only when the moved
         pipes together come out at most this share longer than they were."""
         held = {task_id: self.tasks[task_id] for task_id in self.routes if task_id != task.id}
+        # The early move's probe is one quick plan, so it asks the probe itself whether pipes block
+        # (a failure may name only the rule its best attempt broke: pipe-11's a bend radius); the
+        # last resort's probe may be a full plan, spent only where the failure names a pipe.
         if not (self.move_pipes_for_goals and self.register_pipes) or task.id in self.routes \
-                or not _broken_against(failed, held):
+                or (max_added is None and not _broken_against(failed, held)):
             return failed
         before = dict(self.routes)
         self.room_for.add(task.id)  # its pipe goes to the env_server with the moved ones (pipe_updates)
