@@ -13,7 +13,8 @@ planner:
     episodes: 0             # training episodes for a new route; 0 = configs/slpr.yaml's
     finetune_episodes: 100  # after a change (Section 5.4)
     goal_budget_s: 0.0      # wall-clock limit of one RoutePipe goal's plan (then TIMED_OUT); 0 = none
-    move_pipes_for_goals: true  # a goal blocked by this planner's pipes moves them when nothing else routes it
+    move_pipes_for_goals: true  # a goal blocked by this planner's pipes moves them (with an engine model at once
+                                # when they grow <= 15%, else when nothing else routes it)
     # With slpr.engine_model (below): after a change of the engine's obstacles, fine-tune the engine
     # policy for this many seconds in a background process (a float: 60.0, not 60) while routes go on
     # with the current model; the result goes to <engine_model>.tuned/v<version>-<digest>/ (the

@@ -127,9 +127,10 @@ class PlannerNode(Node):
         self.layout_queue = p("layout_queue", False, "take the start tasks one at a time from the env_server's "
                                                      "layout queue, so that several planners route one layout")
         serve_goals = p("serve_goals", True, f"serve {ACTION_ROUTE} (one planner of several serves it)")
-        move_pipes = p("move_pipes_for_goals", True, "a goal that finds no valid route otherwise moves this "
-                                                   "planner's pipes that block it (rip-up; a moved pipe can "
-                                                   "come out much longer); false = it fails")
+        move_pipes = p("move_pipes_for_goals", True, "a goal that this planner's pipes block moves them (rip-up; "
+                                                   "with an engine model at once when they grow by at most 15%, "
+                                                   "else when nothing else routes it, and a moved pipe can come "
+                                                   "out much longer); false = it fails")
         engine_finetune_s = p("engine_finetune_s", 60.0, "with slpr.engine_model: seconds of background "
                                                          "fine-tuning of the engine policy after a change of "
                                                          "its obstacles (routes use the current model "

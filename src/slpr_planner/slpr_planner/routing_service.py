@@ -88,7 +88,7 @@ class RoutingService:
         self.method_options = dict(method_options or {})  # method -> its settings (ROS `<method>.<option>`)
         # tried when a task's own method finds no valid route; the route then names it as its method
         self.fallback_method = fallback_method or None
-        self.move_pipes_for_goals = move_pipes_for_goals  # a blocked goal's last resort (`_make_room`)
+        self.move_pipes_for_goals = move_pipes_for_goals  # a blocked goal's early move and last resort (`_make_room`)
         self.episodes = episodes
         self.finetune_episodes = finetune_episodes
         self.seed = seed
