@@ -194,3 +194,18 @@ def test_a_task_whose_ports_face_on_a_free_line_gets_the_straight_tube_without_a
     assert route.metrics.length == pytest.approx(300.0, abs=0.01)
     assert planner.last_result is None  # nothing was searched
     assert check_route(environment, task, route.curve).valid
+
+
+def test_a_search_with_too_few_clean_arrivals_runs_more_batches(small_model):
+    """Fewer clean arrivals than min_clean: another batch of rollouts, SEARCH_MAX_BATCHES at most,
+    the arrivals of all batches ranked together."""
+    from slpr_planner.rl.engine_routing import SEARCH_MAX_BATCHES
+
+    environment, _, directory = small_model
+    task = environment.scene.task("around-block")
+    policy = load_policy(directory)
+    one = policy.search_route(environment, task, 64, seed=5, check=False, min_clean=0)
+    every = policy.search_route(environment, task, 64, seed=5, check=False, min_clean=10 ** 6)
+    assert every.steps > (SEARCH_MAX_BATCHES - 0.5) * one.steps
+    assert 0 < len(every.candidates) <= policy.config.candidates
+    assert len(every.curve) >= len(one.curve)  # the candidates come from all batches' arrivals

@@ -1,7 +1,7 @@
 """Routing one task with an engine model: best-of-K rollouts, then a short fine-tune if needed.
 
 ``search_route`` runs K stochastic rollouts of the pretrained policy on the task at once
-(``rollout_search``), checks the table-clean arrivals shortest first with the exact check (the
+(``rollout_search``; another K while fewer than SEARCH_MIN_CLEAN arrived clean), checks the table-clean arrivals shortest first with the exact check (the
 same `choose_route` as per-pipe training), and returns a `TrainResult`, so the planner polishes
 and judges it exactly as a trained route. When no rollout gives a valid route,
 ``finetune_route`` trains from the engine policy for a few hundred episodes with its action
@@ -21,11 +21,18 @@ from slpr_planner.rl.agent import (Candidate, TrainingCurve, TrainResult, train_
                                    valid_candidates)
 from slpr_planner.rl.batched_env import RoutingTask
 from slpr_planner.rl.engine_model import ENGINE_FILE, EngineModel
-from slpr_planner.rl.rollout_search import rollout_search
+from slpr_planner.rl.rollout_search import arrival_rank, rollout_search
 
 
 FINETUNE_PATIENCE = 300  # episodes; a fine-tune starts from a policy that already routes nearby
 SEARCH_MAX_STD = 1.2  # the widest rollouts' spread floor (rollout_search: the ladder, measured)
+# Fewer clean arrivals than this after a batch of rollouts: another batch, SEARCH_MAX_BATCHES in all.
+# On the default engine's 22 new tasks (seeds 0-2) this made 20, 21, 18 routes within 3% of per-pipe
+# training instead of 16, 20, 19 (mean length ratio 1.008, 0.995, 1.019 instead of 1.044, 1.000,
+# 1.030), median planning time the same (0.63-0.66 s), p95 1.14-1.18 s instead of 0.65 s; 8 clean
+# arrivals and 4 batches gave 20, 21, 21 but a median of up to 0.88 s.
+SEARCH_MIN_CLEAN = 4
+SEARCH_MAX_BATCHES = 3
 
 
 class EnginePolicy:
@@ -38,18 +45,27 @@ class EnginePolicy:
         self.min_std = float(model.pretrain.get("settings", {}).get("search_min_std", 0.3))
 
     def search_route(self, environment, task, rollouts: int, seed: int = 0,
-                     check: bool = True) -> TrainResult:
-        """K = rollouts samples of the policy on task; ``candidates``: the arrivals, for the
-        planner to rank and polish (another way round may polish shorter; the shaping polish may
-        mend one that broke the table); ``chosen``: the shortest clean one that passes the exact
-        check (None if none did, or without check: a planner that polishes has its gate judge)."""
+                     check: bool = True, min_clean: int = SEARCH_MIN_CLEAN) -> TrainResult:
+        """K = rollouts samples of the policy on task, another K while fewer than min_clean of
+        them arrived clean (SEARCH_MAX_BATCHES batches at most: a task where 1-3 of 256 arrive
+        clean finds its short way round on one seed and not on the next); ``candidates``: the
+        arrivals, for the planner to rank and polish (another way round may polish shorter; the
+        shaping polish may mend one that broke the table); ``chosen``: the shortest clean one that
+        passes the exact check (None if none did, or without check: a planner that polishes has its
+        gate judge)."""
         started = time.perf_counter()
         routing_task = RoutingTask.for_environment(environment, task)
-        search = rollout_search(self.model.policy, environment.table(task.diameter), environment.layout,
-                                [routing_task], int(rollouts), self.config, self.model.scales,
-                                np.random.default_rng(int(seed)), self.min_std,
-                                max(self.min_std, SEARCH_MAX_STD))
-        arrivals = search.arrivals[0][: self.config.candidates]
+        rng = np.random.default_rng(int(seed))
+        found, steps = [], 0
+        for _ in range(SEARCH_MAX_BATCHES):
+            search = rollout_search(self.model.policy, environment.table(task.diameter), environment.layout,
+                                    [routing_task], int(rollouts), self.config, self.model.scales, rng,
+                                    self.min_std, max(self.min_std, SEARCH_MAX_STD))
+            found += search.arrivals[0]
+            steps += search.steps
+            if sum(a.clean for a in found) >= min_clean:
+                break
+        arrivals = sorted(found, key=arrival_rank)[: self.config.candidates]
         candidates = [Candidate(a.length_mm, a.free_points, a.free_weights, 0) for a in arrivals]
         search_time = time.perf_counter() - started
         started = time.perf_counter()
@@ -59,7 +75,7 @@ class EnginePolicy:
         curve = TrainingCurve()
         curve.append(np.zeros(len(arrivals)), np.ones(len(arrivals), bool),
                      [a.clean for a in arrivals], [a.length_mm for a in arrivals])
-        return TrainResult(chosen, None, chosen, chosen_free, candidates, curve, None, 0, search.steps, search_time,
+        return TrainResult(chosen, None, chosen, chosen_free, candidates, curve, None, 0, steps, search_time,
                            time.perf_counter() - started)
 
     def finetune_route(self, environment, task, episodes: int, seed: int = 0, progress=None,

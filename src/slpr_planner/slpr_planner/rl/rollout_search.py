@@ -110,5 +110,10 @@ def _search(policy: GaussianPolicy, table, layout, tasks: list[RoutingTask], rol
         ended = result.terminated | result.truncated
         obs = env.reset(ended) if ended.any() else result.obs
     for task_arrivals in arrivals:
-        task_arrivals.sort(key=lambda a: (a.violations, not a.bendable, a.length_mm))
+        task_arrivals.sort(key=arrival_rank)
     return SearchResult(arrivals, clean / rollouts, steps)
+
+
+def arrival_rank(arrival: Arrival) -> tuple[int, bool, float]:
+    """How arrivals are ordered: fewest table violations, then bendable, then shortest."""
+    return arrival.violations, not arrival.bendable, arrival.length_mm
