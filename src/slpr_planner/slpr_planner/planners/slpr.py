@@ -12,8 +12,9 @@ With ``engine_model`` (a directory written by `slpr pretrain`, ``rl.engine_model
 trained per pipe unless it must be: ``rollouts`` samples of the engine policy, the most promising
 of their arrivals polished (``polish.rank_starts``; the ``polish_routes`` first, the shortest valid
 result kept; ``rl.engine_routing``);
-only when none is valid, a fine-tune of ``finetune_episodes`` from the engine policy, and when
-that finds nothing valid either, the pipe trained alone as without an engine model. With
+only when none is valid, a search of WIDER_SEARCH times the rollouts on other samples, then a
+fine-tune of ``finetune_episodes`` from the engine policy, and when that finds nothing valid
+either, the pipe trained alone as without an engine model. With
 ``fallbacks=False`` the search and its polish are all (a layout's quick try: a task that other
 pipes block is found by its probe and ripped up in about a second, not after the slow fallbacks).
 The port stubs joined with no free control point (the `straight` tube) are judged first: valid and
@@ -33,6 +34,7 @@ from slpr_planner.route import Route
 
 SHAPE_TRIES = 3  # ranked starts polished at most while none comes out valid (the first valid one is taken)
 ON_LINE_MM = 0.01  # a valid straight tube this close to the port distance is the shortest route there is
+WIDER_SEARCH = 4  # the first fallback of an engine search that found nothing valid: this many times the rollouts
 
 
 def _port_distance(task) -> float:
@@ -125,8 +127,10 @@ class SlprPlanner:
             if straight.success and straight.metrics.length <= _port_distance(task) + ON_LINE_MM:
                 straight.metrics.time_s = time.perf_counter() - started
                 return straight  # the ports face each other on a free line: no route is shorter
+            # a valid straight tube is already a route to beat: no more batches for too few clean arrivals
             result = engine.search_route(environment, task, self.rollouts, self.seed,
-                                         check=not self.config.polish.enabled)
+                                         check=not self.config.polish.enabled,
+                                         **({"min_clean": 0} if straight.success else {}))
             route = self._finish(result, task, environment, cancel_checker, required=False)
             if straight.success and (route is None or not route.success
                                      or straight.metrics.length < route.metrics.length):
@@ -135,8 +139,15 @@ class SlprPlanner:
                 raise NoValidRouteFound(f"none of {self.rollouts} rollouts of the engine policy reached the "
                                         f"target (fallbacks off)")
             if self.fallbacks and (route is None or not route.success):
+                # first fallback: a wider search on other samples (about a second), then the fine-tune
                 if progress is not None:
-                    progress(f"no valid route among {self.rollouts} rollouts: fine-tuning the "
+                    progress(f"no valid route among the first rollouts: {WIDER_SEARCH * self.rollouts} more", 0.0)
+                result = engine.search_route(environment, task, WIDER_SEARCH * self.rollouts, self.seed + 1,
+                                             check=not self.config.polish.enabled, min_clean=0)
+                route = self._finish(result, task, environment, cancel_checker, required=False) or route
+            if self.fallbacks and (route is None or not route.success):
+                if progress is not None:
+                    progress(f"no valid route among the rollouts: fine-tuning the "
                              f"engine policy for {self.finetune_episodes} episodes", 0.0)
                 result = engine.finetune_route(environment, task, self.finetune_episodes,
                                                self.seed, report, cancel_checker)

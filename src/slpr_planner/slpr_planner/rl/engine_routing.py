@@ -26,13 +26,15 @@ from slpr_planner.rl.rollout_search import arrival_rank, rollout_search
 
 FINETUNE_PATIENCE = 300  # episodes; a fine-tune starts from a policy that already routes nearby
 SEARCH_MAX_STD = 1.2  # the widest rollouts' spread floor (rollout_search: the ladder, measured)
-# Fewer clean arrivals than this after a batch of rollouts: another batch, SEARCH_MAX_BATCHES in all.
-# On the default engine's 22 new tasks (seeds 0-2) this made 20, 21, 18 routes within 3% of per-pipe
-# training instead of 16, 20, 19 (mean length ratio 1.008, 0.995, 1.019 instead of 1.044, 1.000,
-# 1.030), median planning time the same (0.63-0.66 s), p95 1.14-1.18 s instead of 0.65 s; 8 clean
-# arrivals and 4 batches gave 20, 21, 21 but a median of up to 0.88 s.
-SEARCH_MIN_CLEAN = 4
-SEARCH_MAX_BATCHES = 3
+# Fewer clean arrivals than this after a batch of rollouts: another batch, SEARCH_MAX_BATCHES in all
+# (the planner asks for none when the straight tube is valid: it already has a route to beat).
+# Measured on the default engine's 22 new tasks, each alone, seeds 0-2 (within 3% of per-pipe
+# training; median planning time): one batch 16, 20, 19, 0.63 s; up to 3 batches for fewer than 4
+# clean 20, 21, 18, 0.63-0.66 s, but through the service, where the registered pipes make clean
+# arrivals rarer, a goal's median rose to 1.11 s (0.94-1.02 s with 2 batches); up to 2 batches for
+# fewer than 2 clean 17, 21, 18, 0.63 s, and 0.88 s a goal through the service.
+SEARCH_MIN_CLEAN = 2
+SEARCH_MAX_BATCHES = 2
 
 
 class EnginePolicy:
