@@ -22,7 +22,7 @@ import csv
 import heapq
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Callable
 
@@ -121,11 +121,11 @@ def _moving_mean(flags: list[bool], window: int = 100) -> np.ndarray:
 
 
 @dataclass
-class Checkpoint:
-    """A trained model: PPO state (actor, critic, optimizers, generator), the state scales, and
-    where it came from (scene name, task id, table version, config, seed, episodes trained)."""
+class CheckpointMetadata:
+    """A checkpoint's readable part (model.json): the state scales and where it came from (scene
+    name, task id, table version, config, seed, episodes trained); a search needs no more besides
+    the actor."""
 
-    ppo_state: dict
     scales: StateScales
     scene: str
     task: str
@@ -133,6 +133,19 @@ class Checkpoint:
     config: AgentConfig
     seed: int
     episodes: int
+
+    def metadata(self) -> dict:
+        return {"scene": self.scene, "task": self.task, "table_version": self.table_version,
+                "seed": self.seed, "episodes": self.episodes, "scales": asdict(self.scales),
+                "config": self.config.to_dict(), "state_size": STATE_SIZE,
+                "action_size": ACTION_SIZE}
+
+
+@dataclass
+class Checkpoint(CheckpointMetadata):
+    """A trained model: its metadata and the PPO state (actor, critic, optimizers, generator)."""
+
+    ppo_state: dict = field(default_factory=dict)
 
     def save(self, directory: str | Path) -> Path:
         """Write model.pt (tensors) and model.json (readable metadata) into directory."""
@@ -143,12 +156,6 @@ class Checkpoint:
         torch.save({"ppo": self.ppo_state, "metadata": self.metadata()}, directory / CHECKPOINT_FILE)
         (directory / METADATA_FILE).write_text(json.dumps(self.metadata(), indent=2) + "\n")
         return directory
-
-    def metadata(self) -> dict:
-        return {"scene": self.scene, "task": self.task, "table_version": self.table_version,
-                "seed": self.seed, "episodes": self.episodes, "scales": asdict(self.scales),
-                "config": self.config.to_dict(), "state_size": STATE_SIZE,
-                "action_size": ACTION_SIZE}
 
     @classmethod
     def load(cls, directory: str | Path) -> "Checkpoint":
@@ -163,21 +170,7 @@ class Checkpoint:
         except (RuntimeError, EOFError) as error:
             raise CheckpointError(f"{path}: not a readable SLPR model ({error})") from error
         meta = checkpoint_metadata(data, path)
-        return cls(data["ppo"], meta.scales, meta.scene, meta.task, meta.table_version, meta.config,
-                   meta.seed, meta.episodes)
-
-
-@dataclass(frozen=True)
-class CheckpointMetadata:
-    """A checkpoint's readable part (model.json): what a search with it needs besides the actor."""
-
-    scales: StateScales
-    scene: str
-    task: str
-    table_version: int
-    config: AgentConfig
-    seed: int
-    episodes: int
+        return cls(**{f.name: getattr(meta, f.name) for f in fields(meta)}, ppo_state=data["ppo"])
 
 
 def checkpoint_metadata(source: dict | str | Path, path: str | Path | None = None) -> CheckpointMetadata:
@@ -374,8 +367,8 @@ def train_route(
     verify_time = time.perf_counter() - started
 
     trained = (init_from.episodes if init_from is not None else 0) + len(curve)
-    checkpoint = Checkpoint(ppo.state_dict(), env.scales, environment.scene.name, task.id,
-                            int(table.version), config, seed, trained)
+    checkpoint = Checkpoint(env.scales, environment.scene.name, task.id, int(table.version), config, seed,
+                            trained, ppo_state=ppo.state_dict())
     return TrainResult(best_clean, final, chosen, chosen_free, tracker.shortest_first(), curve,
                        checkpoint, len(curve),
                        trainer.steps, train_time, verify_time)

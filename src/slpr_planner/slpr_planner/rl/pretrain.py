@@ -235,8 +235,8 @@ def pretrain(environment, config: AgentConfig = AgentConfig(),
     check()
     state = best[1]
     before = 0 if init_from is None else init_from.episodes
-    checkpoint = Checkpoint(state["ppo"], scales, environment.scene.name, ENGINE_TASK,
-                            int(environment.version), config, seed, before + int(state["episodes"]))
+    checkpoint = Checkpoint(scales, environment.scene.name, ENGINE_TASK, int(environment.version), config, seed,
+                            before + int(state["episodes"]), ppo_state=state["ppo"])
     return EngineModel.of(checkpoint, engine_signature(environment), obstacles_sha256(environment),
                        int(environment.version), list(diameters),
                        {"settings": asdict(settings), "wall_s": round(time.perf_counter() - started, 1),
