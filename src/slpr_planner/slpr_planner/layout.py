@@ -66,7 +66,7 @@ from slpr_env_server.pipes import pipe_id, pipes_gap
 from slpr_env_server.scene import TaskSpec
 from slpr_planner.evaluation import judged_route
 from slpr_planner.planners import accepts, get_planner, run_planner
-from slpr_planner.ports import route_curve
+from slpr_planner.ports import straight_tube
 from slpr_planner.route import Route
 from slpr_planner.validity import check_route
 
@@ -234,8 +234,7 @@ def straight_tasks(environment: EngineEnvironment, tasks: Sequence[TaskSpec]) ->
     """The tasks (ids, in the default order) whose straight tube is valid on environment with no
     pipe of these tasks registered: routed first by a fresh layout (module docs)."""
     with environment.lifted([pipe_id(task.id) for task in tasks]):
-        straight = {task.id for task in tasks if check_route(environment, task, route_curve(
-            task, straight_mm=environment.manufacturing(task).port_straight_mm)).valid}
+        straight = {task.id for task in tasks if check_route(environment, task, straight_tube(task, environment)).valid}
     return [task_id for task_id in default_order(tasks) if task_id in straight]
 
 

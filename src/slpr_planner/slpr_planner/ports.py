@@ -63,3 +63,9 @@ def route_curve(task, free_points=None, free_weights=None, degree: int = 3,
     for point, weight in zip(free.reshape(-1, 3), weights):
         route.append(point, weight)
     return route.close(end)
+
+
+def straight_tube(task, environment) -> NurbsCurve:
+    """The port stubs joined with no free control point, with the scene's port straight: the
+    `straight` method's route, a straight line when the ports face each other."""
+    return route_curve(task, straight_mm=environment.manufacturing(task).port_straight_mm)

@@ -212,10 +212,9 @@ class SlprPlanner:
     def _straight(self, task, environment) -> Route:
         """The port stubs joined with no free control point (the `straight` method's tube), judged."""
         from slpr_planner.evaluation import judged_route
-        from slpr_planner.ports import route_curve
+        from slpr_planner.ports import straight_tube
 
-        curve = route_curve(task, straight_mm=environment.manufacturing(task).port_straight_mm)
-        return judged_route(environment, task, curve, self.name, free_control_points=0)
+        return judged_route(environment, task, straight_tube(task, environment), self.name, free_control_points=0)
 
     @staticmethod
     def _starts(result) -> list[tuple]:

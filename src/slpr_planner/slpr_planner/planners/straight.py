@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from slpr_planner.evaluation import judged_route
 from slpr_planner.planners.base import register_planner
-from slpr_planner.ports import route_curve
+from slpr_planner.ports import straight_tube
 from slpr_planner.route import Route
 
 
@@ -19,7 +19,7 @@ class StraightPlanner:
 
     def create_plan(self, task, environment, *, cancel_checker=lambda: False,
                     progress=None) -> Route:
-        route = judged_route(environment, task, route_curve(task, straight_mm=environment.manufacturing(task).port_straight_mm), self.name)
+        route = judged_route(environment, task, straight_tube(task, environment), self.name)
         if not route.success:
             route.message = f"the straight port-tangent route is not valid: {route.message}"
         return route
