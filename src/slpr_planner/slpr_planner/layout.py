@@ -287,7 +287,9 @@ def route_layout(environment: EngineEnvironment, router: Router, *,
     then the straight tasks, then the default (module docs)."""
     started = time.perf_counter()
     tasks = list(environment.scene.tasks if tasks is None else tasks)
-    first = list(dict.fromkeys([*(order or []), *straight_tasks(environment, tasks)]))
+    listed = list(order or [])  # the service's start order lists every task: nothing left to judge
+    with environment.lifted([pipe_id(task.id) for task in tasks]):  # none of this layout's pipes in the way
+        first = listed + straight_tasks(environment, [task for task in tasks if task.id not in listed])
     layout = _Layout(environment, router, tasks, routing_order(tasks, first), progress)
     for task_id in layout.order:  # a fresh layout: no stale pipe of these tasks in the way
         layout.register(task_id, None)
