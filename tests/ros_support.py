@@ -20,7 +20,7 @@ from shape_msgs.msg import SolidPrimitive
 from slpr_msgs.action import RoutePipe
 from slpr_msgs.msg import EnvironmentEvent, Obstacle, ObstacleUpdate, PipeRoute, PipeTask
 
-from slpr_planner.messages import task_to_msg
+from slpr_planner.messages import route_recency, task_to_msg
 
 PEERS = Path(__file__).resolve().parent / "peers"
 SMALL_SCENE = Path(__file__).resolve().parents[1] / "configs" / "scenes" / "test-small.yaml"
@@ -156,8 +156,8 @@ class Graph:
         return [e for e in self.events if not any(i.startswith("pipe:") for i in e.changed_ids)]
 
     def latest(self, task_id: str) -> PipeRoute | None:
-        mine = [r for r in self.routes if r.task_id == task_id]
-        return mine[-1] if mine else None
+        """The task's newest route (by route_recency, not by arrival)."""
+        return max((r for r in self.routes if r.task_id == task_id), key=route_recency, default=None)
 
     def route_via_action(self, task, timeout_s: float = 120.0, method: str = "slpr", episodes: int = EPISODES,
                          fresh_start: bool = False):

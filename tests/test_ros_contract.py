@@ -134,3 +134,28 @@ def test_ament_index_finds_node_executables_like_ros2_run(package, executable):
     assert os.path.isfile(os.path.join(get_package_share_directory(package), "package.xml"))
     with open(os.path.realpath(path)) as script:
         assert f"{package}.node" in script.read()
+
+
+def test_a_late_subscriber_keeps_each_tasks_newest_route_whatever_the_arrival_order():
+    """A subscriber that joins after two planners published receives each planner's latched history
+    one publisher after the other: planner B's old route of a task can arrive after planner A's new
+    one (CI: a two-planner layout never settled in the test's eyes). The newest is by environment
+    version, then stamp."""
+    from slpr_msgs.msg import PipeRoute
+
+    from slpr_planner.demo import DemoClient
+
+    def route(version: int, sec: int, method: str) -> PipeRoute:
+        msg = PipeRoute(task_id="axial", method=method, environment_version=version)
+        msg.header.stamp.sec = sec
+        return msg
+
+    client = DemoClient()
+    try:
+        for msg in (route(5, 20, "taken-over"), route(4, 19, "re-route"), route(0, 10, "first")):
+            client._on_route(msg)
+        assert client.routes["axial"].method == "taken-over"
+        client._on_route(route(5, 21, "republished"))  # the same version, published later
+        assert client.routes["axial"].method == "republished"
+    finally:
+        client.close()

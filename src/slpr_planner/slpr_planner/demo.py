@@ -35,6 +35,7 @@ from slpr_env_server.messages import scenario_updates
 from slpr_env_server.pipes import PIPE_PREFIX
 from slpr_env_server.scene import load_scene
 from slpr_planner.error_codes import ErrorCode
+from slpr_planner.messages import route_recency
 from slpr_planner.nurbs import NurbsCurve
 
 MM_PER_M = 1000.0
@@ -84,7 +85,9 @@ class DemoClient:
         self.executor.add_node(self.node)
 
     def _on_route(self, msg: PipeRoute) -> None:
-        self.routes[msg.task_id] = msg
+        known = self.routes.get(msg.task_id)
+        if known is None or route_recency(msg) >= route_recency(known):
+            self.routes[msg.task_id] = msg
         self.arrival.setdefault((msg.task_id, msg.environment_version), time.monotonic())
 
     def _on_state(self, msg: ObstacleSet) -> None:

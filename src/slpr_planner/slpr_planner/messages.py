@@ -134,6 +134,14 @@ def path_msg(route: Route, frame_id: str, stamp) -> PathMsg:
     return path
 
 
+def route_recency(msg: PipeRoute) -> tuple[int, int, int]:
+    """The order of a task's routes: the environment version it was checked against, then its stamp.
+    Arrival order is not it: a subscriber that joins late receives each planner's latched history
+    one publisher after the other, so an old route of one planner can arrive after the new route
+    of another."""
+    return int(msg.environment_version), int(msg.header.stamp.sec), int(msg.header.stamp.nanosec)
+
+
 def route_to_msg(route: Route, version: int, frame_id: str, stamp) -> PipeRoute:
     """A PipeRoute (m) for a route (mm), checked against environment `version`."""
     msg = PipeRoute(task_id=route.task, method=route.method, success=bool(route.success), message=route.message,
