@@ -64,6 +64,17 @@ def test_saved_model_carries_its_engine_and_held_out_scores(small_model):
     assert not loaded.stale_for(environment)
 
 
+def test_pretraining_tries_several_seeds_and_trains_on_the_best(small_model):
+    """The heats: seeds 0, 1, 2 each scored once on the same held-out tasks, then only the
+    best-scoring one trains on; the saved weights are of the seed they came from."""
+    _, model, _ = small_model
+    heats, rest = model.heldout[:SETTINGS.heats], model.heldout[SETTINGS.heats:]
+    assert [entry["seed"] for entry in heats] == [0, 1, 2]
+    best = max(range(len(heats)), key=lambda k: (heats[k]["solved"], k))  # a tie to the later, as every check
+    assert rest and {entry["seed"] for entry in rest} == {heats[best]["seed"]} == {model.pretrain["seed"]}
+    assert model.checkpoint.seed == model.heldout[model.chosen]["seed"] == heats[best]["seed"]
+
+
 def test_model_for_another_scene_or_rule_set_is_refused(small_model, tmp_path):
     _, _, directory = small_model
     model = EngineModel.load(directory)

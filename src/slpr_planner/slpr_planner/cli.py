@@ -293,7 +293,7 @@ def cmd_pretrain(args) -> int:
             last[0] = p.time_s
             held = "" if p.heldout_solved is None else \
                 f", held-out solved {p.heldout_solved:.0%} (best {p.best_heldout_solved:.0%})"
-            print(f"[{p.time_s:5.0f}/{p.budget_s:.0f} s] {p.episodes} episodes, clean "
+            print(f"[{p.time_s:5.0f}/{p.budget_s:.0f} s] {p.heat + ': ' if p.heat else ''}{p.episodes} episodes, clean "
                   f"{p.clean_rate:.0%}{held}", file=sys.stderr)
 
     model = pretrain(environment, config, settings, args.seed, diameters, progress)

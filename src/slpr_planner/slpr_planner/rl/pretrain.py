@@ -16,6 +16,11 @@ goal-conditioned as it stands. Beyond the per-pipe defaults:
 - every ``eval_every_s`` the policy is scored on held-out random tasks (the share with a clean
   arrival among ``heldout_rollouts`` samples) and the best-scoring weights are the ones saved,
   not the last;
+- the first part of the budget is ``heats``: that many seeds each train for ``heat_share`` of
+  it, scored on the same held-out tasks, and only the best seed trains on. One seed's run is a
+  gamble: on the default engine seed 0 stalled at 9-25% held-out (5 of 22 new tasks then needed
+  the fine-tune, several routes twice the length) where seed 1 reached 66% (22 of 22 without);
+  the early score told them apart (9-16% against 34% after 34 s);
 - the budget is wall time (the issue's "pretrained in <= 5 min").
 """
 from __future__ import annotations
@@ -50,7 +55,9 @@ class PretrainConfig:
     arrival_lead_mm: ``env.arrival_lead_mm`` of the engine policy.
     min_log_std: the spread floor (std 0.3). search_min_std: the rollouts' std floor in the
     held-out check and in routing. include_scene_tasks: put the scene's own tasks in the pool
-    too (by default they stay unseen, so routing them measures generalisation)."""
+    too (by default they stay unseen, so routing them measures generalisation). heats /
+    heat_share: seeds seed, seed + 1, ... each trained for heat_share of the budget before the
+    best-scoring one trains on (module docstring); a fine-tune (init_from) has none."""
 
     budget_s: float = 240.0
     envs_per_diameter: int = 64
@@ -58,6 +65,8 @@ class PretrainConfig:
     heldout_per_diameter: int = 16
     heldout_rollouts: int = 32
     eval_every_s: float = 30.0
+    heats: int = 3
+    heat_share: float = 0.12
     min_log_std: float = -1.2
     actor_lr: float = 3e-4
     critic_lr: float = 1e-3
@@ -70,7 +79,8 @@ class PretrainConfig:
 @dataclass
 class PretrainProgress:
     """Sent after every PPO update: wall time, episodes, clean rate of the recent episodes,
-    the latest and the best held-out score (None before the first check)."""
+    the latest and the best held-out score (None before the first check), and which heat
+    (``PretrainConfig.heats``) is training."""
 
     time_s: float
     budget_s: float
@@ -78,6 +88,28 @@ class PretrainProgress:
     clean_rate: float
     heldout_solved: float | None
     best_heldout_solved: float | None
+    heat: str = ""  # "heat k/n, seed s" while the seeds are tried; "" for the run that goes on
+
+
+@dataclass
+class _Run:
+    """One seed's training: its task pools' environments, PPO and trainer, and its episode counts."""
+
+    seed: int
+    ppo: PPO
+    trainer: Trainer
+    episodes: int = 0
+    recent: list[tuple[int, int]] = field(default_factory=list)
+
+    def on_step(self, result: _EngineStep) -> None:
+        self.episodes += result.ended
+        if result.ended:
+            self.recent.append((result.ended, result.clean))
+            del self.recent[:-50]
+
+    def clean_rate(self) -> float:
+        """The clean share of the recent episodes."""
+        return sum(c for _, c in self.recent) / max(sum(e for e, _ in self.recent), 1)
 
 
 @dataclass
@@ -159,88 +191,92 @@ def pretrain(environment, config: AgentConfig = AgentConfig(),
                          f"from; pass the diameters to pretrain for")
     config = engine_config(config, settings) if init_from is None else init_from.config
     started = time.perf_counter()
-    rng = np.random.default_rng(seed)
-    envs, pools, heldout = [], [], []
     scales = StateScales.for_scene(environment.layout, environment.table(diameters[0]), config.env) \
         if init_from is None else init_from.scales
-    for diameter in diameters:
-        table = environment.table(diameter)
-        sampler = TaskSampler(environment, diameter, rng, settings.distribution)
-        pool = [RoutingTask.for_environment(environment, t)
-                for t in sampler.sample(settings.pool_per_diameter, f"pool-{diameter:g}")]
-        if settings.include_scene_tasks:
-            pool += [RoutingTask.for_environment(environment, t) for t in environment.scene.tasks
-                     if float(t.diameter) == diameter]
-        held = TaskSampler(environment, diameter, np.random.default_rng(seed + 10_000),
-                           settings.distribution)
-        heldout.append([RoutingTask.for_environment(environment, t)
-                        for t in held.sample(settings.heldout_per_diameter, f"heldout-{diameter:g}")])
-        pools.append(pool)
-        envs.append(BatchedRoutingEnv(table, environment.layout, pool[:1],
-                                      settings.envs_per_diameter, config.env, config.reward, scales))
-    ppo = PPO(STATE_SIZE, ACTION_SIZE, config.ppo, seed)
-    if init_from is not None:
-        ppo.load_state_dict(init_from.checkpoint.ppo_state)
-    engine_env = EngineTaskEnv(envs, pools, rng)
+    heldout = [[RoutingTask.for_environment(environment, t) for t in
+                TaskSampler(environment, d, np.random.default_rng(seed + 10_000), settings.distribution)
+                .sample(settings.heldout_per_diameter, f"heldout-{d:g}")] for d in diameters]
+
+    def start(run_seed: int) -> _Run:
+        rng = np.random.default_rng(run_seed)
+        envs, pools = [], []
+        for diameter in diameters:
+            sampler = TaskSampler(environment, diameter, rng, settings.distribution)
+            pool = [RoutingTask.for_environment(environment, t)
+                    for t in sampler.sample(settings.pool_per_diameter, f"pool-{diameter:g}")]
+            if settings.include_scene_tasks:
+                pool += [RoutingTask.for_environment(environment, t) for t in environment.scene.tasks
+                         if float(t.diameter) == diameter]
+            pools.append(pool)
+            envs.append(BatchedRoutingEnv(environment.table(diameter), environment.layout, pool[:1],
+                                          settings.envs_per_diameter, config.env, config.reward, scales))
+        ppo = PPO(STATE_SIZE, ACTION_SIZE, config.ppo, run_seed)
+        if init_from is not None:
+            ppo.load_state_dict(init_from.checkpoint.ppo_state)
+        return _Run(run_seed, ppo, Trainer(ppo, EngineTaskEnv(envs, pools, rng)))
+
     search_rng = np.random.default_rng(seed + 20_000)
-    episodes, recent = 0, []
     evaluations: list[dict] = []
     best: tuple[float, dict] | None = None
     last_eval = time.perf_counter()
 
-    def score() -> float:
-        policy = GaussianPolicy.from_actor_state(ppo.actor.state_dict())
-        solved = [rollout_search(policy, environment.table(d), environment.layout, tasks,
-                                 settings.heldout_rollouts, config, scales, search_rng,
-                                 settings.search_min_std).solved()
-                  for d, tasks in zip(diameters, heldout)]
-        return float(np.concatenate(solved).mean())
-
-    def on_step(result: _EngineStep) -> None:
-        nonlocal episodes
-        episodes += result.ended
-        if result.ended:
-            recent.append((result.ended, result.clean))
-            del recent[:-50]
-
-    def check() -> float:
-        """Score the weights now on the held-out tasks; keep them if none scored better (a
+    def check(run: _Run) -> float:
+        """Score the run's weights now on the held-out tasks; keep them if none scored better (a
         tie goes to the later, longer-trained weights)."""
         nonlocal best
-        solved = score()
-        evaluations.append({"time_s": round(time.perf_counter() - started, 1),
-                            "episodes": episodes, "solved": solved})
+        policy = GaussianPolicy.from_actor_state(run.ppo.actor.state_dict())
+        solved = float(np.concatenate([
+            rollout_search(policy, environment.table(d), environment.layout, tasks, settings.heldout_rollouts,
+                           config, scales, search_rng, settings.search_min_std).solved()
+            for d, tasks in zip(diameters, heldout)]).mean())
+        evaluations.append({"time_s": round(time.perf_counter() - started, 1), "episodes": run.episodes,
+                            "solved": solved, "seed": run.seed})
         if best is None or solved >= best[0]:
-            best = (solved, {"ppo": copy.deepcopy(ppo.state_dict()),
-                             "index": len(evaluations) - 1, "episodes": episodes})
+            best = (solved, {"ppo": copy.deepcopy(run.ppo.state_dict()), "index": len(evaluations) - 1,
+                             "episodes": run.episodes, "seed": run.seed})
         return solved
 
-    def on_update() -> None:
-        nonlocal last_eval
-        now = time.perf_counter()
-        solved = None
-        if now - last_eval >= settings.eval_every_s:
-            solved = check()
-            last_eval = time.perf_counter()
-        if progress is not None:
-            n = sum(e for e, _ in recent)
-            progress(PretrainProgress(now - started, settings.budget_s, episodes,
-                                      sum(c for _, c in recent) / max(n, 1), solved,
-                                      None if best is None else best[0]))
+    def train(run: _Run, until_s: float, heat: str = "") -> None:
+        def on_update() -> None:
+            nonlocal last_eval
+            now = time.perf_counter()
+            solved = None
+            if not heat and now - last_eval >= settings.eval_every_s:  # a heat is scored at its end
+                solved = check(run)
+                last_eval = time.perf_counter()
+            if progress is not None:
+                progress(PretrainProgress(now - started, settings.budget_s, run.episodes, run.clean_rate(), solved,
+                                          None if best is None else best[0], heat))
+        run.trainer.run(lambda: time.perf_counter() - started >= until_s, run.on_step, on_update)
 
-    if init_from is not None:
-        check()  # the weights it starts from stay if the fine-tune never beats them
-    trainer = Trainer(ppo, engine_env)
-    trainer.run(lambda: time.perf_counter() - started >= settings.budget_s, on_step, on_update)
-    check()
+    heats = 1 if init_from is not None else max(1, settings.heats)
+    if heats == 1:
+        run = start(seed)
+        if init_from is not None:
+            check(run)  # the weights it starts from stay if the fine-tune never beats them
+    else:
+        trials = []
+        for k in range(heats):
+            trial, label = start(seed + k), f"heat {k + 1}/{heats}, seed {seed + k}"
+            train(trial, time.perf_counter() - started + settings.heat_share * settings.budget_s, label)
+            solved = check(trial)
+            trials.append(trial)
+            if progress is not None:
+                progress(PretrainProgress(time.perf_counter() - started, settings.budget_s, trial.episodes,
+                                          trial.clean_rate(), solved, best[0], label))
+        run = next(trial for trial in trials if trial.seed == best[1]["seed"])  # the kept weights' seed
+        del trials, trial  # the other seeds' environments
+        last_eval = time.perf_counter()
+    train(run, settings.budget_s)
+    check(run)
     state = best[1]
     before = 0 if init_from is None else init_from.episodes
-    checkpoint = Checkpoint(scales, environment.scene.name, ENGINE_TASK, int(environment.version), config, seed,
-                            before + int(state["episodes"]), ppo_state=state["ppo"])
+    checkpoint = Checkpoint(scales, environment.scene.name, ENGINE_TASK, int(environment.version), config,
+                            int(state["seed"]), before + int(state["episodes"]), ppo_state=state["ppo"])
     return EngineModel.of(checkpoint, engine_signature(environment), obstacles_sha256(environment),
                        int(environment.version), list(diameters),
                        {"settings": asdict(settings), "wall_s": round(time.perf_counter() - started, 1),
-                        "steps": trainer.steps,
+                        "steps": run.trainer.steps, "seed": run.seed,
                         "fine_tuned_from_version": None if init_from is None
                         else init_from.environment_version},
                        evaluations, int(state["index"]))
