@@ -273,6 +273,18 @@ class BatchedRoutingEnv:
         self.stub_length[slots] = STRAIGHT_PER_SPACING * np.linalg.norm(
             self.start[slots, 1] - self.start[slots, 0], axis=1)
 
+    _SLOT_ARRAYS = ("start", "end", "goal", "approach", "min_bend_radius", "_turn_radius", "stub_length", "points",
+                    "weights", "count", "steps", "arc_mm", "returns", "violations", "sharpest", "_obs")
+
+    def keep(self, rows: np.ndarray) -> None:
+        """Go on with episode slots `rows` only (in that order; the others are dropped): a search
+        that runs one episode per slot stops stepping the slots whose episode has ended."""
+        for name in self._SLOT_ARRAYS:
+            if hasattr(self, name):
+                setattr(self, name, getattr(self, name)[rows])
+        self.num_envs = len(rows)
+        self._rows = np.arange(self.num_envs)
+
     def reset(self, mask: np.ndarray | None = None) -> np.ndarray:
         """Restart the episodes in mask (all if None) from the port points; returns obs (N, STATE_SIZE)
         (the rows not in mask are the state the last step returned)."""
@@ -454,20 +466,32 @@ class BatchedRoutingEnv:
         fallback = np.cross(d, np.eye(3)[np.argmin(np.abs(d), axis=1)])
         side = np.where(side_norm[:, None] > 1e-9, side / np.maximum(side_norm, 1e-12)[:, None],
                         fallback / np.maximum(np.linalg.norm(fallback, axis=1, keepdims=True), 1e-12))
-        turn = np.arccos(cos)[:, None] * _TURN_FRACTIONS[None, :]  # (N, F)
-        candidates = length[:, None, None] * (np.cos(turn)[..., None] * d[:, None] +
-                                              np.sin(turn)[..., None] * side[:, None])  # (N, F, 3)
         # the new open segment over the last three points and each candidate (batched_env docs)
         window = self.points[rows[:, None], (count - 3)[:, None] + np.arange(3)]  # (N, 3, 3)
         w = np.concatenate([self.weights[rows[:, None], (count - 3)[:, None] + np.arange(3)],
                             weight[:, None]], axis=1)  # (N, 4)
         basis = self._check_basis[np.minimum(count - 3, 3)] * w[:, None, :]  # (N, K, 4)
         fixed = np.einsum("nkc,ncd->nkd", basis[..., :3], window)  # (N, K, 3)
-        points = (fixed[:, None] + basis[:, None, :, 3:] * (previous[:, None] + candidates)[:, :, None]) \
-            / basis.sum(axis=2)[:, None, :, None]  # (N, F, K, 3)
-        fits = rewards.discrete_curvature(points)[0].max(axis=-1) * self._turn_radius[:, None] <= 1.0  # (N, F)
-        choice = np.where(fits.any(axis=1), np.argmax(fits, axis=1), len(_TURN_FRACTIONS) - 1)
-        out = candidates[rows, choice]
+        angle = np.arccos(cos)
+
+        def turned(sel: np.ndarray, fractions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            """The steps of rows sel turned by each fraction (n, F, 3), and whether each fits (n, F)."""
+            turn = angle[sel, None] * fractions[None, :]
+            candidates = length[sel, None, None] * (np.cos(turn)[..., None] * d[sel, None] +
+                                                    np.sin(turn)[..., None] * side[sel, None])
+            points = (fixed[sel, None] + basis[sel, None, :, 3:] * (previous[sel, None] + candidates)[:, :, None]) \
+                / basis[sel].sum(axis=2)[:, None, :, None]  # (n, F, K, 3)
+            fits = rewards.discrete_curvature(points)[0].max(axis=-1) * self._turn_radius[sel, None] <= 1.0
+            return candidates, fits
+
+        # The whole turn first: most steps fit, and only the others try the smaller fractions.
+        whole, fits = turned(rows, _TURN_FRACTIONS[:1])
+        out = whole[:, 0]
+        tight = np.flatnonzero(~fits[:, 0])
+        if tight.size:
+            candidates, fits = turned(tight, _TURN_FRACTIONS[1:])
+            choice = np.where(fits.any(axis=1), np.argmax(fits, axis=1), len(_TURN_FRACTIONS) - 2)
+            out[tight] = candidates[np.arange(tight.size), choice]
         free = (self._turn_radius <= 0.0) | (length < 1e-9) | (np.linalg.norm(leg, axis=1) < 1e-9)
         out[free] = delta[free]
         return out
