@@ -113,6 +113,30 @@ def test_truncation_at_the_step_limit(world):
     assert result.ends.env.tolist() == [0, 1] and not result.ends.arrived.any()
 
 
+def test_kept_slots_go_on_exactly_as_in_the_whole_batch(world):
+    """keep(rows): the kept episodes' states, rewards and ends are those they have in the batch
+    they came from (a search drops ended and hopeless slots this way)."""
+    _, whole = _env(world, "free-short", 6, **ENGINE)
+    whole.reset()
+    rng = np.random.default_rng(3)
+    for _ in range(2):
+        whole.step(_towards_goal(whole, rng))
+    part = copy.deepcopy(whole)
+    rows = np.array([4, 1, 3])
+    part.keep(rows)
+    for _ in range(6):
+        actions = _towards_goal(whole, rng)
+        a, b = whole.step(actions), part.step(actions[rows])
+        np.testing.assert_array_equal(b.obs, a.obs[rows])
+        np.testing.assert_array_equal(b.reward, a.reward[rows])
+        np.testing.assert_array_equal(b.terminated, a.terminated[rows])
+        np.testing.assert_array_equal(part.arc_mm, whole.arc_mm[rows])
+        np.testing.assert_array_equal(part.violations, whole.violations[rows])
+        if a.terminated[rows].any() or a.truncated[rows].any():
+            break
+    assert part.num_envs == 3 and part.current_point().shape == (3, 3)
+
+
 def test_state_layout_at_reset(world):
     task, env = _env(world, "free-short", 3)
     obs = env.reset()

@@ -13,6 +13,11 @@ to 1.2 made 17-19 routes within 3% of per-pipe training and 10-12 shorter than B
 floor of 0.3 made 12-14 and 9 (0.45: 15, 0.6: 16 on seed 0), all 22 valid either way, in the same
 time.
 
+Each slot runs one episode; a slot whose episode ended, or that can no longer reach its arrival
+sphere in the steps it has left (the longest step is bounded), is dropped from the batch
+(`BatchedRoutingEnv.keep`) instead of stepped on: the same arrivals, from the same random numbers,
+a quarter less time on the default engine's 13 tasks (6.3 s -> 4.7 s).
+
 The policy is the actor in numpy (`policy`), on one BLAS thread: OpenBLAS threads its matrix
 products of 256 rollouts, and two planners on 2 cores then spin four threads against each other
 (each plan took 0.8-1.3 s instead of 0.65 s in the two-planner layout), as torch's one thread
@@ -86,29 +91,35 @@ def _search(policy: GaussianPolicy, table, layout, tasks: list[RoutingTask], rol
     obs = env.reset()
     floors = np.tile(np.linspace(min_std, min_std if max_std is None else max_std, rollouts), len(tasks))
     std = np.maximum(policy.std[None, :], floors[:, None])
-    done = np.zeros(slots, dtype=bool)
+    live = np.arange(slots)  # the slot of each of env's rows: ended and hopeless episodes are dropped
+    reach = np.sqrt(3.0) * env.scales.max_step_mm  # the longest step (each of dx, dy, dz is bounded)
     arrivals: list[list[Arrival]] = [[] for _ in tasks]
     clean = np.zeros(len(tasks))
     steps = 0
     for _ in range(config.env.max_steps):
-        mean = policy.mean(obs)
-        result = env.step(mean + std * rng.standard_normal(mean.shape))
-        steps += int((~done).sum())
+        noise = rng.standard_normal((slots, std.shape[1]))  # drawn for every slot: a slot's samples
+        result = env.step(policy.mean(obs) + std[live] * noise[live])  # do not depend on which ended
+        steps += live.size
         ends = result.ends
-        first = ~done[ends.env]
-        np.add.at(clean, ends.env[first] // rollouts, ends.clean[first])
+        task_of = live // rollouts
+        np.add.at(clean, task_of[ends.env], ends.clean)
         lengths = dict(zip(ends.env.tolist(), ends.length_mm.tolist()))
-        for slot, points, weights, bendable in ends.routes:
-            if not done[slot]:
-                arrivals[slot // rollouts].append(Arrival(lengths[slot], points, weights, bendable))
-        for slot, points, weights, violations in ends.misses:
-            if not done[slot]:
-                arrivals[slot // rollouts].append(Arrival(lengths[slot], points, weights, False, violations))
-        done[ends.env] = True
-        if done.all():
+        for row, points, weights, bendable in ends.routes:
+            arrivals[task_of[row]].append(Arrival(lengths[row], points, weights, bendable))
+        for row, points, weights, violations in ends.misses:
+            arrivals[task_of[row]].append(Arrival(lengths[row], points, weights, False, violations))
+        # An episode that cannot reach its arrival sphere in the steps it has left ends without an
+        # arrival, as if truncated: it is dropped now.
+        left = config.env.max_steps - env.steps
+        hopeless = np.linalg.norm(env.goal - env.current_point(), axis=1) - left * reach > config.env.arrival_mm
+        going = ~(result.terminated | result.truncated | hopeless)
+        if not going.any():
             break
-        ended = result.terminated | result.truncated
-        obs = env.reset(ended) if ended.any() else result.obs
+        obs = result.obs
+        if not going.all():
+            rows = np.flatnonzero(going)
+            env.keep(rows)
+            live, obs = live[rows], obs[rows]
     for task_arrivals in arrivals:
         task_arrivals.sort(key=arrival_rank)
     return SearchResult(arrivals, clean / rollouts, steps)
