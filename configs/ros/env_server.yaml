@@ -6,7 +6,7 @@ env_server:
     frame_id: engine
     cell_size: 0.0        # mm; 0 = the pipe diameter (the paper's choice)
     rrd: ""               # Rerun recording; empty = none
-    coalesce_s: 0.05      # updates arriving within this period are applied and published as one batch
+    coalesce_s: 0.02      # updates arriving within this period are applied and published as one batch
     planner_timeout_s: 5.0  # a planner gone from the graph this long loses its layout-queue tasks to the others
     scenario: ""          # set (here or at run time) to a scenario id of the scene to apply it
     state_dir: results/env_server   # journal of every accepted change, replayed on restart (same obstacles,

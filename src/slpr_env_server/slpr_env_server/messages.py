@@ -10,6 +10,7 @@ MAX_TRIANGLES triangles, a pipe centreline of at most MAX_CENTERLINE_POINTS poin
 
 from __future__ import annotations
 
+import array
 import hashlib
 import math
 
@@ -185,7 +186,9 @@ def table_to_msg(table: Table, version: int, frame_id: str, stamp) -> PotentialT
     msg = PotentialTable(version=version, diameter=table.diameter / MM_PER_M, z_min=table.z_min / MM_PER_M,
                          rho_min=table.rho_min / MM_PER_M, cell_size=table.cell_size / MM_PER_M,
                          shape=[int(n) for n in table.shape])
-    msg.data = np.ascontiguousarray(table.data, dtype=np.float32).ravel()
+    # as an array.array: rosidl's setter checks every element of anything else in Python (18 ms a
+    # table of the default engine, on every state the env_server publishes), an array.array not at all
+    msg.data = array.array("f", np.ascontiguousarray(table.data, dtype=np.float32).tobytes())
     msg.repulsive_sha256 = repulsive_sha256(table)
     msg.header.frame_id, msg.header.stamp = frame_id, stamp
     return msg

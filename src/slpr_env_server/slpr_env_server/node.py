@@ -83,7 +83,7 @@ class EnvServer(Node):
         self.declare_parameter("cell_size", 0.0, ParameterDescriptor(
             description="potential table cell size in mm; 0 = the pipe diameter (the paper's choice)"))
         self.declare_parameter("rrd", "", ParameterDescriptor(description="Rerun recording path; empty = none"))
-        self.declare_parameter("coalesce_s", 0.05, ParameterDescriptor(
+        self.declare_parameter("coalesce_s", 0.02, ParameterDescriptor(
             description="updates arriving within this period are applied and published as one batch"))
         self.declare_parameter("planner_timeout_s", 5.0, ParameterDescriptor(
             description="a planner gone from the graph this long loses its layout-queue tasks to the others"))
