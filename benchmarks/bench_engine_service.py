@@ -26,6 +26,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from slpr_msgs.action import RoutePipe
 
+from slpr_env_server.discovery import use_discovery_profile
 from slpr_env_server.environment import EngineEnvironment
 from slpr_env_server.scene import load_scene
 from slpr_planner.demo import _isolated_domain, _start, _stop
@@ -61,6 +62,7 @@ def main() -> int:
     tasks += sampler.sample(args.random, "new")
 
     _isolated_domain()
+    use_discovery_profile()  # the nodes' own discovery settings, for this process and the nodes
     out = Path(tempfile.mkdtemp(prefix="bench-engine-service-"))
     children = [_start("env_server", {"scene": args.scene, "state_dir": out / "state"},
                        out / "env_server.log"),

@@ -20,6 +20,7 @@ from shape_msgs.msg import SolidPrimitive
 from slpr_msgs.action import RoutePipe
 from slpr_msgs.msg import EnvironmentEvent, Obstacle, ObstacleUpdate, PipeRoute, PipeTask
 
+from slpr_env_server.discovery import use_discovery_profile
 from slpr_planner.messages import route_recency, task_to_msg
 
 PEERS = Path(__file__).resolve().parent / "peers"
@@ -33,6 +34,7 @@ LATCHED = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, durabili
 def ros_node(name: str) -> Iterator[tuple[Node, SingleThreadedExecutor]]:
     """An rclpy node in its own context, torn down afterwards even when the test fails."""
     context = rclpy.Context()
+    use_discovery_profile()
     rclpy.init(context=context)
     node = Node(name, context=context)
     executor = SingleThreadedExecutor(context=context)

@@ -159,3 +159,28 @@ def test_a_late_subscriber_keeps_each_tasks_newest_route_whatever_the_arrival_or
         assert client.routes["axial"].method == "republished"
     finally:
         client.close()
+
+
+def test_the_shipped_discovery_profile_loads_and_a_users_own_is_kept(tmp_path):
+    """Fast DDS parses the nodes' participant profile (an element it does not know is an
+    XMLPARSER error on stderr, and the participant falls back to its defaults), and
+    use_discovery_profile leaves a profile the user set alone."""
+    import subprocess
+    import sys
+
+    from slpr_env_server.discovery import PROFILE, PROFILE_VARIABLE
+
+    script = ("import os, rclpy; from slpr_env_server.discovery import use_discovery_profile; "
+              "use_discovery_profile(); rclpy.init(); node = rclpy.create_node('profile_probe'); "
+              f"print(os.environ[{PROFILE_VARIABLE!r}]); node.destroy_node(); rclpy.shutdown()")
+    env = {k: v for k, v in os.environ.items() if k not in (PROFILE_VARIABLE, "RMW_IMPLEMENTATION")}
+    shipped = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=60)
+    output = shipped.stdout + shipped.stderr  # Fast DDS logs its errors on stdout
+    assert shipped.returncode == 0, output
+    assert shipped.stdout.splitlines()[-1] == str(PROFILE) and "XMLPARSER" not in output, output
+    broken = tmp_path / "broken.xml"
+    broken.write_text(PROFILE.read_text().replace("<count>10</count>", "<count>ten</count>"))
+    own = subprocess.run([sys.executable, "-c", script], env=env | {PROFILE_VARIABLE: str(broken)},
+                         capture_output=True, text=True, timeout=60)
+    # the user's profile is the one read (and this one refused)
+    assert own.stdout.splitlines()[-1] == str(broken) and "XMLPARSER" in own.stdout + own.stderr

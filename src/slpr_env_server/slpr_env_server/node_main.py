@@ -8,6 +8,7 @@ import rclpy
 from rclpy.executors import Executor, ExternalShutdownException
 from rclpy.node import Node
 
+from slpr_env_server.discovery import use_discovery_profile
 from slpr_env_server.errors import SceneError
 
 
@@ -15,6 +16,7 @@ def run_node(name: str, make_node: Callable[[], Node], make_executor: Callable[[
              args: list[str] | None = None) -> None:
     """Build the node (a SceneError exits with code 2 and the sentence), spin it until Ctrl-C or
     an external shutdown, then tear everything down."""
+    use_discovery_profile()
     rclpy.init(args=args)
     try:
         node = make_node()

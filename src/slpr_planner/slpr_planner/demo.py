@@ -31,6 +31,7 @@ from slpr_msgs.msg import EnvironmentEvent, Obstacle, ObstacleSet, ObstacleUpdat
 
 from scipy.spatial import cKDTree
 
+from slpr_env_server.discovery import use_discovery_profile
 from slpr_env_server.messages import scenario_updates
 from slpr_env_server.pipes import PIPE_PREFIX
 from slpr_env_server.scene import load_scene
@@ -68,6 +69,7 @@ class DemoClient:
 
     def __init__(self) -> None:
         self.context = rclpy.Context()
+        use_discovery_profile()  # before its own participant and the nodes it starts
         rclpy.init(context=self.context)
         self.node = Node("slpr_demo", context=self.context)
         latched = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,

@@ -1,0 +1,25 @@
+"""Faster DDS discovery for the SLPR nodes and the clients that start them.
+
+Fast DDS, Jazzy's default middleware, announces a new participant 5 times 100 ms apart and then
+every 3 s, best effort. When the first announcements are missed (processes starting together on
+a loaded machine), two processes match only at the next periodic one: a latched message reached a
+subscriber started just after its publisher 2.8 s late in one of six trials here, and a
+two-planner layout waited 2.8 s for the env_server's first state (its wall time 16.5 s against
+about 10). The profile shipped beside this module announces 10 times, then every second.
+
+A profile the user chose (``FASTRTPS_DEFAULT_PROFILES_FILE``) and any other middleware are left
+alone. Call it before ``rclpy.init``; processes started afterwards inherit it.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+PROFILE = Path(__file__).with_name("fastdds_discovery.xml")
+PROFILE_VARIABLE = "FASTRTPS_DEFAULT_PROFILES_FILE"
+
+
+def use_discovery_profile() -> None:
+    """Point Fast DDS at the shipped participant profile unless the user set one."""
+    if os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp").startswith("rmw_fastrtps"):
+        os.environ.setdefault(PROFILE_VARIABLE, str(PROFILE))
