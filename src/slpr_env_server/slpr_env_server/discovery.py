@@ -4,8 +4,9 @@ Fast DDS, Jazzy's default middleware, announces a new participant 5 times 100 ms
 every 3 s, best effort. When the first announcements are missed (processes starting together on
 a loaded machine), two processes match only at the next periodic one: a latched message reached a
 subscriber started just after its publisher 2.8 s late in one of six trials here, and a
-two-planner layout waited 2.8 s for the env_server's first state (its wall time 16.5 s against
-about 10). The profile shipped beside this module announces 10 times, then every second.
+two-planner layout waited 2.8 s for the env_server's first state (its wall time 16.5 s; 11.9 s
+and 14.3 s in the two runs after, with this profile). The profile shipped beside this module
+announces 10 times, then every second.
 
 A profile the user chose (``FASTRTPS_DEFAULT_PROFILES_FILE``) and any other middleware are left
 alone. Call it before ``rclpy.init``; processes started afterwards inherit it.
