@@ -71,3 +71,5 @@ polish:                   # beyond the paper: shorten the chosen route, exact ch
   drop_evaluations: 1500  # route shapes per tried removal that is not short enough as is
   screen_ms: 100.0        # several starts (an engine search's arrivals): successive halving on the
                           # polish objective picks the one polished first (polish.rank_starts)
+  shortcuts: 8            # runs of control points a start may have cut out first (a route that
+                          # overshoots and loops back), the best by the objective if it breaks no more

@@ -117,7 +117,8 @@ def test_ranking_puts_first_the_start_that_polishes_shorter_not_the_shorter_one(
     assert polished["beside"].success and polished["beside"].metrics.length < polished["over"].metrics.length
 
     ranked = polish.rank_starts(environment, task, [(over, None), (beside, None)], PolishConfig(screen_ms=100.0))
-    assert [start.raw_length_mm for start in ranked] == pytest.approx([raw["beside"], raw["over"]])
+    assert ranked[0].raw_length_mm == pytest.approx(raw["beside"])  # (a start's shortcut shares its raw length)
+    assert {round(start.raw_length_mm, 6) for start in ranked} == {round(raw["beside"], 6), round(raw["over"], 6)}
     first = polish_route(environment, task, ranked[0].free_points, ranked[0].free_weights,
                          raw_length_mm=ranked[0].raw_length_mm).route
     assert first.success and first.metrics.raw_length == pytest.approx(raw["beside"])
@@ -125,3 +126,31 @@ def test_ranking_puts_first_the_start_that_polishes_shorter_not_the_shorter_one(
     kept = polish.rank_starts(environment, task, [(over, None), (beside, None)], PolishConfig(screen_ms=0.0))
     assert [start.raw_length_mm for start in kept] == pytest.approx([raw["over"], raw["beside"]])
     np.testing.assert_allclose(kept[0].free_points, over)  # no screening: the starts as given
+
+
+def test_a_start_that_loops_back_is_screened_with_the_loop_cut_out(environment, task):
+    """A detour beside the block that overshoots past the target and turns back (the way an engine
+    policy's arrivals may come in): no descent leaves that local minimum, a cut of the loop's
+    control points does. The cut shape is better by the objective, breaks the table no more, and
+    the screening ranks it before the start it came from (whose raw length it reports)."""
+    rng = np.random.default_rng(0)
+    beside = detour(6, 100.0, rng)
+    loop = np.array([[160.0, 355.0, 420.0], [230.0, 355.0, 460.0], [260.0, 355.0, 380.0], [180.0, 355.0, 320.0]])
+    looped = np.vstack([beside[:5], loop, beside[5:]])
+    config = PolishConfig(screen_ms=100.0)
+    polisher = _Polisher(environment, task, config, EnvConfig(), "test")
+    x = polisher.batch(len(looped)).pack(looped, np.ones(len(looped)))
+    cut, none = polish._shortcuts(polisher, [x, polisher.batch(1).pack(beside[:1], np.ones(1))])
+    assert none is None  # one free point: nothing to cut
+    k = len(cut) // 4
+    assert k < len(looped)
+    before, after = polisher.batch(len(looped)).evaluate(x[None]), polisher.batch(k).evaluate(cut[None])
+    assert after.value[0] < before.value[0] and after.violations[0] <= before.violations[0]
+    assert after.length[0] < 0.8 * before.length[0]
+    off = _Polisher(environment, task, PolishConfig(shortcuts=0), EnvConfig(), "test")
+    assert polish._shortcuts(off, [x]) == [None]
+
+    ranked = polish.rank_starts(environment, task, [(looped, None)], config)
+    raw = polisher.curve(looped, np.ones(len(looped))).length()
+    assert len(ranked) == 2 and len(ranked[0].free_points) < len(looped)
+    assert [start.raw_length_mm for start in ranked] == pytest.approx([raw, raw])

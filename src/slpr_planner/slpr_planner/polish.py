@@ -29,7 +29,12 @@ When a search gives several starts (an engine policy's arrivals, a training's cl
 `rank_starts` chooses among them before the polish by successive halving on the same objective:
 every start descends for a slice of ``screen_ms``, the better half goes on from where it got,
 until one is left. The raw lengths say little (on the default engine a 3087 mm arrival polished
-to 2449 mm and a 2042 mm one to 1799 mm: another way round), a few ms of descent say much more.
+to 2449 mm and a 2042 mm one to 1799 mm: another way round), a few ms of descent say much more. Each start's shortcut is
+screened beside it: the start with the run of control points cut out that the objective likes
+best, of those whose cut shortens the control polygon most (``shortcuts``). A rollout that
+overshoots its target port and loops back to it is a local minimum no descent leaves: pipe-11's
+best arrival (2710 mm) polished to 1704 mm, its shortcut (1294 mm as cut) to 1236 mm, BIT*'s
+length (1232 mm).
 
 `validity.check_route` (through ``evaluation.judged_route``) is the gate, and at tens of ms per
 route the dearest part, so only the end result is judged; when it fails, the route before the
@@ -500,15 +505,23 @@ def rank_starts(environment, task, starts: list[tuple[np.ndarray, np.ndarray]],
     """The starts (free points, weights), most promising first: successive halving within
     ``config.screen_ms``: each round has an equal share of it, split among the starts still in;
     every one descends the polish objective from where it got, and the better half by the
-    objective (length and penalties) goes on. The eliminated follow, the later-dropped first."""
+    objective (length and penalties) goes on. The eliminated follow, the later-dropped first.
+    A start's shortcut (`_shortcuts`) is screened beside it. screen_ms 0: the starts as given."""
     polisher = _Polisher(environment, task, config, env_config, "slpr")
     shapes = []
     for points, weights in starts:
         points = np.asarray(points, float).reshape(-1, 3)
         weights = np.ones(len(points)) if weights is None else np.asarray(weights, float)
-        batch = polisher.batch(len(points)) if len(points) else None  # nothing to move: its length ranks it
-        shapes.append((batch, batch.pack(points, weights) if batch else (points, weights),
-                       polisher.curve(points, weights).length()))
+        raw = polisher.curve(points, weights).length()
+        if not len(points):  # nothing to move: its length ranks it
+            shapes.append((None, (points, weights), raw))
+            continue
+        shapes.append((polisher.batch(len(points)), polisher.batch(len(points)).pack(points, weights), raw))
+    if config.screen_ms > 0:
+        moving = [shape for shape in shapes if shape[0] is not None]
+        for (_, _, raw), cut in zip(moving, _shortcuts(polisher, [x for _, x, _ in moving])):
+            if cut is not None:
+                shapes.append((polisher.batch(len(cut) // 4), cut, raw))
     clock = _Clock(config.screen_ms)
     alive = [i for i, shape in enumerate(shapes) if shape[0] is not None]
     values = np.array([np.inf if batch else raw for batch, _, raw in shapes])
@@ -533,6 +546,44 @@ def rank_starts(environment, task, starts: list[tuple[np.ndarray, np.ndarray]],
     return ranked
 
 
+def _shortcuts(polisher: _Polisher, shapes: list[np.ndarray]) -> list[np.ndarray | None]:
+    """Each shape x (4k) with a run of its free control points cut out, when that is better by the
+    objective and breaks the table no more; else None. The cuts tried are the ``config.shortcuts``
+    runs whose removal shortens the control polygon (port stub ends included) the most, each
+    costed as it is: a searched route that overshoots and loops back lies in a local minimum of
+    the objective that no descent leaves, but a cut does. Every shape's cuts with the same number
+    of points left are costed in one batch (a batch costs about as much as a few shapes)."""
+    n = polisher.config.shortcuts
+    trials: dict[int, list[tuple[int, np.ndarray]]] = {}  # points left -> (shape index, cut shape)
+    for index, x in enumerate(shapes):
+        k = len(x) // 4
+        if n == 0 or k < 2:
+            continue
+        trials.setdefault(k, []).append((index, x))  # the shape itself, to beat
+        points = x[:3 * k].reshape(k, 3)
+        polygon = np.vstack([polisher.stubs[0][-1] / _POSITION_UNIT_MM, points, polisher.stubs[1][0] / _POSITION_UNIT_MM])
+        along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(polygon, axis=0), axis=1))])
+        first, end = np.triu_indices(k + 1, 1)  # cut free points first..end-1 (polygon first+1..end)
+        first, end = first[end - first < k], end[end - first < k]  # at least one free point stays
+        saved = along[end + 1] - along[first] - np.linalg.norm(polygon[end + 1] - polygon[first], axis=1)
+        for c in np.argsort(-saved)[:n]:
+            cut = np.s_[first[c]:end[c]]
+            trials.setdefault(k - (end[c] - first[c]), []).append(
+                (index, np.concatenate([np.delete(points, cut, axis=0).ravel(), np.delete(x[3 * k:], cut)])))
+    scored: dict[int, list[tuple[float, float, np.ndarray]]] = {}  # shape index -> (value, violations, shape)
+    for left, group in sorted(trials.items()):
+        costs = polisher.batch(left).evaluate(np.array([shape for _, shape in group]))
+        for (index, shape), value, violations in zip(group, costs.value, costs.violations):
+            scored.setdefault(index, []).append((float(value), float(violations), shape))
+    best: list[np.ndarray | None] = [None] * len(shapes)
+    for index, trial in scored.items():
+        own = next(t for t in trial if t[2] is shapes[index])
+        cut = min((t for t in trial if t[2] is not shapes[index]), key=lambda t: t[0], default=None)
+        if cut is not None and cut[0] < own[0] and cut[1] <= own[1]:
+            best[index] = cut[2]
+    return best
+
+
 def polish_route(environment, task, free_points: np.ndarray, free_weights: np.ndarray | None = None,
                  config: PolishConfig = PolishConfig(), env_config: EnvConfig = EnvConfig(),
                  method: str = "slpr", raw_length_mm: float | None = None) -> PolishResult:
@@ -555,7 +606,7 @@ def polish_route(environment, task, free_points: np.ndarray, free_weights: np.nd
     start_value = float(clock.evaluate(batch, x0[None]).value[0])
     x, value = _descend(batch, clock, x0, clock.at(_SHORTEN_SHARE), config.max_evaluations)
     # shapes for the gate, best first: (k, x); the ones after the first are its fallbacks
-    shapes = [(len(free_points), x0 + t * (x - x0)) for t in (0.25, 0.5, 1.0)] \
+    shapes = [(batch.k, x0 + t * (x - x0)) for t in (0.25, 0.5, 1.0)] \
         if value < start_value else []
     if config.drop_points:
         shapes += _drop_points(polisher, clock, x)

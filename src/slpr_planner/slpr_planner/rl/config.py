@@ -141,6 +141,9 @@ class PolishConfig:
       off: 300): 21, 19, 20 routes within 3% of the last version's per-pipe training where
       polishing the shortest valid arrival made 19, 17, 18; median planning time 0.63-0.65 s
       against 0.59-0.60 s.
+    shortcuts: runs of free control points a start may have cut out before it is screened and
+      polished (``polish._shortcut``: those that shorten the control polygon most, the best by
+      the objective kept when it breaks the table no more); 0: none.
     """
 
     enabled: bool = True
@@ -154,6 +157,7 @@ class PolishConfig:
     drop_tries: int = 3
     drop_evaluations: int = 1500
     screen_ms: float = 100.0
+    shortcuts: int = 8
 
 
 @dataclass(frozen=True)
@@ -283,6 +287,7 @@ def _validate(config: AgentConfig, source: str) -> None:
         (config.ppo.actor_lr > 0 and config.ppo.critic_lr > 0, "ppo learning rates must be > 0"),
         (config.polish.budget_ms > 0, "polish.budget_ms must be > 0"),
         (config.polish.screen_ms >= 0, "polish.screen_ms must be >= 0"),
+        (config.polish.shortcuts >= 0, "polish.shortcuts must be >= 0"),
         (config.polish.max_evaluations >= 1 and config.polish.drop_evaluations >= 1,
          "polish.max_evaluations and polish.drop_evaluations must be >= 1"),
         (config.polish.drop_tolerance >= 0, "polish.drop_tolerance must be >= 0"),
