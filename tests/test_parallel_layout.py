@@ -137,6 +137,39 @@ def test_two_planners_never_register_clashing_pipes(tmp_path):
         assert verdict.valid, f"{task.id}: {verdict.describe()}"
 
 
+def test_pipes_moved_in_one_burst_are_registered_against_where_the_others_end_up():
+    """A burst that moves pipe a onto where pipe b is and pipe b out of the way (in that order, as a
+    planner putting moved pipes back sends them) is one batch: a is checked again once b has moved,
+    and both are registered; a pipe that still clashes after its batch is refused."""
+    line = np.column_stack([np.full(11, 390.0), np.zeros(11), np.linspace(100.0, 200.0, 11)])
+    at = lambda y: line + np.array([0.0, y, 0.0])
+    update = lambda op, key, y: ObstacleUpdate(operation=op, obstacle=pipe_to_msg(key, at(y), 19.0))
+    with ros_node("user") as (node, executor):
+        graph = Graph(node, executor)
+        states, _ = listening(node)
+        # a long coalescing period: each burst below lands in one batch
+        with process(node_command("env_server", scene=SCENE, coalesce_s=1.0)) as env_server:
+            answer = lambda key, n: [e for e in graph.events if list(e.changed_ids) == [key]][n - 1:n]
+            assert graph.wait(lambda: states, 30.0, env_server)  # up, and matched with this node
+            graph.updates.publish(update(ObstacleUpdate.ADD, "pipe:a", 0.0))
+            graph.updates.publish(update(ObstacleUpdate.ADD, "pipe:b", 40.0))
+            assert graph.wait(lambda: answer("pipe:a", 1) and answer("pipe:b", 1), 30.0, env_server)
+            graph.updates.publish(update(ObstacleUpdate.MODIFY, "pipe:a", 40.0))  # onto b, which moves next
+            graph.updates.publish(update(ObstacleUpdate.MODIFY, "pipe:b", 80.0))
+            assert graph.wait(lambda: answer("pipe:a", 2) and answer("pipe:b", 2), 30.0, env_server)
+            graph.updates.publish(update(ObstacleUpdate.MODIFY, "pipe:b", 43.0))  # 3 mm from a: a clash
+            assert graph.wait(lambda: answer("pipe:b", 3), 30.0, env_server)
+            assert graph.wait(lambda: states and states[-1].version == 4, 10.0, env_server)
+    moved_a, moved_b = answer("pipe:a", 2)[0], answer("pipe:b", 2)[0]
+    assert moved_a.accepted and moved_b.accepted, (moved_a.message, moved_b.message)
+    assert moved_b.version < moved_a.version  # a went in after b had moved
+    pipes = pipes_from_msg(states[-1])
+    np.testing.assert_allclose(pipes["pipe:a"][0], at(40.0), atol=1e-6)
+    np.testing.assert_allclose(pipes["pipe:b"][0], at(80.0), atol=1e-6)
+    clash = answer("pipe:b", 3)[0]
+    assert not clash.accepted and clash.reason == EnvironmentEvent.PIPE_CLASH and "pipe:a" in clash.clashing_ids
+
+
 def test_the_tasks_of_a_planner_that_leaves_go_to_the_other(tmp_path):
     """A planner killed mid-layout: the env_server returns its tasks to the queue once it has been
     gone planner_timeout_s, and the planner left routes them; the layout ends complete and valid."""

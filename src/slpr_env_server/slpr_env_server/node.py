@@ -10,7 +10,8 @@ included: planners register their pipes here as PIPE updates).
 
 A pipe is registered atomically: within the batch, it is checked against the pipes registered at
 that moment (`pipes.clashing_pipes`, the validity check's pipes rule) and refused with reason
-PIPE_CLASH, naming the pipes it comes too close to, when it would break the pipes gap. Several
+PIPE_CLASH, naming the pipes it comes too close to, when it would break the pipes gap even after
+the rest of its batch is applied (a burst that moves several pipes at once). Several
 planners route one layout by taking its tasks from the layout queue this node owns
 (`/slpr/claim_task`, `layout_queue.py`; holders latched on `/slpr/layout_queue`); a planner's pipe
 of a task another planner holds is refused with reason NOT_OWNER.
@@ -154,15 +155,12 @@ class EnvServer(Node):
         self.pending.append(update)
 
     def apply_pending(self) -> None:
-        """Apply every queued update in arrival order, journal the accepted ones durably, then answer
-        each with an event and publish the final state once."""
+        """Apply every queued update in arrival order, a pipe that clashes after the rest of the
+        batch (`_apply_batch`), journal the accepted ones durably, then answer each with an event
+        and publish the final state once."""
         if not self.pending:
             return
-        answers: list[Answer] = []
-        while self.pending:
-            answer = self._apply(self.pending.popleft())
-            answer.version = self.environment.version
-            answers.append(answer)
+        answers = self._apply_batch([self.pending.popleft() for _ in range(len(self.pending))])
         changed = [answer.obstacle_id for answer in answers if answer.accepted]
         if changed and self.journal is not None:
             self.journal.sync()  # durable before any event or state announces it
@@ -175,7 +173,36 @@ class EnvServer(Node):
         if changed:
             self.publish_state(changed)
 
-    def _apply(self, update: ObstacleUpdate) -> Answer:
+    def _apply_batch(self, batch: list[ObstacleUpdate]) -> list[Answer]:
+        """The answers to a batch's updates, in the order they were applied. A pipe refused for a
+        clash is tried again once the rest of the batch is in, as long as a round accepts
+        something (an update waits behind an earlier one of the same id), and refused only then:
+        a planner that puts several moved pipes back sends them in one burst, and one of them may
+        clash only with where another still is. Measured: a goal's undo had pipe-13 refused for
+        new-4's moved route, which the next update of the burst put back."""
+        answers: list[Answer] = []
+        waiting = batch
+        while True:
+            deferred: list[ObstacleUpdate] = []
+            for update in waiting:
+                after = any(d.obstacle.id == update.obstacle.id for d in deferred)
+                answer = None if after else self._apply(update, defer_clash=True)
+                if answer is None:
+                    deferred.append(update)
+                else:
+                    answer.version = self.environment.version
+                    answers.append(answer)
+            if not deferred or len(deferred) == len(waiting):
+                break
+            waiting = deferred
+        for update in deferred:  # nothing more of the batch got in: refused as they stand
+            answer = self._apply(update)
+            answer.version = self.environment.version
+            answers.append(answer)
+        return answers
+
+    def _apply(self, update: ObstacleUpdate, defer_clash: bool = False) -> Answer | None:
+        """Apply one update: its answer, or None when defer_clash and it is a pipe that clashes."""
         env, obstacle = self.environment, update.obstacle
         # Never more than the id limit in a log line: rosout log messages thousands of characters
         # long stalled this node's publishers, so that whole bursts of events were lost (measured).
@@ -183,6 +210,8 @@ class EnvServer(Node):
         try:
             change = messages.change_from_msg(update)
             refusal = self._refusal(change, update.source)
+            if refusal is not None and defer_clash and refusal.reason == EnvironmentEvent.PIPE_CLASH:
+                return None
             if refusal is not None:
                 self.get_logger().warning(f"refused {change.operation} {shown}: {refusal.message}")
                 return refusal
