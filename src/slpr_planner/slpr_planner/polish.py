@@ -68,6 +68,9 @@ _WALLS = 4  # wall normals the descent slides along at once
 _STALLS = 3  # line searches in a row without progress before the compass search
 _PATIENCE, _CONVERGED_MM = 5, 0.01  # done when 5 moves gained less than this together
 _COMPASS_STEPS = (0.08, 0.02, 0.005)  # compass search mesh sizes (8 mm, 2 mm, 0.5 mm)
+# a start's cut is screened beside it when it lowers the objective by this share at least (a
+# quarter of the cuts found on the default engine's tasks were within 1%: the start's own shape)
+_SHORTCUT_GAIN = 0.05
 _LATE_CHECKS = 3  # exact checks the gate may make after the budget (the first is one of them)
 # shares of budget_ms by when the shortening and the point dropping end (the final polish after
 # the last removal has the rest): a shorter route is cheaper to polish, so drops come early
@@ -548,7 +551,7 @@ def rank_starts(environment, task, starts: list[tuple[np.ndarray, np.ndarray]],
 
 def _shortcuts(polisher: _Polisher, shapes: list[np.ndarray]) -> list[np.ndarray | None]:
     """Each shape x (4k) with a run of its free control points cut out, when that is better by the
-    objective and breaks the table no more; else None. The cuts tried are the ``config.shortcuts``
+    objective (by _SHORTCUT_GAIN) and breaks the table no more; else None. The cuts tried are the ``config.shortcuts``
     runs whose removal shortens the control polygon (port stub ends included) the most, each
     costed as it is: a searched route that overshoots and loops back lies in a local minimum of
     the objective that no descent leaves, but a cut does. Every shape's cuts with the same number
@@ -579,7 +582,7 @@ def _shortcuts(polisher: _Polisher, shapes: list[np.ndarray]) -> list[np.ndarray
     for index, trial in scored.items():
         own = next(t for t in trial if t[2] is shapes[index])
         cut = min((t for t in trial if t[2] is not shapes[index]), key=lambda t: t[0], default=None)
-        if cut is not None and cut[0] < own[0] and cut[1] <= own[1]:
+        if cut is not None and cut[0] < (1.0 - _SHORTCUT_GAIN) * own[0] and cut[1] <= own[1]:
             best[index] = cut[2]
     return best
 
