@@ -117,7 +117,8 @@ def test_ranking_puts_first_the_start_that_polishes_shorter_not_the_shorter_one(
     assert polished["beside"].success and polished["beside"].metrics.length < polished["over"].metrics.length
 
     # the ranking alone: a start's shortcut is a start of its own (the next test)
-    ranked = polish.rank_starts(environment, task, [(over, None), (beside, None)], PolishConfig(screen_ms=100.0, shortcuts=0))
+    ranked = polish.rank_starts(environment, task, [(over, None), (beside, None)],
+                                PolishConfig(screen_ms=100.0, shortcuts=0))
     assert [start.raw_length_mm for start in ranked] == pytest.approx([raw["beside"], raw["over"]])
     first = polish_route(environment, task, ranked[0].free_points, ranked[0].free_weights,
                          raw_length_mm=ranked[0].raw_length_mm).route

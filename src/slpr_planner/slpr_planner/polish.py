@@ -29,9 +29,10 @@ When a search gives several starts (an engine policy's arrivals, a training's cl
 `rank_starts` chooses among them before the polish by successive halving on the same objective:
 every start descends for a slice of ``screen_ms``, the better half goes on from where it got,
 until one is left. The raw lengths say little (on the default engine a 3087 mm arrival polished
-to 2449 mm and a 2042 mm one to 1799 mm: another way round), a few ms of descent say much more. Each start's shortcut is
-screened beside it: the start with the run of control points cut out that the objective likes
-best, of those whose cut shortens the control polygon most (``shortcuts``). A rollout that
+to 2449 mm and a 2042 mm one to 1799 mm: another way round), a few ms of descent say much more.
+Each start's shortcut is screened beside it: the start with the run of control points cut out
+that the objective likes best, of those whose cut shortens the control polygon most
+(``shortcuts``), when it lowers the objective by _SHORTCUT_GAIN at least. A rollout that
 overshoots its target port and loops back to it is a local minimum no descent leaves: pipe-11's
 best arrival (2710 mm) polished to 1704 mm, its shortcut (1294 mm as cut) to 1236 mm, BIT*'s
 length (1232 mm).
@@ -550,21 +551,23 @@ def rank_starts(environment, task, starts: list[tuple[np.ndarray, np.ndarray]],
 
 
 def _shortcuts(polisher: _Polisher, shapes: list[np.ndarray]) -> list[np.ndarray | None]:
-    """Each shape x (4k) with a run of its free control points cut out, when that is better by the
-    objective (by _SHORTCUT_GAIN) and breaks the table no more; else None. The cuts tried are the ``config.shortcuts``
-    runs whose removal shortens the control polygon (port stub ends included) the most, each
-    costed as it is: a searched route that overshoots and loops back lies in a local minimum of
-    the objective that no descent leaves, but a cut does. Every shape's cuts with the same number
-    of points left are costed in one batch (a batch costs about as much as a few shapes)."""
+    """Each shape x (4k) with a run of its free control points cut out, when that lowers the
+    objective by _SHORTCUT_GAIN at least and breaks the table no more; else None. The cuts tried
+    are the ``config.shortcuts`` runs whose removal shortens the control polygon (port stub ends
+    included) the most, each costed as it is: a searched route that overshoots and loops back
+    lies in a local minimum of the objective that no descent leaves, but a cut does. Every
+    shape's cuts with the same number of points left are costed in one batch (a batch costs
+    about as much as a few shapes)."""
     n = polisher.config.shortcuts
     trials: dict[int, list[tuple[int, np.ndarray]]] = {}  # points left -> (shape index, cut shape)
-    for index, x in enumerate(shapes):
+    for index, x in enumerate(shapes if n > 0 else []):
         k = len(x) // 4
-        if n == 0 or k < 2:
+        if k < 2:
             continue
         trials.setdefault(k, []).append((index, x))  # the shape itself, to beat
         points = x[:3 * k].reshape(k, 3)
-        polygon = np.vstack([polisher.stubs[0][-1] / _POSITION_UNIT_MM, points, polisher.stubs[1][0] / _POSITION_UNIT_MM])
+        ends = polisher.stubs[0][-1] / _POSITION_UNIT_MM, polisher.stubs[1][0] / _POSITION_UNIT_MM
+        polygon = np.vstack([ends[0], points, ends[1]])  # in the shape's units
         along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(polygon, axis=0), axis=1))])
         first, end = np.triu_indices(k + 1, 1)  # cut free points first..end-1 (polygon first+1..end)
         first, end = first[end - first < k], end[end - first < k]  # at least one free point stays
@@ -609,7 +612,7 @@ def polish_route(environment, task, free_points: np.ndarray, free_weights: np.nd
     start_value = float(clock.evaluate(batch, x0[None]).value[0])
     x, value = _descend(batch, clock, x0, clock.at(_SHORTEN_SHARE), config.max_evaluations)
     # shapes for the gate, best first: (k, x); the ones after the first are its fallbacks
-    shapes = [(batch.k, x0 + t * (x - x0)) for t in (0.25, 0.5, 1.0)] \
+    shapes = [(len(free_points), x0 + t * (x - x0)) for t in (0.25, 0.5, 1.0)] \
         if value < start_value else []
     if config.drop_points:
         shapes += _drop_points(polisher, clock, x)

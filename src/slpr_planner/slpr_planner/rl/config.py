@@ -141,9 +141,11 @@ class PolishConfig:
       off: 300): 21, 19, 20 routes within 3% of the last version's per-pipe training where
       polishing the shortest valid arrival made 19, 17, 18; median planning time 0.63-0.65 s
       against 0.59-0.60 s.
-    shortcuts: runs of free control points a start may have cut out before it is screened and
-      polished (``polish._shortcut``: those that shorten the control polygon most, the best by
-      the objective kept when it breaks the table no more); 0: none.
+    shortcuts: runs of free control points a start may have cut out before it is screened
+      (``polish._shortcuts``: those that shorten the control polygon most; the best by the
+      objective is screened beside the start when it lowers the objective by 5% and breaks the
+      table no more); 0: none. Measured on the default engine (22 new tasks, engine model):
+      17-18 within 3% of per-pipe training where none made 16, median planning time +17 ms.
     """
 
     enabled: bool = True
