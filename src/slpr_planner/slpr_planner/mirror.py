@@ -178,6 +178,17 @@ class EnvironmentMirror:
                     del self.server_pipes[key]
         return updates
 
+    def confirm(self, updates: list[PipeUpdate], version: int) -> None:
+        """The env_server accepted `updates` and nothing else since this mirror's version, ending at
+        `version` (their EnvironmentEvents say so before its state comes): the mirror, which holds
+        them already, is that state. The state, when it comes, changes nothing."""
+        for update in updates:
+            if update.operation == "REMOVE":
+                self.confirmed.pop(update.pipe_id, None)
+            else:
+                self.confirmed[update.pipe_id] = update.centerline
+        self.version = version
+
     def adopt_pipe(self, task_id: str) -> None:
         """task_id's pipe, registered by another planner, is this planner's from now on: count the
         env_server's as sent by this planner, so that moving or dropping it is sent."""

@@ -7,7 +7,8 @@ planner gets the current one at once); when several arrive while the worker is b
 newest is applied. The env_server owns the environment: the mirror is built with the table
 settings its state carries, every table is compared with the one it published (a mismatch
 refuses planning), and each pipe the planner routes is sent to it as an ObstacleUpdate and
-waited for before the next pipe is planned.
+waited for before the next pipe is planned: its acceptance (EnvironmentEvent) confirms it when the
+env_server changed nothing else meanwhile, else the state that holds it does.
 
 Several planners route one layout (`layout_queue`): each claims the start tasks one at a time from
 the env_server's layout queue (`/slpr/claim_task`) and routes them on its mirror of every planner's
@@ -173,6 +174,8 @@ class PlannerNode(Node):
         self.refused: dict[int, tuple[object, ErrorCode, str]] = {}  # id(goal) -> (goal, code, why), until executed
         self.name = self.get_fully_qualified_name()  # this planner in the layout queue and in its pipe updates
         self.refusals: dict[str, EnvironmentEvent] = {}  # pipe id -> the env_server's refusal of its last update
+        self.acceptances: dict[str, EnvironmentEvent] = {}  # pipe id -> its acceptance (since it was last sent)
+        self.confirmed_stamp = 0  # ns: the env_server's stamp on the acceptances the mirror last confirmed
         self.holders: dict[str, str] = {}  # task id -> the planner the layout queue gives it to
         self.queue_heard = False  # whether the latched layout queue has arrived (it may hold no task)
         group = ReentrantCallbackGroup()
@@ -236,9 +239,11 @@ class PlannerNode(Node):
             self.tables[round(msg.diameter * MM_PER_M, 6)] = msg
 
     def _on_event(self, msg: EnvironmentEvent) -> None:
-        if not msg.accepted and msg.reason in REFUSALS:
-            with self.state_lock:
-                for key in msg.changed_ids:
+        with self.state_lock:
+            for key in msg.changed_ids:
+                if msg.accepted:
+                    self.acceptances[key] = msg
+                elif msg.reason in REFUSALS:
                     self.refusals[key] = msg
 
     def _on_queue(self, msg: LayoutQueue) -> None:
@@ -401,6 +406,8 @@ class PlannerNode(Node):
             state, self.latest_state = self.latest_state, None
         if state is None:
             return  # an older queued sync already applied the newest state
+        if state.version < self.service.version and _ns(state.header.stamp) < self.confirmed_stamp:
+            return  # published before the acceptances the mirror already holds (`_confirmed`)
         if state.scene and state.scene != self.scene.name:
             self._refuse(f"the env_server publishes scene {state.scene!r}, this planner loaded {self.scene.name!r}")
             return
@@ -452,8 +459,9 @@ class PlannerNode(Node):
         self.get_logger().error(self.refusal)
 
     def _push_pipes(self) -> list[str]:
-        """Send the env_server every pipe the mirror holds differently, and wait until its state holds
-        them (applying that state), so the next plan runs on what the env_server published. Returns
+        """Send the env_server every pipe the mirror holds differently, and wait until it holds them:
+        their acceptances, when they are its only changes since the mirror's version (`_confirmed`),
+        else its state that holds them (applied), so the next plan runs on what it holds. Returns
         the tasks whose pipe it refused (a clash with a pipe registered meanwhile, or a task another
         planner holds), once the mirror holds the state it refused them on."""
         updates = self.service.pipe_updates()
@@ -463,6 +471,7 @@ class PlannerNode(Node):
         with self.state_lock:
             for update in updates:
                 self.refusals.pop(update.pipe_id, None)
+                self.acceptances.pop(update.pipe_id, None)
         for update in updates:
             self.updates_pub.publish(messages.pipe_update(update.operation, update.pipe_id, update.centerline,
                                                           update.diameter, self.frame_id, source=self.name))
@@ -473,6 +482,9 @@ class PlannerNode(Node):
             with self.state_lock:
                 state = self.latest_state
                 refused = {u.pipe_id: self.refusals[u.pipe_id] for u in updates if u.pipe_id in self.refusals}
+                acceptances = [self.acceptances[u.pipe_id] for u in updates if u.pipe_id in self.acceptances]
+            if not refused and self._confirmed(updates, acceptances):
+                return []
             accepted = [u for u in updates if u.pipe_id not in refused]
             needed = max((int(event.version) for event in refused.values()), default=0)
             if state is not None and (id(state), len(refused)) != seen and state.version >= needed:
@@ -494,6 +506,19 @@ class PlannerNode(Node):
         self.get_logger().error(f"the env_server did not confirm {[u.pipe_id for u in updates]} within "
                                 f"{CONFIRM_WAIT_S:.0f} s")
         return []
+
+    def _confirmed(self, updates: list, acceptances: list[EnvironmentEvent]) -> bool:
+        """Whether the env_server accepted every update and made no other change since the mirror's
+        version (their versions follow it one by one): the mirror, which holds them, is then its
+        state, and the next plan need not wait for that state to arrive (100-250 ms a pipe, measured
+        on the default engine). The state, when it comes, is applied and its tables checked as any."""
+        version = self.service.version
+        if len(acceptances) < len(updates) or sorted(int(e.version) for e in acceptances) != list(
+                range(version + 1, version + len(updates) + 1)):
+            return False
+        self.service.confirm(updates, version + len(updates))
+        self.confirmed_stamp = max(_ns(e.header.stamp) for e in acceptances)
+        return True
 
     # ----- the layout queue ---------------------------------------------------------------
     def _claim(self, order: list[str], take: list[str] = ()) -> ClaimTask.Response | None:
@@ -680,6 +705,11 @@ class PlannerNode(Node):
             length = f"{route.metrics.length:.1f} mm" if route.metrics else "-"
             self.get_logger().info(f"route {route.task} ({route.method}) v{self.service.version}: {length} {status}")
         self.markers_pub.publish(messages.markers_msg(list(self.service.routes.values()), self.frame_id, stamp))
+
+
+def _ns(stamp) -> int:
+    """A builtin_interfaces/Time in nanoseconds."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
 def main(args: list[str] | None = None) -> None:

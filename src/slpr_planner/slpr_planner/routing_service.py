@@ -334,6 +334,10 @@ class RoutingService:
             self._remember(self.tasks[task_id], result.routes[task_id], keep_valid=False)
         return result
 
+    def confirm(self, updates: list[PipeUpdate], version: int) -> None:
+        """The env_server accepted updates as the only changes up to version (EnvironmentMirror.confirm)."""
+        self.mirror.confirm(updates, version)
+
     def release(self, task_id: str) -> None:
         """Forget a task another planner took over: its route, its outcome, its pipe (never sent again)."""
         for held in (self.tasks, self.routes, self.results, self.methods):
