@@ -15,6 +15,7 @@ from geometry_msgs.msg import Point
 from shape_msgs.msg import Mesh, MeshTriangle
 from slpr_msgs.action import RoutePipe
 from slpr_msgs.msg import Obstacle, ObstacleUpdate, PipeRoute
+from visualization_msgs.msg import MarkerArray
 
 from ros_support import (EPISODES, LATCHED, SMALL_SCENE, Graph, box_update, node_command, planner_command,
                           process, ros_node, spin_until)
@@ -63,10 +64,15 @@ def test_route_block_reject_and_reroute(tmp_path, env_server):
     scene = load_scene(SCENE)
     with process(planner_command(tmp_path)) as planner, ros_node("user") as (node, executor):
         graph = Graph(node, executor)
+        markers: list[MarkerArray] = []
+        node.create_subscription(MarkerArray, "/slpr/route_markers", markers.append, LATCHED)
         route, feedback = graph.route_via_action(scene.task("free-short"))
         assert route.success, route.message
         assert route.task_id == "free-short" and route.header.frame_id == "engine"
         assert route.path.poses and route.length > 0.29  # metres: a 300 mm straight run at least
+        assert graph.wait(lambda: markers, 30.0, planner)  # the tubes follow the result
+        tube = next(m for m in markers[-1].markers if m.ns == "free-short")
+        assert len(tube.points) == len(route.path.poses) and tube.scale.x == pytest.approx(route.diameter)
         assert feedback and feedback[-1].total_episodes == EPISODES
         assert max(f.episode for f in feedback) <= EPISODES
 

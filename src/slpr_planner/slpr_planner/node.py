@@ -171,6 +171,7 @@ class PlannerNode(Node):
         self.refusal = ""  # why planning is refused (the tables differ from the env_server's); empty = none
         self.announced = ""  # the refusal last published as the start tasks' routes
         self.goals_in_flight = 0
+        self.markers_due = False  # a "markers" job is queued (`_publish_markers`)
         self.refused: dict[int, tuple[object, ErrorCode, str]] = {}  # id(goal) -> (goal, code, why), until executed
         self.name = self.get_fully_qualified_name()  # this planner in the layout queue and in its pipe updates
         self.refusals: dict[str, EnvironmentEvent] = {}  # pipe id -> the env_server's refusal of its last update
@@ -322,6 +323,8 @@ class PlannerNode(Node):
             try:
                 if job == "sync":
                     self._sync()
+                elif job == "markers":
+                    self._publish_markers()
                 else:
                     self._route(job)
             except Exception as error:  # the node must stay up whatever a plan does
@@ -684,8 +687,8 @@ class PlannerNode(Node):
                                    f"route yet: {step.route.message}")
 
     def publish(self, *routes: Route) -> None:
-        """Record the routes, then publish each (PipeRoute, its task's Path) and all tubes as markers,
-        once for the batch (13 tubes take about 60 ms to build)."""
+        """Record the routes, then publish each (PipeRoute, its task's Path); all tubes as markers
+        come after the goal's result (`_publish_markers`)."""
         if self.recording is not None:
             from slpr_planner.recording import log_route
 
@@ -704,6 +707,15 @@ class PlannerNode(Node):
             status = "ok" if route.success else f"FAILED: {route.message}"
             length = f"{route.metrics.length:.1f} mm" if route.metrics else "-"
             self.get_logger().info(f"route {route.task} ({route.method}) v{self.service.version}: {length} {status}")
+        if not self.markers_due:
+            self.markers_due = True
+            self.jobs.put("markers")
+
+    def _publish_markers(self) -> None:
+        """Every route's tube, once for the publications since the last (a job of its own: building
+        and sending 23 tubes took 40-100 ms, which a goal's result no longer waits for)."""
+        self.markers_due = False
+        stamp = self.get_clock().now().to_msg()
         self.markers_pub.publish(messages.markers_msg(list(self.service.routes.values()), self.frame_id, stamp))
 
 
