@@ -206,9 +206,12 @@ class EngineTuner:
         with self._lock:
             return self._run is not None
 
-    def on_change(self, environment: EngineEnvironment) -> None:
-        """The planner now plans on environment: start (or supersede) a fine-tune when no model
-        knows its obstacles; switch at once to one that does."""
+    def on_change(self, environment: EngineEnvironment, version: int | None = None) -> None:
+        """The planner now plans on environment, the env_server's `version` of it (default: the
+        environment's own counter; a mirror's is not the env_server's: its lifts and reservations
+        move it on): start (or supersede) a fine-tune when no model knows its obstacles; switch at
+        once to one that does."""
+        version = environment.version if version is None else int(version)
         target = obstacles_sha256(environment)
         with self._lock:
             run = self._run
@@ -218,15 +221,15 @@ class EngineTuner:
         if known is None and not self._usable(environment):
             return
         if run is not None:
-            self._stop(run, f"superseded by version {environment.version}")
+            self._stop(run, f"superseded by version {version}")
         if known is not None:
             with self._lock:
                 previous, self._model = self._model, known
             if known != previous:
                 self.logger.info(f"engine model: {known} knows the obstacles of version "
-                                 f"{environment.version}; routing with it")
+                                 f"{version}; routing with it")
             return
-        self._start(environment, target)
+        self._start(environment, version, target)
 
     def wait(self, timeout_s: float) -> bool:
         """Wait until no fine-tune is in flight; False when one still is after timeout_s."""
@@ -274,16 +277,16 @@ class EngineTuner:
         self._disabled = why
         self.logger.error(f"engine model not fine-tuned after changes: {why}")
 
-    def _start(self, environment: EngineEnvironment, target: str) -> None:
+    def _start(self, environment: EngineEnvironment, version: int, target: str) -> None:
         init = self.model
-        name = f"v{environment.version}-{target[:12]}"
+        name = f"v{version}-{target[:12]}"
         staging = self.root / f".staging-{name}-{os.getpid()}"
         shutil.rmtree(staging, ignore_errors=True)
         staging.mkdir(parents=True)
         save_obstacles(environment, staging / OBSTACLES_FILE)
         tables = [str(d) for d in (init / TABLES_DIR, self.base / TABLES_DIR, default_directory())
                   if d is not None and d.is_dir()]
-        job = TuneJob(self.scene, environment.cell_size, int(environment.version), str(init), self.budget_s,
+        job = TuneJob(self.scene, environment.cell_size, version, str(init), self.budget_s,
                       self.seed, str(staging), str(self.root / name), tables)
         job.save(staging / JOB_FILE)
         with open(staging / LOG_FILE, "w") as log:
@@ -293,7 +296,7 @@ class EngineTuner:
         with self._lock:
             self._run = run
         threading.Thread(target=self._watch, args=(run,), name="engine-tuner", daemon=True).start()
-        self.logger.info(f"engine model stale for version {environment.version} (obstacles changed): "
+        self.logger.info(f"engine model stale for version {version} (obstacles changed): "
                          f"fine-tuning {init} for {self.budget_s:g} s in the background (pid {process.pid}); "
                          f"routes use it meanwhile")
 
