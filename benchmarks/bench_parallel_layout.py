@@ -47,7 +47,7 @@ def judged(scene, run: LayoutRun) -> dict[str, str]:
     """Each task's verdict by validity.check_route on the final state's obstacles with every other
     published valid pipe registered: "valid", or the rules it breaks."""
     mirror = EnvironmentMirror(EngineEnvironment.from_scene(scene))
-    mirror.sync(obstacles_from_msg(run.state), int(run.state.version))
+    mirror.sync(obstacles_from_msg(run.state), int(run.state.version), reserved=run.state.reserved_tasks)
     environment = mirror.environment
     valid = {task: route for task, route in run.routes.items() if route.success}
     for task, route in valid.items():

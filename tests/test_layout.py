@@ -9,12 +9,13 @@ import yaml
 from scipy.spatial import cKDTree
 
 from slpr_env_server.environment import EngineEnvironment
-from slpr_env_server.pipes import pipe_id
+from slpr_env_server.pipes import own_ids, pipe_id, straights_id
 from slpr_env_server.scene import ObstacleSpec, load_scene
 from slpr_planner.cli import main
 from slpr_planner.layout import (Conflict, LayoutError, PipePair, PlannerRouter, default_order,
                                  make_room, recheck_layout, route_layout, routing_order, straight_tasks)
-from slpr_planner.ports import route_curve
+from slpr_planner.ports import route_curve, straight_tube
+from slpr_planner.validity import check_route
 
 PIPE_GAP_MM = 5.0  # the scene's pipe-spacing rule
 
@@ -112,11 +113,50 @@ def test_a_fresh_layout_routes_the_tasks_with_a_valid_straight_tube_first(repo, 
     assert attempts["crossing"] == attempts["short-stub"] == 1
 
 
+def test_reserved_port_straights_send_the_first_pipe_around_a_later_tasks_straights(scene):
+    """axial's straight line runs 10 mm from short-stub's port straights: reserved from the start,
+    they make axial go round them at once (short-stub, now a straight task, goes first), so no
+    pipe is ripped up and every task is planned once."""
+    environment = EngineEnvironment.from_scene(scene)
+    steps = []
+    result = route_layout(environment, PlannerRouter("bent"), tasks=tasks_of(scene, "axial", "short-stub"),
+                          progress=steps.append)
+    assert result.success and result.rounds == 0 and result.order == ["short-stub", "axial"]
+    assert [(s.task, s.stage) for s in steps if s.route is not None] == [("short-stub", "layout"), ("axial", "layout")]
+    assert result.routes["short-stub"].metrics.length == pytest.approx(140.0, abs=0.5)
+    assert wall_gap(result.routes["axial"], result.routes["short-stub"]) >= PIPE_GAP_MM
+    assert sorted(environment.reserved_tasks()) == ["axial", "short-stub"]
+
+
+def test_a_route_across_another_tasks_reserved_straights_breaks_the_pipes_rule(scene):
+    """The reservation is an EC of the `pipes` rules for every task but its own, in the table and
+    in the exact check alike."""
+    environment = EngineEnvironment.from_scene(scene)
+    axial, stub = tasks_of(scene, "axial", "short-stub")
+    line = straight_tube(axial, environment)
+    assert check_route(environment, axial, line).valid
+    table = environment.table(axial.diameter)
+    free = int(table.repulsive.sum())
+    assert environment.reserve_port_straights([axial, stub]) == [straights_id("axial"), straights_id("short-stub")]
+    assert environment.reserve_port_straights([stub]) == []  # reserved once
+    assert table.repulsive.sum() > free and environment.pipe_ids() == []
+    verdict = check_route(environment, axial, line)
+    assert not verdict.valid and {v.detail for v in verdict.violations} == {straights_id("short-stub")}
+    assert verdict.closest_pipe is None  # a reservation is no routed pipe
+    assert check_route(environment, stub, straight_tube(stub, environment)).valid  # its own are no obstacle
+    with environment.lifted(own_ids("short-stub")):
+        assert check_route(environment, axial, line).valid
+    environment.release_port_straights(["axial", "short-stub"])
+    assert environment.reserved_tasks() == [] and int(table.repulsive.sum()) == free
+
+
 def test_a_blocking_pipe_is_ripped_up_and_routed_around_the_blocked_one(scene):
+    """The conflict here is a port straight (axial's line across short-stub's), which a layout's
+    reservation avoids (above): without it, the rip-up moves axial."""
     tasks = tasks_of(scene, "axial", "short-stub")
     steps = []
     result = route_layout(EngineEnvironment.from_scene(scene), PlannerRouter("bent"),
-                          tasks=tasks, progress=steps.append)
+                          tasks=tasks, progress=steps.append, reserve_straights=False)
     assert result.success and result.rounds == 1 and not result.conflicts
     assert [(s.task, s.stage) for s in steps if s.route is not None] == [
         ("axial", "layout"), ("short-stub", "layout"), ("short-stub", "probe"),
@@ -126,7 +166,7 @@ def test_a_blocking_pipe_is_ripped_up_and_routed_around_the_blocked_one(scene):
     assert wall_gap(result.routes["axial"], result.routes["short-stub"]) >= PIPE_GAP_MM
 
     without = route_layout(EngineEnvironment.from_scene(scene), PlannerRouter("bent"),
-                           tasks=tasks, max_rounds=0)
+                           tasks=tasks, max_rounds=0, reserve_straights=False)
     assert not without.success and without.rounds == 0
     assert [(c.task, c.blocking) for c in without.conflicts] == [("short-stub", ["axial"])]
     assert "axial" in without.conflicts[0].message
@@ -147,7 +187,8 @@ class StraightThenBent:
 def test_pipes_in_a_quick_trys_way_are_ripped_up_before_any_full_plan(scene):
     steps = []
     result = route_layout(EngineEnvironment.from_scene(scene), StraightThenBent(),
-                          tasks=tasks_of(scene, "axial", "short-stub"), progress=steps.append)
+                          tasks=tasks_of(scene, "axial", "short-stub"), progress=steps.append,
+                          reserve_straights=False)  # the conflict is a port straight, as above
     assert result.success and result.rounds == 1
     assert [(s.task, s.stage) for s in steps if s.route is not None] == [
         ("axial", "layout"), ("short-stub", "layout"), ("short-stub", "probe"),
@@ -246,9 +287,9 @@ def test_cli_writes_every_route_and_the_layout(repo, tmp_path, capsys):
                  "--out", str(out), "--rrd", str(rrd)])
     assert code == 0
     layout = json.loads((out / "layout.json").read_text())
-    assert layout["order"] == ["axial", "crossing", "short-stub"] and layout["success"]
+    assert layout["order"] == ["crossing", "short-stub", "axial"] and layout["success"]  # the straight ones first
     assert [v["task"] for v in layout["verdicts"]] == layout["order"]
-    assert layout["closest_pair"]["clearance"] >= PIPE_GAP_MM and layout["rounds"] == 1
+    assert layout["closest_pair"]["clearance"] >= PIPE_GAP_MM and layout["rounds"] == 0
     for task in layout["order"]:
         route = json.loads((out / f"{task}.json").read_text())
         assert route["task"] == task and route["success"] and route["curve"] is not None

@@ -208,7 +208,7 @@ def test_burst_of_valid_and_invalid_updates(tmp_path, env_server):
 
     # Judge the published route independently, on the environment the env_server ended with.
     mirror = RoutingService(EngineEnvironment.from_scene(scene))
-    mirror.sync(obstacles_from_msg(states[-1]), final)
+    mirror.sync(obstacles_from_msg(states[-1]), final, reserved=states[-1].reserved_tasks)
     expected_ids = {o.id for o in scene.obstacles}
     alive = set()
     for update in valid:
@@ -326,17 +326,45 @@ def test_a_removed_neighbour_pipe_lets_a_route_get_shorter(tmp_path):
     assert straight_registered, "the straight crossing was not registered in place of the detour"
 
 
+LAYOUT_SCENE = Path(__file__).resolve().parents[1] / "configs" / "scenes" / "test-layout.yaml"
+
+
+def test_every_goal_keeps_the_gap_from_the_env_servers_reserved_port_straights(tmp_path):
+    """test-layout.yaml, bent pipes: the env_server reserves every task's port straights and says
+    so in its state; axial's goal goes round short-stub's at once (its straight line runs 10 mm
+    from them), so short-stub's goal takes its straight line and moves nothing."""
+    from slpr_msgs.msg import ObstacleSet
+
+    scene = load_scene(LAYOUT_SCENE)
+    with process(node_command("env_server", scene=LAYOUT_SCENE)) as env_server, \
+            process(planner_command(tmp_path, scene=LAYOUT_SCENE, method="bent")) as planner, \
+            ros_node("user") as (node, executor):
+        graph = Graph(node, executor)
+        states: list[ObstacleSet] = []
+        node.create_subscription(ObstacleSet, "/slpr/obstacles", lambda m: states.append(m), LATCHED)
+        axial, _ = graph.route_via_action(scene.task("axial"), method="bent")
+        stub, _ = graph.route_via_action(scene.task("short-stub"), method="bent")
+        assert graph.wait(lambda: bool(states) and states[-1].version >= stub.environment_version, 30.0,
+                          env_server, planner)
+    assert sorted(states[-1].reserved_tasks) == sorted(task.id for task in scene.tasks)
+    assert axial.success and axial.length > 0.7405, (axial.message, axial.length)  # round short-stub's straights
+    assert stub.success and stub.length == pytest.approx(0.140, abs=1e-3), stub.message
+    assert graph.latest("axial").environment_version == axial.environment_version  # not moved
+    assert wall_gap_mm(axial, stub) >= 5.0 - 0.1
+
+
 def test_a_goal_that_an_own_pipe_blocks_moves_it_and_both_are_registered(tmp_path):
-    """test-layout.yaml, bent pipes: axial runs straight along the engine; short-stub's goal then
-    finds no way past it, so the planner moves axial around short-stub (the layout's rip-up),
-    publishes axial's new route and registers both pipes."""
+    """test-layout.yaml, bent pipes, no port straights reserved: axial runs straight along the
+    engine; short-stub's goal then finds no way past it, so the planner moves axial around
+    short-stub (the layout's rip-up), publishes axial's new route and registers both pipes. (The
+    conflict is a port straight, which the env_server's reservation avoids: above.)"""
     from slpr_msgs.msg import ObstacleSet
 
     from slpr_planner.messages import pipes_from_msg
 
-    layout_scene = Path(__file__).resolve().parents[1] / "configs" / "scenes" / "test-layout.yaml"
+    layout_scene = LAYOUT_SCENE
     scene = load_scene(layout_scene)
-    with process(node_command("env_server", scene=layout_scene)) as env_server, \
+    with process(node_command("env_server", scene=layout_scene, reserve_port_straights="false")) as env_server, \
             process(planner_command(tmp_path, scene=layout_scene, method="bent")) as planner, \
             ros_node("user") as (node, executor):
         graph = Graph(node, executor)

@@ -129,7 +129,7 @@ def test_two_planners_never_register_clashing_pipes(tmp_path):
     # The layout is valid by the exact check, judged here on the env_server's final state.
     assert all(r.success for r in routes.values()), {t: r.message for t, r in routes.items()}
     mirror = EnvironmentMirror(EngineEnvironment.from_scene(scene))
-    mirror.sync(obstacles_from_msg(final), int(final.version), pipes_from_msg(final))
+    mirror.sync(obstacles_from_msg(final), int(final.version), pipes_from_msg(final), final.reserved_tasks)
     for task in scene.tasks:
         registered = mirror.environment.pipe(pipe_id(task.id)).centerline
         assert _along(registered, routes[task.id])
@@ -203,7 +203,7 @@ def test_the_tasks_of_a_planner_that_leaves_go_to_the_other(tmp_path):
             assert "/planner_2 left the graph" in env_server.output()
             final, routes = states[-1], {t: graph.latest(t) for t in tasks}
     mirror = EnvironmentMirror(EngineEnvironment.from_scene(scene))
-    mirror.sync(obstacles_from_msg(final), int(final.version), pipes_from_msg(final))
+    mirror.sync(obstacles_from_msg(final), int(final.version), pipes_from_msg(final), final.reserved_tasks)
     for task in scene.tasks:
         verdict = check_route(mirror.environment, task, curve_of(routes[task.id]))
         assert verdict.valid, f"{task.id}: {verdict.describe()}"

@@ -45,6 +45,33 @@ def saved(tmp_path) -> tuple[EngineEnvironment, list[Path]]:
     return environment, environment.save_tables(tmp_path / "cache")
 
 
+def test_one_file_serves_any_reserved_port_straights(saved, monkeypatch):
+    """A layout's reserved port straights are not in the key: a file saved without them loads
+    into an environment that holds them, only their fields computed, and equals a build; one saved
+    with them loads without them."""
+    _, paths = saved
+    reserving = _fresh()
+    tasks = reserving.scene.tasks
+    reserving.reserve_port_straights(tasks)
+    computed = []
+    original = PotentialTable._component_field
+
+    def counted(table, component):
+        computed.append(component.id)
+        return original(table, component)
+
+    monkeypatch.setattr(PotentialTable, "_component_field", counted)
+    assert reserving.load_tables(paths[0].parent, [19.0]) == 1
+    assert sorted(computed) == sorted(f"straights:{task.id}" for task in tasks)
+    reference = _fresh()
+    reference.reserve_port_straights(tasks)
+    _same(reserving.table(19.0), reference.table(19.0))
+    later = paths[0].parent.parent / "with-reservations"
+    reserving.save_tables(later)
+    computed.clear()
+    assert _fresh().load_tables(later, [19.0]) == 1 and computed == []
+
+
 def test_saved_tables_load_without_a_build_and_equal_the_built_ones(saved, monkeypatch):
     built, paths = saved
     assert len(paths) == 2 and all(path.is_file() for path in paths)

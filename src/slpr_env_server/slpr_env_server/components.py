@@ -22,7 +22,8 @@ class CylindricalBounds:
 class ExternalComponent:
     """Base of the ECs the rules act on.
 
-    ``kind`` is "obstacle" or "pipe"; ``attractive`` flags accessories pipes should run close to.
+    ``kind`` is "obstacle", "pipe" or "straights" (a layout task's reserved port straights);
+    ``attractive`` flags accessories pipes should run close to.
     """
 
     id: str

@@ -14,7 +14,7 @@ from slpr_env_server.components import ExternalComponent
 from slpr_env_server.errors import SceneError
 from slpr_env_server.manufacturing import ManufacturingRules, manufacturing_rules
 from slpr_env_server.obstacles import DEFAULT_MAX_DEPTH, DEFAULT_SAMPLE_SPACING, Obstacle
-from slpr_env_server.pipes import RoutedPipe
+from slpr_env_server.pipes import PIPE_KINDS, STRAIGHTS_PREFIX, PortStraights, RoutedPipe, straights_id
 from slpr_env_server.potential_table import DEFAULT_RAY_RANGE, ComponentField, PotentialTable
 from slpr_env_server.rules import RuleSet
 from slpr_env_server.scene import ObstacleSpec, Scene
@@ -37,7 +37,10 @@ class EngineEnvironment:
         sample_spacing: float = DEFAULT_SAMPLE_SPACING,
         max_depth: int = DEFAULT_MAX_DEPTH,
         ray_range: float = DEFAULT_RAY_RANGE,
+        reserve_port_straights: bool = False,
     ):
+        """reserve_port_straights: hold every scene task's port straights from the start, as the
+        scene's obstacles (`reserve_port_straights` below; the env_server's layout)."""
         self.scene = scene
         self.layout = scene.layout.space()
         self.cell_size = cell_size
@@ -49,6 +52,9 @@ class EngineEnvironment:
         self._tables: dict[float, PotentialTable] = {}
         for spec in scene.obstacles:
             self._components[spec.id] = self._obstacle(spec, scene.obstacle_mesh(spec.id))
+        for task in scene.tasks if reserve_port_straights else []:
+            straights = PortStraights(task, self.manufacturing(task).port_straight_mm)
+            self._components[straights.id] = straights
 
     @classmethod
     def from_scene(cls, scene: Scene, cell_size: float | None = None, **options) -> EngineEnvironment:
@@ -81,6 +87,13 @@ class EngineEnvironment:
     def pipes(self) -> list[RoutedPipe]:
         return [c for c in self._components.values() if c.kind == "pipe"]
 
+    def reserved_straights(self) -> list[PortStraights]:
+        """The port straights reserved for a layout's tasks (`reserve_port_straights`)."""
+        return [c for c in self._components.values() if c.kind == "straights"]
+
+    def reserved_tasks(self) -> list[str]:
+        return [c.id[len(STRAIGHTS_PREFIX):] for c in self.reserved_straights()]
+
     def components(self) -> list[ExternalComponent]:
         return list(self._components.values())
 
@@ -109,7 +122,8 @@ class EngineEnvironment:
     def save_tables(self, directory: str | Path) -> list[Path]:
         """Write every table built (or loaded) so far into ``directory``, each under the key of the
         current state; returns the files."""
-        return [table_cache.write_table(directory, table_cache.table_key(self, diameter), table)
+        ids = [c.id for c in table_cache.cached_components(self)]
+        return [table_cache.write_table(directory, table_cache.table_key(self, diameter), table, ids)
                 for diameter, table in self._tables.items()]
 
     def load_tables(self, directory: str | Path, diameters: Iterable[float] | None = None) -> int:
@@ -205,13 +219,34 @@ class EngineEnvironment:
         self.pipe(pipe_id)
         self._remove(pipe_id)
 
+    def reserve_port_straights(self, tasks: Iterable) -> list[str]:
+        """Reserve the port straights of tasks (TaskSpecs) not reserved yet, as ECs of the `pipes`
+        rules (`PortStraights`, id straights:<task id>): every other pipe keeps the gap from them,
+        routed or not, until they are released. Exact for a layout of these tasks: each task's
+        route runs along its straights, so a pipe laid across one must move before the layout can
+        be complete. A task's own are lifted while it is planned (`pipes.own_ids`). -> ids added."""
+        added = []
+        for task in tasks:
+            key = straights_id(task.id)
+            if key not in self._components:
+                self._set(PortStraights(task, self.manufacturing(task).port_straight_mm))
+                added.append(key)
+        return added
+
+    def release_port_straights(self, task_ids: Iterable[str]) -> None:
+        """Drop the reservations of these tasks (those without one are skipped)."""
+        for key in [straights_id(task_id) for task_id in task_ids]:
+            if key in self._components and self._components[key].kind == "straights":
+                self._remove(key)
+
     @contextmanager
     def lifted(self, pipe_ids: Iterable[str]) -> Iterator[None]:
-        """Take the registered pipes among pipe_ids out for a while, then put the same pipes back
-        (two versions each, as remove and add). Their table fields are kept and reused: computing a
-        pipe's field again took 25 ms a table, on every judgement of a route with its own pipe lifted."""
+        """Take the registered pipes and reserved port straights among pipe_ids out for a while,
+        then put the same back (two versions each, as remove and add). Their table fields are kept
+        and reused: computing a pipe's field again took 25 ms a table, on every judgement of a route
+        with its own pipe lifted."""
         pipes = [self._components[key] for key in dict.fromkeys(pipe_ids)
-                 if key in self._components and self._components[key].kind == "pipe"]
+                 if key in self._components and self._components[key].kind in PIPE_KINDS]
         fields = [self._remove(pipe.id) for pipe in pipes]
         try:
             yield

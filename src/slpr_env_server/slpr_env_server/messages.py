@@ -173,9 +173,11 @@ def obstacle_to_msg(obstacle_id: str, mesh: trimesh.Trimesh, attractive: bool) -
 
 
 def obstacle_set_to_msg(version: int, obstacles: list[Obstacle], frame_id: str, stamp, *, scene: str = "",
-                        cell_size_mm: float | None = None) -> ObstacleSet:
-    """The state message; scene and cell_size_mm (None = per pipe diameter) say how its tables are built."""
-    msg = ObstacleSet(version=version, obstacles=obstacles, scene=scene, cell_size=(cell_size_mm or 0.0) / MM_PER_M)
+                        cell_size_mm: float | None = None, reserved_tasks: list[str] = ()) -> ObstacleSet:
+    """The state message; scene, cell_size_mm (None = per pipe diameter) and the tasks whose port
+    straights are reserved say how its tables are built."""
+    msg = ObstacleSet(version=version, obstacles=obstacles, scene=scene, cell_size=(cell_size_mm or 0.0) / MM_PER_M,
+                      reserved_tasks=list(reserved_tasks))
     msg.header.frame_id, msg.header.stamp = frame_id, stamp
     return msg
 

@@ -4,12 +4,19 @@ A thin rclpy adapter over ``EngineEnvironment``. Obstacle updates are queued as 
 applied in one batch per timer tick, so a burst is coalesced: tables and the obstacle set are
 published once per batch, always for a fully applied state. Every update, accepted or not, gets an
 EnvironmentEvent; a rejected one leaves the environment exactly as it was. The state carries the
-scene name and the table cell size, and each table the SHA-256 of its repulsive grid, so a planner
-builds the same tables and can prove it (it is the one owner of the environment, routed pipes
-included: planners register their pipes here as PIPE updates).
+scene name, the table cell size and the tasks whose port straights it reserves, and each table
+the SHA-256 of its repulsive grid, so a planner builds the same tables and can prove it (it is the
+one owner of the environment, routed pipes included: planners register their pipes here as PIPE
+updates).
+
+With ``reserve_port_straights`` (on by default) every scene task's port straights are ECs of the
+`pipes` rules from the start (`PortStraights`): each task's route must run along its own, so a
+pipe laid across another task's could never be part of the finished layout, and the layout's
+rip-ups for it (a probe, a pipe moved, two re-routes) never happen.
 
 A pipe is registered atomically: within the batch, it is checked against the pipes registered at
-that moment (`pipes.clashing_pipes`, the validity check's pipes rule) and refused with reason
+that moment and the reserved port straights (`pipes.clashing_pipes`, the validity check's pipes
+rule) and refused with reason
 PIPE_CLASH, naming the pipes it comes too close to, when it would break the pipes gap even after
 the rest of its batch is applied (a burst that moves several pipes at once). Several
 planners route one layout by taking its tasks from the layout queue this node owns
@@ -90,13 +97,17 @@ class EnvServer(Node):
             description="a planner gone from the graph this long loses its layout-queue tasks to the others"))
         self.declare_parameter("scenario", "", ParameterDescriptor(
             description="set to a scenario id of the scene file to apply it (at start or at run time)"))
+        self.declare_parameter("reserve_port_straights", True, ParameterDescriptor(
+            description="reserve every scene task's port straights (the pipes gap kept from them by every "
+                        "other pipe, routed or not): a layout then never lays a pipe across a later task's"))
         self.declare_parameter("state_dir", "", ParameterDescriptor(
             description="directory of the journal of accepted changes, replayed on restart; empty = next to "
                         "the recording (<rrd>.state/), or none without a recording"))
         self.frame_id = self.get_parameter("frame_id").value
         scene = load_scene(self.get_parameter("scene").value)
         cell_size = self.get_parameter("cell_size").value or None
-        self.environment = EngineEnvironment.from_scene(scene, cell_size=cell_size)
+        self.environment = EngineEnvironment.from_scene(
+            scene, cell_size=cell_size, reserve_port_straights=self.get_parameter("reserve_port_straights").value)
         self.diameters = sorted({task.diameter for task in scene.tasks})
         self.pipes_gap = pipes_gap(scene.rules)
         self.queue = LayoutQueue(task.id for task in scene.tasks)
@@ -246,7 +257,8 @@ class EnvServer(Node):
             candidate = RoutedPipe(change.id, centerline, diameter)
         except ValueError as error:
             raise SceneError(TOPIC_UPDATES, f"{shown!r}.centerline", str(error)) from None
-        clashes = clashing_pipes(candidate, self.environment.pipes(), self.pipes_gap)
+        clashes = clashing_pipes(candidate, [*self.environment.pipes(), *self.environment.reserved_straights()],
+                                 self.pipes_gap)
         if not clashes:
             return None
         return Answer(change.id, False, reason=EnvironmentEvent.PIPE_CLASH,
@@ -340,7 +352,8 @@ class EnvServer(Node):
         for gone in set(self._messages) - {*env.obstacle_ids(), *env.pipe_ids()}:
             del self._messages[gone]
         self.obstacles_pub.publish(messages.obstacle_set_to_msg(env.version, obstacles, self.frame_id, stamp,
-                                                                scene=env.scene.name, cell_size_mm=env.cell_size))
+                                                                scene=env.scene.name, cell_size_mm=env.cell_size,
+                                                                reserved_tasks=env.reserved_tasks()))
         for diameter in self.diameters:
             self.table_pub.publish(messages.table_to_msg(env.table(diameter), env.version, self.frame_id, stamp))
         if self.recording is not None:

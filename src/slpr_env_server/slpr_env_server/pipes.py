@@ -1,5 +1,6 @@
-"""Previously routed pipes as ECs, so later pipes keep clearance from them (multi-pipe routing), and
-the pipe-clearance check the env_server makes when a pipe is registered.
+"""Previously routed pipes as ECs, so later pipes keep clearance from them (multi-pipe routing), the
+port straights a layout reserves for its tasks, and the pipe-clearance check the env_server makes
+when a pipe is registered.
 """
 
 from __future__ import annotations
@@ -16,6 +17,8 @@ from slpr_env_server.octree import theta_span
 
 CENTERLINE_SPACING = 1.0  # mm between centreline samples: the distance errs high by at most half of it
 PIPE_PREFIX = "pipe:"  # the EC id of a task's routed pipe: pipe:<task id>
+STRAIGHTS_PREFIX = "straights:"  # the EC id of a task's reserved port straights: straights:<task id>
+PIPE_KINDS = ("pipe", "straights")  # the EC kinds the `pipes` rules keep their gap from
 # A registered centreline is the route's curve sampled every 5 mm (chord error below 0.1 mm on the
 # tightest 2 D bend), while planners judge the curve itself: a registration may measure this much
 # closer than the route was judged and still be the same valid route.
@@ -25,6 +28,16 @@ REGISTRATION_TOLERANCE_MM = 0.1
 def pipe_id(task_id: str) -> str:
     """The EC id under which the environment holds task_id's routed pipe."""
     return PIPE_PREFIX + task_id
+
+
+def straights_id(task_id: str) -> str:
+    """The EC id under which the environment holds task_id's reserved port straights."""
+    return STRAIGHTS_PREFIX + task_id
+
+
+def own_ids(task_id: str) -> list[str]:
+    """The ECs that are task_id's own, never its obstacles: its routed pipe and its port straights."""
+    return [pipe_id(task_id), straights_id(task_id)]
 
 
 def task_of_pipe(component_id: str) -> str | None:
@@ -48,7 +61,10 @@ class RoutedPipe(ExternalComponent):
         self.id = pipe_id
         self.diameter = float(diameter)
         self.centerline = centerline
-        self.samples = _resample(centerline, CENTERLINE_SPACING)
+        self._index(_resample(centerline, CENTERLINE_SPACING))
+
+    def _index(self, samples: np.ndarray) -> None:
+        self.samples = samples
         self._tree = cKDTree(self.samples)
         zrt = to_cylindrical(self.samples)
         start, width = theta_span(zrt[:, 2])
@@ -62,6 +78,25 @@ class RoutedPipe(ExternalComponent):
         axis_distance, _ = self._tree.query(np.asarray(points, dtype=float),
                                             distance_upper_bound=cutoff + 0.5 * self.diameter)
         return axis_distance - 0.5 * self.diameter
+
+
+class PortStraights(RoutedPipe):
+    """The two port straights of a layout task (each ``straight_mm`` along its port's direction):
+    every route of the task runs along them, so no other pipe of the layout may come within the
+    pipes gap of them, routed or not yet. A layout reserves them from its start (a pipe laid across
+    one would be ripped up later); ``centerline`` is the two segments' four end points."""
+
+    kind = "straights"
+
+    def __init__(self, task, straight_mm: float):
+        ends = []
+        for port in (task.start, task.target):
+            point, direction = np.asarray(port.point, float), np.asarray(port.direction, float)
+            ends.append(np.vstack([point, point + float(straight_mm) * direction / np.linalg.norm(direction)]))
+        self.id = straights_id(task.id)
+        self.diameter = float(task.diameter)
+        self.centerline = np.vstack(ends)
+        self._index(np.vstack([_resample(segment, CENTERLINE_SPACING) for segment in ends]))
 
 
 def pipes_gap(rules: Sequence) -> float:
@@ -83,12 +118,15 @@ class PipeClash:
 
 
 def clashing_pipes(candidate: RoutedPipe, registered: Iterable[RoutedPipe], gap_mm: float) -> list[PipeClash]:
-    """The registered pipes (other than the candidate's own id) that the candidate's wall comes closer
-    to than gap_mm, less REGISTRATION_TOLERANCE_MM. The same measure as validity.check_route's pipes
-    rule (RoutedPipe.distance from the route's samples, minus its radius), on the env_server's pipes."""
+    """The registered pipes and reserved port straights (other than the candidate's own) that the
+    candidate's wall comes closer to than gap_mm, less REGISTRATION_TOLERANCE_MM. The same measure
+    as validity.check_route's pipes rule (RoutedPipe.distance from the route's samples, minus its
+    radius), on the env_server's pipes."""
+    task = task_of_pipe(candidate.id)
+    own = own_ids(task) if task is not None else [candidate.id]
     clashes = []
     for pipe in registered:
-        if pipe.id == candidate.id:
+        if pipe.id in own:
             continue
         # a clash is closer than the gap: the search may stop there (inf when no sample is)
         clearance = float(pipe.distance(candidate.samples, cutoff=gap_mm + candidate.margin).min()) - candidate.margin

@@ -98,8 +98,8 @@ class PotentialTable:
         ray_range: float = DEFAULT_RAY_RANGE,
         fields: Mapping[str, ComponentField] | None = None,
     ):
-        """``fields``: the EC fields of ``components`` by id, as a table of the same key computed
-        them (``table_cache``); None computes them. They are most of a build's time, and the
+        """``fields``: EC fields by id, as a table of the same key computed them (``table_cache``);
+        the fields of components not in it are computed. They are most of a build's time, and the
         rest of the table is derived from them exactly as in a build."""
         self.layout = layout
         self.rules = rules
@@ -125,8 +125,8 @@ class PotentialTable:
         self._fields: dict[str, ComponentField] = {}
         for component in components:
             self._order.append(component.id)
-            self._fields[component.id] = (self._component_field(component) if fields is None
-                                          else fields[component.id])
+            self._fields[component.id] = (fields[component.id] if fields is not None and component.id in fields
+                                          else self._component_field(component))
         size = n_z * n_rho * n_theta
         self._ec_potential = np.zeros(size)
         self._ec_repulsive = np.zeros(size, dtype=bool)

@@ -18,6 +18,7 @@ import numpy as np
 
 from slpr_env_server.components import ExternalComponent
 from slpr_env_server.layout_space import BoundaryDistances, LayoutSpace
+from slpr_env_server.pipes import PIPE_KINDS
 from slpr_env_server.scene import RuleSpec
 
 
@@ -48,7 +49,7 @@ class AttractiveObstacles(ComponentTarget):
 
 class RoutedPipes(ComponentTarget):
     def selects(self, component):
-        return component.kind == "pipe"
+        return component.kind in PIPE_KINDS  # routed pipes and reserved port straights
 
 
 class BoundaryTarget:

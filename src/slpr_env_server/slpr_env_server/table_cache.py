@@ -12,7 +12,9 @@ a table is computed from:
 - the external components in summation order, each by content: an obstacle's mesh (vertices,
   faces) and its sampled surface, a routed pipe's centreline and diameter; so the scene's meshes
   as loaded, scenario changes and registered pipes are all in it (the version counter is not:
-  two environments with the same components have the same tables);
+  two environments with the same components have the same tables). Not a layout's reserved port
+  straights (`cached_components`): their fields are a few short segments' and are computed on
+  loading, so one file serves every set of reserved tasks;
 - the pipe diameter, the cell size, the surface sample spacing, the octree depth, the ray range;
 - the code: the source of this package and the numpy / scipy / trimesh versions, so a change to
   how a table is computed never meets an old file.
@@ -107,6 +109,11 @@ def _add_component(key: _Key, component: ExternalComponent) -> None:
         raise TypeError(f"no table-cache key for a {type(component).__name__} component")
 
 
+def cached_components(environment: EngineEnvironment) -> list[ExternalComponent]:
+    """The ECs whose fields a table file holds, in summation order: all but reserved port straights."""
+    return [component for component in environment.components() if component.kind != "straights"]
+
+
 def table_key(environment: EngineEnvironment, diameter: float) -> str:
     """Hex key of the table of ``diameter`` mm in the environment's current state (see above)."""
     diameter = float(diameter)
@@ -121,7 +128,7 @@ def table_key(environment: EngineEnvironment, diameter: float) -> str:
     key.add("sample_spacing", float(environment.sample_spacing))
     key.add("max_depth", int(environment.max_depth))
     key.add("ray_range", float(environment.ray_range))
-    for component in environment.components():
+    for component in cached_components(environment):
         _add_component(key, component)
     return key.digest.hexdigest()
 
@@ -130,11 +137,12 @@ def table_path(directory: str | Path, diameter: float, key: str) -> Path:
     return Path(directory) / f"table-{float(diameter)!r}mm-{key}.npz"
 
 
-def write_table(directory: str | Path, key: str, table: PotentialTable) -> Path:
-    """Write the table's EC fields under key into directory (created if missing), atomically."""
+def write_table(directory: str | Path, key: str, table: PotentialTable, ids: list[str] | None = None) -> Path:
+    """Write the table's EC fields (of the components ids, default all) under key into directory
+    (created if missing), atomically."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
-    fields = table.component_fields()
+    fields = {i: f for i, f in table.component_fields().items() if ids is None or i in ids}
     arrays: dict[str, np.ndarray] = {"key": np.array(key), "diameter": np.array(table.diameter),
                                      "ids": np.array(list(fields), dtype=str)}
     for i, field in enumerate(fields.values()):
@@ -180,7 +188,7 @@ def read_tables(directory: str | Path, environment: EngineEnvironment,
     """EC fields by diameter of the files in directory whose key is the environment's (only the
     given diameters, if any)."""
     wanted = cached_diameters(directory) if diameters is None else sorted({float(d) for d in diameters})
-    ids = [component.id for component in environment.components()]
+    ids = [component.id for component in cached_components(environment)]
     found = {}
     for diameter in wanted:
         key = table_key(environment, diameter)

@@ -7,3 +7,6 @@ Obstacle[] obstacles
 # the table cell size in metres (0 = each table's cells are as large as its pipe diameter).
 string scene
 float64 cell_size
+# The scene's tasks whose port straights the env_server reserves (ECs of the `pipes` rules, ids
+# straights:<task id>, not in obstacles): no other pipe may come within the pipes gap of them.
+string[] reserved_tasks

@@ -62,7 +62,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from slpr_env_server.environment import EngineEnvironment
-from slpr_env_server.pipes import pipe_id, pipes_gap
+from slpr_env_server.pipes import own_ids, pipe_id, pipes_gap, straights_id
 from slpr_env_server.scene import TaskSpec
 from slpr_planner.evaluation import judged_route
 from slpr_planner.planners import accepts, get_planner, run_planner
@@ -280,13 +280,17 @@ def closest_pairs(routes: dict[str, Route]) -> dict[tuple[str, str], float]:
 
 def route_layout(environment: EngineEnvironment, router: Router, *,
                  tasks: Sequence[TaskSpec] | None = None, order: Sequence[str] | None = None,
-                 max_rounds: int = DEFAULT_MAX_ROUNDS,
-                 progress: ProgressCallback | None = None) -> LayoutResult:
+                 max_rounds: int = DEFAULT_MAX_ROUNDS, progress: ProgressCallback | None = None,
+                 reserve_straights: bool = True) -> LayoutResult:
     """Route tasks (default: all of the scene's) as one layout and register each valid route as
     a pipe in environment. Pipes of these tasks already registered are replaced. Order: `order`,
-    then the straight tasks, then the default (module docs)."""
+    then the straight tasks, then the default (module docs). reserve_straights: reserve every
+    task's port straights in environment first (module docs); False leaves the environment's
+    reservations as they are."""
     started = time.perf_counter()
     tasks = list(environment.scene.tasks if tasks is None else tasks)
+    if reserve_straights:
+        environment.reserve_port_straights(tasks)
     listed = list(order or [])  # the service's start order lists every task: nothing left to judge
     with environment.lifted([pipe_id(task.id) for task in tasks]):  # none of this layout's pipes in the way
         first = listed + straight_tasks(environment, [task for task in tasks if task.id not in listed])
@@ -395,7 +399,7 @@ class _Layout:
         Pipes block the task: it fails here and rip-up moves them (`quick_only` remembers it for
         `plan_in_full`). Nothing blocks it: the probe's route when it holds, else a full plan.
         Obstacles alone block it: it fails."""
-        own = [pipe_id(task_id)]
+        own = own_ids(task_id)
         quick = (quick or not self.in_full) and self.router.quick_try
         self.quick_only.discard(task_id)
         if self._settle(task_id, self._plan(task_id, stage, own, quick=quick)) or not quick:
@@ -427,7 +431,7 @@ class _Layout:
         if self.judged.get(task_id) is route:
             self.register(task_id, route)
             return True
-        with self.environment.lifted([pipe_id(task_id)]):
+        with self.environment.lifted(own_ids(task_id)):
             judged = judged_route(self.environment, self.tasks[task_id], route.curve, route.method,
                                   scenario=route.scenario,
                                   free_control_points=route.metrics.control_points,
@@ -482,7 +486,7 @@ class _Layout:
                        - 0.5 * (diameter + self.tasks[other].diameter) < NEIGHBOUR_REACH_MM
                        for other, old in moved.items()):
                 continue
-            candidate = self._plan(task_id, "shorter", [pipe_id(task_id)], quick=True)
+            candidate = self._plan(task_id, "shorter", own_ids(task_id), quick=True)
             if candidate.success and candidate.metrics.length < route.metrics.length - SHORTER_BY_MM:
                 self.routes[task_id] = candidate
                 self.register(task_id, candidate)
@@ -521,9 +525,10 @@ class _Layout:
         return route.success
 
     def _probe(self, task_id: str) -> Route:
-        """The task planned with every pipe lifted (once per run): quick first, in full when that fails."""
+        """The task planned with every pipe lifted (once per run): quick first, in full when that
+        fails. The other tasks' reserved port straights stay: no rip-up moves them."""
         if task_id not in self.probes:
-            lifted = self.environment.pipe_ids()
+            lifted = [*self.environment.pipe_ids(), straights_id(task_id)]
             probe = self._plan(task_id, "probe", lifted, quick=True)
             if not probe.success and self.router.quick_try and self.in_full:
                 probe = self._plan(task_id, "probe", lifted)

@@ -19,7 +19,7 @@ import trimesh
 
 from slpr_env_server.changes import Change, apply_change
 from slpr_env_server.environment import EngineEnvironment
-from slpr_env_server.pipes import pipe_id
+from slpr_env_server.pipes import own_ids, pipe_id
 from slpr_env_server.scene import ObstacleSpec
 
 MESH_MATCH_MM = 1e-6  # vertices closer than this count as the same mesh (m <-> mm round trips)
@@ -112,12 +112,17 @@ class EnvironmentMirror:
         return True
 
     def sync(self, obstacles: dict[str, tuple[trimesh.Trimesh, bool]], version: int,
-             pipes: dict[str, tuple[np.ndarray, float]] | None = None) -> EnvironmentChange:
-        """Make the environment hold exactly `obstacles` (id -> (mesh mm, attractive)) and registered
-        `pipes` (id -> (centreline mm, diameter mm)), as one published state."""
+             pipes: dict[str, tuple[np.ndarray, float]] | None = None,
+             reserved: Collection[str] = ()) -> EnvironmentChange:
+        """Make the environment hold exactly `obstacles` (id -> (mesh mm, attractive)), registered
+        `pipes` (id -> (centreline mm, diameter mm)) and the port straights of the `reserved` scene
+        tasks, as one published state. (The env_server reserves them once, at its start: they are
+        no design change to react to.)"""
         env = self.environment
         pipes = pipes or {}
         change = EnvironmentChange(version=version)
+        env.release_port_straights([t for t in env.reserved_tasks() if t not in reserved])
+        env.reserve_port_straights([task for task in env.scene.tasks if task.id in reserved])
 
         def apply(operation: str, key: str, **geometry) -> None:
             apply_change(env, Change(operation, key, **geometry))
@@ -226,6 +231,7 @@ class EnvironmentMirror:
 
     @contextmanager
     def without_own_pipe(self, task_id: str) -> Iterator[None]:
-        """A task's own registered pipe is not an obstacle to itself: lift it while planning or judging."""
-        with self.environment.lifted([pipe_id(task_id)]):
+        """A task's own registered pipe and reserved port straights are not obstacles to itself: lift
+        them while planning or judging."""
+        with self.environment.lifted(own_ids(task_id)):
             yield

@@ -419,7 +419,7 @@ class PlannerNode(Node):
             self.get_logger().info(f"tables built like the env_server's: cell size "
                                    f"{'the pipe diameter' if cell_size is None else f'{cell_size:g} mm'}")
         change = self.service.sync(messages.obstacles_from_msg(state), int(state.version),
-                                   messages.pipes_from_msg(state))
+                                   messages.pipes_from_msg(state), list(state.reserved_tasks))
         self.synced_once = True
         self.get_logger().info(f"environment version {state.version}: changed {change.changed_ids or 'nothing'}")
         if self.recording is not None:
@@ -430,7 +430,7 @@ class PlannerNode(Node):
             self.recording.flush(timeout_sec=5.0)
         self._check_tables(int(state.version))
         if self.tuner is not None:
-            self.tuner.on_change(self.service.environment)  # a fine-tune when the engine model is stale
+            self.tuner.on_change(self.service.environment, self.service.version)  # a fine-tune when stale
         if change:  # a state that changed nothing here (the echo of this planner's own pipe) asks for no re-check
             self.pending = change if self.pending is None else self.pending.merge(change)
 

@@ -121,9 +121,10 @@ class RoutingService:
         return self.mirror.adopt_cell_size(cell_size)
 
     def sync(self, obstacles: dict[str, tuple[trimesh.Trimesh, bool]], version: int,
-             pipes: dict[str, tuple[np.ndarray, float]] | None = None) -> EnvironmentChange:
+             pipes: dict[str, tuple[np.ndarray, float]] | None = None,
+             reserved: Collection[str] = ()) -> EnvironmentChange:
         """Apply a published state to the mirror (EnvironmentMirror.sync)."""
-        return self.mirror.sync(obstacles, version, pipes)
+        return self.mirror.sync(obstacles, version, pipes, reserved)
 
     def pipe_updates(self) -> list[PipeUpdate]:
         """What the env_server must apply to hold the known tasks' pipes as the mirror does, and
@@ -305,7 +306,8 @@ class RoutingService:
                 self._remember(self.tasks[task_id], self._plan_in_layout(self.tasks[task_id]), keep_valid=False)
             return None
         result = route_layout(self.environment, self._router(), tasks=tasks, order=order,
-                              progress=self._tracked(progress))
+                              progress=self._tracked(progress),
+                              reserve_straights=False)  # the env_server's reservations, mirrored
         for task_id in result.order:
             self._remember(self.tasks[task_id], result.routes[task_id], keep_valid=False)
         return result

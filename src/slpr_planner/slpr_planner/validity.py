@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from slpr_env_server.layout_space import BoundaryDistances, to_cylindrical
-from slpr_env_server.pipes import pipe_id, pipes_gap, task_of_pipe
+from slpr_env_server.pipes import own_ids, pipes_gap, task_of_pipe
 from slpr_planner.exact_check import mesh_signed_distance
 from slpr_planner.nurbs import NurbsCurve
 from slpr_planner.route import RuleViolation
@@ -113,8 +113,9 @@ def check_route(environment, task, curve: NurbsCurve) -> Verdict:
     boundary = {k: v for k, v in surfaces.items() if k == "layout boundary" or k.startswith("obstacle ")}
     nearest = min(boundary, key=lambda k: boundary[k].min())
     closest_pipe, closest_clearance = None, None
-    if pipes:
-        closest = min(pipes, key=lambda k: pipes[k].min())
+    routed = [key for key in pipes if task_of_pipe(key) is not None]  # not the reserved straights
+    if routed:
+        closest = min(routed, key=lambda k: pipes[k].min())
         closest_pipe, closest_clearance = task_of_pipe(closest), float(pipes[closest].min())
     return Verdict(violations, float(boundary[nearest].min()), nearest, min_radius, straights[0],
                    straights[1], closest_pipe, closest_clearance,
@@ -208,15 +209,16 @@ def _box_distance(points: np.ndarray, box: np.ndarray) -> float:
 
 
 def _pipe_clearances(environment, task, samples: _Samples) -> dict[str, np.ndarray]:
-    """Wall-to-wall clearance (N,) mm to every routed pipe but the task's own, by EC id: exact
-    wherever it is below the pipes gap or is the smallest, inf elsewhere. Every COARSE_EVERY-th
-    sample first bounds the smallest from above, and the search for the others stops beyond that
-    bound (each of 12 pipes cost 20 ms a judgement at 1 mm samples; the verdict is the same)."""
-    own = pipe_id(task.id)
+    """Wall-to-wall clearance (N,) mm to every routed pipe and reserved port straight but the
+    task's own, by EC id: exact wherever it is below the pipes gap or is the smallest, inf
+    elsewhere. Every COARSE_EVERY-th sample first bounds the smallest from above, and the search
+    for the others stops beyond that bound (each of 12 pipes cost 20 ms a judgement at 1 mm
+    samples; the verdict is the same)."""
+    own = own_ids(task.id)
     gap = pipes_gap(environment.scene.rules)
     out = {}
-    for pipe in environment.pipes():
-        if pipe.id != own:
+    for pipe in [*environment.pipes(), *environment.reserved_straights()]:
+        if pipe.id not in own:
             bound = float(pipe.distance(samples.points[::COARSE_EVERY]).min())
             cutoff = max(bound, gap + samples.radius) + 1.0
             out[pipe.id] = pipe.distance(samples.points, cutoff=cutoff) - samples.radius
