@@ -19,6 +19,15 @@ detour or a rip-up (on the default engine pipe-13's 1141 mm route took pipe-9's 
 the layout ripped it up and routed it again), while a long pipe goes round a straight tube for a
 few millimetres.
 
+Port straights: `route_layout` first reserves every task's port straights in the environment
+(`EngineEnvironment.reserve_port_straights`; the service mirrors the env_server's): each is an EC
+of the `pipes` rules for every other task, in the tables and the exact check, and a task's own are
+lifted with its pipe while it is planned or judged. Every route of a task runs along its
+straights, so a pipe laid across one could never stay in the finished layout: on the default
+engine pipe-11's short route passed through pipe-5's target straight, and the probe, rip-up and
+re-routes that followed were about 100 s of a per-pipe layout. The probe keeps the other tasks'
+straights: no rip-up moves them.
+
 Quick tries: a router with one (`Router.quick_try`: the engine model's rollouts and polish without
 the slow fine-tune, training alone and fallback method) plans each task quickly first. When that
 fails, the probe below decides what comes next: pipes block the task (rip-up moves them, in about
