@@ -155,3 +155,37 @@ def test_a_start_that_loops_back_is_screened_with_the_loop_cut_out(environment, 
     raw = polisher.curve(looped, np.ones(len(looped))).length()
     assert len(ranked) == 2 and len(ranked[0].free_points) < len(looped)
     assert [start.raw_length_mm for start in ranked] == pytest.approx([raw, raw])
+
+
+
+def test_a_valid_start_that_the_screening_breaks_still_gives_a_valid_route(repo, tmp_path):
+    """On test-small with a 2 D bend rule and no bend penalty, the screening's descent pulls a
+    valid detour round the block tighter than the rule, and its polish cannot mend it; the planner
+    then polishes the start as it was given, whose gate falls back to it."""
+    import yaml
+
+    from slpr_planner.planners.slpr import SlprPlanner
+    from slpr_planner.rl.agent import Candidate, TrainingCurve, TrainResult
+
+    data = yaml.safe_load((repo / "configs/scenes/test-small.yaml").read_text())
+    for rule in data["rules"]:
+        if rule.get("kind") == "bend-radius":
+            rule["diameters"] = 2.0
+    (tmp_path / "strict.yaml").write_text(yaml.safe_dump(data))
+    environment = EngineEnvironment.from_scene(load_scene(tmp_path / "strict.yaml"))
+    task = environment.scene.task("around-block")
+    wide = np.column_stack([np.full(5, 130.0), np.full(5, 360.0), np.linspace(100.0, 300.0, 5)])
+    start = polish_route(environment, task, wide, None,  # its evaluations bound it, not the clock
+                         PolishConfig(budget_ms=60_000.0, max_evaluations=3000, drop_points=False))
+    assert start.route.success, start.route.message
+    planner = SlprPlanner(overrides={"polish.bend_penalty": 0.0, "polish.screen_ms": 1000.0})
+    config = planner.config
+    [screened, *_] = polish.rank_starts(environment, task, [(start.free_points, start.free_weights)],
+                                        config.polish, config.env)
+    broken = polish_route(environment, task, screened.free_points, screened.free_weights, config.polish, config.env)
+    assert not broken.route.success and "bend-radius" in broken.route.metrics.failed_rules
+    result = TrainResult(None, None, None, None, [Candidate(start.route.metrics.length, start.free_points,
+                                                            start.free_weights, 0)],
+                         TrainingCurve(), None, 0, 0, 0.0, 0.0)
+    route = planner._finish(result, task, environment, lambda: False, required=False)
+    assert route is not None and route.success, route and route.message

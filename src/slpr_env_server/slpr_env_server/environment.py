@@ -39,8 +39,8 @@ class EngineEnvironment:
         ray_range: float = DEFAULT_RAY_RANGE,
         reserve_port_straights: bool = False,
     ):
-        """reserve_port_straights: hold every scene task's port straights from the start, as the
-        scene's obstacles (`reserve_port_straights` below; the env_server's layout)."""
+        """reserve_port_straights: hold every scene task's port straights from the start, like the
+        scene's obstacles, at version 0 (`reserve_port_straights` below; the env_server's)."""
         self.scene = scene
         self.layout = scene.layout.space()
         self.cell_size = cell_size

@@ -203,6 +203,15 @@ class SlprPlanner:
                     best = polished
                 if best is not None and tried >= self.polish_routes:
                     break  # the first valid polish; with polish_routes N, the shortest of the first N
+            if best is None:
+                # The screening descends every start before its polish, and that descent can break
+                # a rule the start met: pipe-7 beside pipe-12 had three valid arrivals, each screened
+                # into a bend 0.1-3.8 mm under the radius just past its start straight. The first
+                # start as given, polished alone, falls back to itself.
+                points, weights = starts[0]
+                polished = polish_route(environment, task, points, weights, self.config.polish,
+                                        self.config.env).route
+                best = polished if polished.success else None
             route = best or route or first
         elif route is None and required:
             raise NoValidRouteFound(f"no clean training route of {task.id} passed the rules "
