@@ -362,10 +362,9 @@ def test_a_goal_that_an_own_pipe_blocks_moves_it_and_both_are_registered(tmp_pat
 
     from slpr_planner.messages import pipes_from_msg
 
-    layout_scene = LAYOUT_SCENE
-    scene = load_scene(layout_scene)
-    with process(node_command("env_server", scene=layout_scene, reserve_port_straights="false")) as env_server, \
-            process(planner_command(tmp_path, scene=layout_scene, method="bent")) as planner, \
+    scene = load_scene(LAYOUT_SCENE)
+    with process(node_command("env_server", scene=LAYOUT_SCENE, reserve_port_straights="false")) as env_server, \
+            process(planner_command(tmp_path, scene=LAYOUT_SCENE, method="bent")) as planner, \
             ros_node("user") as (node, executor):
         graph = Graph(node, executor)
         states: list[ObstacleSet] = []
