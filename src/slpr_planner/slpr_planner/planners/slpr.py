@@ -172,7 +172,7 @@ class SlprPlanner:
                 ) -> Route | None:
         """The route of a training (or search) result: its starts ranked (``polish.rank_starts``),
         the first that polishes valid (with polish_routes N: the shortest valid of the first N),
-        else its chosen route. Raises NoValidRouteFound when there is nothing to polish (None
+        else the first start polished as given (not screened), else its chosen route. Raises NoValidRouteFound when there is nothing to polish (None
         instead when not required: the engine search falls back to a fine-tune, the fine-tune to
         training the pipe alone)."""
         from slpr_planner.polish import polish_route, rank_starts
