@@ -137,12 +137,13 @@ def table_path(directory: str | Path, diameter: float, key: str) -> Path:
     return Path(directory) / f"table-{float(diameter)!r}mm-{key}.npz"
 
 
-def write_table(directory: str | Path, key: str, table: PotentialTable, ids: list[str] | None = None) -> Path:
-    """Write the table's EC fields (of the components ids, default all) under key into directory
-    (created if missing), atomically."""
+def write_table(directory: str | Path, key: str, table: PotentialTable, ids: list[str]) -> Path:
+    """Write the table's EC fields of the components ids (`cached_components`) under key into
+    directory (created if missing), atomically."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
-    fields = {i: f for i, f in table.component_fields().items() if ids is None or i in ids}
+    kept = set(ids)
+    fields = {i: f for i, f in table.component_fields().items() if i in kept}
     arrays: dict[str, np.ndarray] = {"key": np.array(key), "diameter": np.array(table.diameter),
                                      "ids": np.array(list(fields), dtype=str)}
     for i, field in enumerate(fields.values()):
