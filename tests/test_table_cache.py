@@ -13,6 +13,7 @@ from slpr_env_server.environment import EngineEnvironment
 from slpr_env_server.potential_table import PotentialTable
 from slpr_env_server.scene import ObstacleSpec, load_scene
 from slpr_planner.cli import main
+from slpr_planner.routing_service import RoutingService
 
 SCENES = Path(__file__).resolve().parents[1] / "configs" / "scenes"
 SMALL = SCENES / "test-small.yaml"
@@ -224,3 +225,27 @@ def test_tables_through_the_cache_build_once_then_load(tmp_path, monkeypatch):
     for diameter in (19.0, 27.0):
         _same(second.table(diameter), first.table(diameter))
     _fresh().tables_through_cache(None, [19.0])  # no cache: nothing is built or read
+
+
+def test_a_planners_mirror_loads_the_tables_env_server_cached(tmp_path, monkeypatch):
+    """The planner's table check needs its mirror's tables: they come from the user's cache that
+    the env_server fills at its start, or from an engine model's tables, not from a build."""
+    monkeypatch.setenv(table_cache.CACHE_DIR_VARIABLE, str(tmp_path / "user"))
+    server = _fresh()
+    server.tables_through_cache(table_cache.default_directory(), [19.0])  # the env_server's start
+    model_tables = tmp_path / "model" / "tables"
+    server.table(27.0)
+    server.save_tables(model_tables)
+    (model_tables / next(p.name for p in model_tables.glob("table-19.0*"))).unlink()
+
+    def no_build(*_):
+        raise AssertionError("the mirror computed an EC field")
+
+    monkeypatch.setattr(PotentialTable, "_component_field", no_build)
+    service = RoutingService(_fresh(), method="bent",
+                             method_options={"slpr": {"engine_model": str(tmp_path / "model")}})
+    assert service.table_caches() == [model_tables, table_cache.default_directory()]
+    assert service.load_cached_tables([19.0, 27.0]) == 2  # 27 mm from the model, 19 mm from the user's
+    for diameter in (19.0, 27.0):
+        _same(service.environment.table(diameter), server.table(diameter))
+    assert service.load_cached_tables([19.0, 27.0]) == 0  # held already: nothing read again

@@ -447,6 +447,7 @@ class PlannerNode(Node):
                                           f"{TABLE_WAIT_S:.0f} s: tables not checked")
                 return
             time.sleep(0.01)
+        self.service.load_cached_tables(sorted(tables))
         problems = [messages.table_mismatch(self.service.environment.table(diameter), msg)
                     for diameter, msg in sorted(tables.items()) if msg.version == version]
         problems = [p for p in problems if p]

@@ -30,6 +30,7 @@ import trimesh
 from slpr_env_server.environment import EngineEnvironment
 from slpr_env_server.pipes import pipe_id
 from slpr_env_server.scene import TaskSpec
+from slpr_env_server.table_cache import default_directory
 from slpr_planner.error_codes import ErrorCode, PlannerConfigError
 from slpr_planner.evaluation import judged_route
 from slpr_planner.layout import (CENTRELINE_STEP_MM, SHORTER_BY_MM, LayoutProgress, LayoutResult, make_room,
@@ -38,6 +39,7 @@ from slpr_planner.layout import (CENTRELINE_STEP_MM, SHORTER_BY_MM, LayoutProgre
 from slpr_planner.mirror import EnvironmentChange, EnvironmentMirror, PipeUpdate
 from slpr_planner.planners import accepts, get_planner, run_planner
 from slpr_planner.reroute_policy import RerouteDecision, ReroutePolicy
+from slpr_planner.rl.engine_model import TABLES_DIR
 from slpr_planner.route import Route
 from slpr_planner.route_store import RouteStore
 
@@ -119,6 +121,20 @@ class RoutingService:
     def adopt_cell_size(self, cell_size: float | None) -> bool:
         """Build tables as the env_server does (EnvironmentMirror.adopt_cell_size)."""
         return self.mirror.adopt_cell_size(cell_size)
+
+    def table_caches(self) -> list[Path]:
+        """Where the mirror's tables may be cached: each engine model's tables (`slpr pretrain`
+        writes them) and the user's table cache, which the env_server fills at its start."""
+        models = [Path(options["engine_model"]) / TABLES_DIR for options in self.method_options.values()
+                  if options.get("engine_model")]
+        return models + [directory for directory in [default_directory()] if directory is not None]
+
+    def load_cached_tables(self, diameters: Collection[float]) -> int:
+        """Load the mirror's tables of these diameters (mm) from a cache that holds them for its
+        current state (`table_caches`) instead of building them; how many were loaded. A planner's
+        first table check built both of the default engine's tables (0.55 s of CPU in every planner
+        process's start-up) before its first plan loaded the engine model's."""
+        return sum(self.environment.load_tables(directory, diameters) for directory in self.table_caches())
 
     def sync(self, obstacles: dict[str, tuple[trimesh.Trimesh, bool]], version: int,
              pipes: dict[str, tuple[np.ndarray, float]] | None = None,
