@@ -78,6 +78,22 @@ def test_boundary_zone_is_analytic_not_per_cell(small):
     assert table.violations(np.array([near, far])).tolist() == [True, False]
 
 
+def test_violations_with_a_margin_cover_the_whole_ball(small):
+    """A point the table calls clean with a margin has every point within the margin clean (the
+    polish's one lookup per sample); the margin is what turns the boundary verdict, 1 mm off."""
+    table = small.table(19.0)
+    near = to_cartesian(np.array([[60.0, 312.0, 0.1]]))  # 0.5 mm outside the casing's zone
+    assert not table.violations(near)[0] and table.violations(near, margin=1.0)[0]
+    rng = np.random.default_rng(3)
+    centres = rng.choice(table.cell_centers(), 4000, replace=False) + rng.uniform(-5.0, 5.0, (4000, 3))
+    clean = centres[~table.violations(centres, margin=1.0)]
+    assert 500 < len(clean) < 4000  # both verdicts occur
+    directions = rng.standard_normal((len(clean), 3))
+    offsets = directions / np.linalg.norm(directions, axis=1, keepdims=True) * rng.uniform(0.0, 1.0, (len(clean), 1))
+    assert not table.violations(clean + offsets).any()
+    assert np.array_equal(table.violations(centres, margin=0.0), table.violations(centres))
+
+
 def test_fields_superpose_and_violations_do_not_cancel():
     a = {"id": "a", "box": {"center": [0.0, 380.0, 180.0], "size": [40.0, 40.0, 40.0]}, "attractive": True}
     b = {"id": "b", "box": {"center": [0.0, 380.0, 240.0], "size": [40.0, 40.0, 40.0]}, "attractive": True}

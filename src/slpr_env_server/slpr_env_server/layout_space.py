@@ -10,6 +10,7 @@ from collections.abc import Sequence
 import numpy as np
 
 _CHECK_SAMPLES = 2001  # z samples used to verify casing < nacelle over the whole range
+BOUNDARY_LIPSCHITZ = 1.02  # the first-order boundary distances change by at most this per mm moved
 
 
 def to_cylindrical(xyz: np.ndarray) -> np.ndarray:
@@ -57,6 +58,20 @@ class BoundaryDistances:
         """Eq. 6 membership: casing <= rho < nacelle, z_min <= z < z_max."""
         z = self.z
         return (self.casing >= 0.0) & (self.nacelle > 0.0) & (z >= self._layout.z_min) & (z < self._layout.z_max)
+
+
+class ShiftedDistances:
+    """BoundaryDistances with every clearance moved by shift x BOUNDARY_LIPSCHITZ mm: with shift > 0
+    the best clearances any point within shift mm of (z, rho) can have, with shift < 0 the worst."""
+
+    def __init__(self, distances: BoundaryDistances, shift: float) -> None:
+        slack = shift * BOUNDARY_LIPSCHITZ
+        self.z = distances.z
+        self.casing = distances.casing + slack
+        self.nacelle = distances.nacelle + slack
+        self.ends = distances.ends + slack
+        self.layout = np.minimum(np.minimum(self.casing, self.nacelle), self.ends)
+        self.inside = (self.casing >= 0.0) & (self.nacelle > 0.0) & (self.ends >= 0.0)
 
 
 class LayoutSpace:

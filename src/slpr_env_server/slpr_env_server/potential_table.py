@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from slpr_env_server.components import ExternalComponent
-from slpr_env_server.layout_space import BoundaryDistances, LayoutSpace
+from slpr_env_server.layout_space import BoundaryDistances, LayoutSpace, ShiftedDistances
 from slpr_env_server.rules import RuleSet
 
 TWO_PI = 2.0 * math.pi
@@ -189,10 +189,12 @@ class PotentialTable:
         """Every EC's field by id, in summation order (what ``table_cache`` stores)."""
         return {component_id: self._fields[component_id] for component_id in self._order}
 
-    def _lookup(self, points: np.ndarray):
+    def _lookup(self, points: np.ndarray, margin: float = 0.0):
         z, rho, theta = _cylindrical(points)
         flat = self._flat(*self._indices(z, rho, theta))
         distances = BoundaryDistances(self.layout, z, rho)
+        if margin:
+            distances = ShiftedDistances(distances, -margin)  # the worst clearances within margin
         boundary_potential, boundary_repulsive = self.rules.boundary_field(distances)
         return flat, distances.inside, boundary_potential, boundary_repulsive
 
@@ -201,18 +203,21 @@ class PotentialTable:
         flat, inside, boundary_potential, _ = self._lookup(points)
         return np.where(inside, self._ec_potential[flat] + boundary_potential, self.outside_value)
 
-    def _ec_violated(self, points: np.ndarray, flat: np.ndarray) -> np.ndarray:
-        """Conservative EC verdict: the centre's slack does not cover the point's offset from it."""
+    def _ec_violated(self, points: np.ndarray, flat: np.ndarray, margin: float = 0.0) -> np.ndarray:
+        """Conservative EC verdict: the centre's slack does not cover the point's offset from it
+        (plus margin)."""
         if self._centre_xyz is None:
             self._centre_xyz = self.cell_centers()
         offset = np.linalg.norm(np.asarray(points, dtype=float) - self._centre_xyz[flat], axis=1)
-        return self._ec_slack[flat] < offset
+        return self._ec_slack[flat] < offset + margin
 
-    def violations(self, points: np.ndarray) -> np.ndarray:
+    def violations(self, points: np.ndarray, margin: float = 0.0) -> np.ndarray:
         """(N,3) xyz mm -> (N,) bool: possibly in any repulsive zone (conservative, see the module
-        docstring), or outside the layout space."""
-        flat, inside, _, boundary_repulsive = self._lookup(points)
-        return ~inside | boundary_repulsive | self._ec_violated(points, flat)
+        docstring), or outside the layout space; with margin (mm): possibly so somewhere within
+        margin of the point. One lookup: every distance the verdict rests on is 1-Lipschitz (the
+        boundary's up to BOUNDARY_LIPSCHITZ), so lowering each by margin covers the whole ball."""
+        flat, inside, _, boundary_repulsive = self._lookup(points, margin)
+        return ~inside | boundary_repulsive | self._ec_violated(points, flat, margin)
 
     def sample(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(query(points), violations(points))`` from one lookup: what the RL step and the

@@ -39,13 +39,12 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from slpr_env_server.layout_space import BoundaryDistances
+from slpr_env_server.layout_space import BoundaryDistances, ShiftedDistances
 
 SAMPLE_REACH_MM = 2.5           # half the 5 mm evaluation step
 MIN_CELL_MM = 5.0               # finest grid used
 MAX_NODES = 300_000             # grid cells per search (sets the cell size of long tasks)
 STENCIL_STRETCH = 1.0494        # worst ratio of 5x5x5 stencil path length to Euclidean distance
-BOUNDARY_LIPSCHITZ = 1.02       # slack on the first-order boundary distances
 FIRST_ELLIPSE = 1.25            # L = FIRST_ELLIPSE * |P_s - P_t| + 4 cells, then x GROWTH
 GROWTH = 1.6
 
@@ -55,20 +54,6 @@ def stencil_steps() -> np.ndarray:
     steps = [o for o in itertools.product(range(-2, 3), repeat=3)
              if o > (0, 0, 0) and math.gcd(*map(abs, o)) == 1]
     return np.array(steps)
-
-
-class _EnlargedClearance:
-    """BoundaryDistances with every clearance raised by reach mm: the best any point within
-    reach of (z, rho) can have (the distances are 1-Lipschitz up to BOUNDARY_LIPSCHITZ)."""
-
-    def __init__(self, distances: BoundaryDistances, reach: float) -> None:
-        slack = reach * BOUNDARY_LIPSCHITZ
-        self.z = distances.z
-        self.casing = distances.casing + slack
-        self.nacelle = distances.nacelle + slack
-        self.ends = distances.ends + slack
-        self.layout = np.minimum(np.minimum(self.casing, self.nacelle), self.ends)
-        self.inside = (self.casing >= 0.0) & (self.nacelle > 0.0) & (self.ends >= 0.0)
 
 
 def _boundary_clear(table, points: np.ndarray) -> np.ndarray:
@@ -107,7 +92,7 @@ def open_cells(table, points: np.ndarray, reach: float, free: np.ndarray | None 
     free: `_obstacle_free_cells(table)` when already computed.
     """
     z, rho = points[:, 2], np.hypot(points[:, 0], points[:, 1])
-    enlarged = _EnlargedClearance(BoundaryDistances(table.layout, z, rho), reach)
+    enlarged = ShiftedDistances(BoundaryDistances(table.layout, z, rho), reach)  # the best within reach
     _, boundary = table.rules.boundary_field(enlarged)
     keep = enlarged.inside & ~boundary
     points, z, rho = points[keep], z[keep], rho[keep]  # the rest is blocked whatever the ECs

@@ -83,11 +83,11 @@ _PROBE_DIRECTIONS = np.array([d for d in np.ndindex(3, 3, 3) if d != (1, 1, 1)],
 _PROBE_DIRECTIONS /= np.linalg.norm(_PROBE_DIRECTIONS, axis=1, keepdims=True)
 _PROBE_RADII_MM = (4.0, 8.0, 16.0, 32.0)
 _PUSHED_SAMPLES = 256  # violating samples probed per batch at most
-# `_violated_near`: three probes on a triangle in the (rho, z) plane; any direction there is
-# within 60 degrees of one, so one probe lies at least the margin deeper than the sample
+# A sample counts as a violation when the table calls any point within this of it one (`_violations`):
+# the table is exact at a point for the casing, nacelle and ends; the curve between two samples
+# can bulge past one by up to kappa Delta l^2 / 8 (0.1 mm for a 38 mm bend between 5 mm samples),
+# and the shortest route hugs them, so the exact check would find it there.
 _BOUNDARY_MARGIN_MM = 0.25
-_PROBE_ANGLES = np.radians([90.0, 210.0, 330.0])
-_AXIAL = np.array([0.0, 0.0, 1.0])
 
 
 @dataclass
@@ -191,7 +191,7 @@ class RouteBatch:
 
     def _violations(self, dense: np.ndarray, chord_length: np.ndarray, length: np.ndarray,
                     gradient: bool) -> tuple[np.ndarray, np.ndarray | None]:
-        """Table violations (`_violated_near`) of each curve's samples at arc length 0, Delta l,
+        """Table violations (within _BOUNDARY_MARGIN_MM) of each curve's samples at arc length 0, Delta l,
         2 Delta l, ... and its end, (B,), and, when gradient, the wall push by the dense points
         (B, M, 3): each violating sample pulled out of the zone (`_outward`) with
         ``violation_penalty_mm`` per sample spacing. The count has no gradient; the push is
@@ -214,7 +214,7 @@ class RouteBatch:
         t = np.clip((s - start) / np.maximum(span, _TINY), 0.0, 1.0)[..., None]
         curve = np.arange(b)[:, None]
         samples = dense[curve, at] * (1.0 - t) + dense[curve, at + 1] * t
-        violated = _violated_near(self.table, samples[wanted])
+        violated = self.table.violations(samples[wanted], margin=_BOUNDARY_MARGIN_MM)
         rows, where = (index[violated] for index in np.nonzero(wanted))
         counts = np.bincount(rows, minlength=b).astype(float)
         if not gradient:
@@ -302,20 +302,6 @@ class RouteBatch:
         inside = (log_w > self.log_w_range[0]) & (log_w < self.log_w_range[1])
         return np.concatenate([g_points[:, self.free].reshape(b, -1) * _POSITION_UNIT_MM,
                                g_weights[:, self.free] * free_weights * inside], axis=1)
-
-
-def _violated_near(table, points: np.ndarray) -> np.ndarray:
-    """(N,) bool: the table calls a point within _BOUNDARY_MARGIN_MM of points (N, 3), in some
-    direction of their (rho, z) plane, a violation (probes 2 x the margin away).
-
-    The table is exact at a point for the casing, nacelle and ends; the curve between two samples
-    can bulge past one by up to kappa Delta l^2 / 8 (0.1 mm for a 38 mm bend between 5 mm
-    samples), and the shortest route hugs them, so the exact check would find it there."""
-    rho = np.hypot(points[:, 0], points[:, 1])
-    radial = np.column_stack([points[:, :2] / np.maximum(rho, _TINY)[:, None], np.zeros(len(points))])
-    probes = [points + 2.0 * _BOUNDARY_MARGIN_MM * (np.cos(a) * radial + np.sin(a) * _AXIAL)
-              for a in _PROBE_ANGLES]
-    return table.violations(np.concatenate(probes)).reshape(len(_PROBE_ANGLES), -1).any(axis=0)
 
 
 def _outward(table, points: np.ndarray) -> np.ndarray:
