@@ -94,6 +94,24 @@ def test_violations_with_a_margin_cover_the_whole_ball(small):
     assert np.array_equal(table.violations(centres, margin=0.0), table.violations(centres))
 
 
+def test_a_long_pipes_field_from_its_pieces_equals_the_one_from_its_bounding_box(small, monkeypatch):
+    """A table computes a pipe's field only near its pieces' bounds (a 1.7 m pipe's box held 15
+    times the cells it reaches): the same field as over the whole box, cell for cell."""
+    theta = np.linspace(-0.6, 1.9, 400)
+    zrt = np.column_stack([60.0 + 250.0 * (theta + 0.6) / 2.5, 360.0 + 40.0 * np.sin(3.0 * theta), theta])
+    environment = EngineEnvironment.from_scene(load_scene(SMALL))
+    environment.add_pipe("pipe:arc", to_cartesian(zrt), 19.0)
+    pipe = environment.pipe("pipe:arc")
+    table = environment.table(27.0)
+    pieced = table.component_fields()["pipe:arc"]
+    assert len(pipe.pieces) > 10
+    monkeypatch.setattr(type(pipe), "pieces", property(lambda self: (self.bounds,)))
+    boxed = table._component_field(pipe)
+    assert len(table._influence_cells(pipe, 50.0)) > 3 * len(pieced.cells)
+    for name in ("cells", "potential", "repulsive", "slack"):
+        assert np.array_equal(getattr(pieced, name), getattr(boxed, name)), name
+
+
 def test_fields_superpose_and_violations_do_not_cancel():
     a = {"id": "a", "box": {"center": [0.0, 380.0, 180.0], "size": [40.0, 40.0, 40.0]}, "attractive": True}
     b = {"id": "b", "box": {"center": [0.0, 380.0, 240.0], "size": [40.0, 40.0, 40.0]}, "attractive": True}

@@ -33,6 +33,12 @@ class ExternalComponent:
     margin: float = 0.0  # mm the EC's surface may extend beyond ``bounds`` (a pipe's radius)
     distance_error: float = 0.0  # mm ``distance`` may exceed the exact distance to the surface
 
+    @property
+    def pieces(self) -> tuple[CylindricalBounds, ...]:
+        """Bounds whose union holds the EC as ``bounds`` does, tighter where it is long and thin
+        (a table computes the EC's field only in the cells near one of them)."""
+        return (self.bounds,)
+
     def distance(self, points: np.ndarray, cutoff: float = np.inf) -> np.ndarray:
         """(N,3) xyz mm -> (N,) distance from the points to the EC's surface, <= 0 inside; exact below cutoff."""
         raise NotImplementedError

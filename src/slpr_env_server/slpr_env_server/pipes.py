@@ -16,6 +16,9 @@ from slpr_env_server.layout_space import to_cylindrical
 from slpr_env_server.octree import theta_span
 
 CENTERLINE_SPACING = 1.0  # mm between centreline samples: the distance errs high by at most half of it
+# centreline samples per piece of a pipe's bounds (`RoutedPipe.pieces`): the bounding box of a 1.7 m
+# pipe held 15 times the table cells its field reaches, the pieces' boxes about 2 times
+PIECE_SAMPLES = 64
 PIPE_PREFIX = "pipe:"  # the EC id of a task's routed pipe: pipe:<task id>
 STRAIGHTS_PREFIX = "straights:"  # the EC id of a task's reserved port straights: straights:<task id>
 PIPE_KINDS = ("pipe", "straights")  # the EC kinds the `pipes` rules keep their gap from
@@ -61,16 +64,25 @@ class RoutedPipe(ExternalComponent):
         self.id = pipe_id
         self.diameter = float(diameter)
         self.centerline = centerline
-        self._index(_resample(centerline, CENTERLINE_SPACING))
+        self._index([_resample(centerline, CENTERLINE_SPACING)])
 
-    def _index(self, samples: np.ndarray) -> None:
-        self.samples = samples
+    def _index(self, runs: list[np.ndarray]) -> None:
+        """Index the samples of the pipe's runs (polylines sampled CENTERLINE_SPACING apart)."""
+        self.samples = np.vstack(runs)
         self._tree = cKDTree(self.samples)
-        zrt = to_cylindrical(self.samples)
-        start, width = theta_span(zrt[:, 2])
         self.margin = 0.5 * self.diameter
         self.distance_error = 0.5 * CENTERLINE_SPACING
-        self.bounds = CylindricalBounds(zrt[:, 0].min(), zrt[:, 0].max(), zrt[:, 1].min(), zrt[:, 1].max(), start, width)
+        self.bounds = _bounds(to_cylindrical(self.samples))
+        pieces = []
+        for run in runs:
+            zrt = to_cylindrical(run)
+            pieces += [_bounds(zrt[i:i + PIECE_SAMPLES + 1]) for i in range(0, max(len(zrt) - 1, 1), PIECE_SAMPLES)]
+        self._pieces = tuple(pieces)
+
+    @property
+    def pieces(self) -> tuple[CylindricalBounds, ...]:
+        """The bounds of every PIECE_SAMPLES centreline samples of each run (neighbours share one)."""
+        return self._pieces
 
     def distance(self, points: np.ndarray, cutoff: float = np.inf) -> np.ndarray:
         """Exact below cutoff, inf where the wall is farther: the tree then stops searching early
@@ -96,7 +108,7 @@ class PortStraights(RoutedPipe):
         self.id = straights_id(task.id)
         self.diameter = float(task.diameter)
         self.centerline = np.vstack(ends)
-        self._index(np.vstack([_resample(segment, CENTERLINE_SPACING) for segment in ends]))
+        self._index([_resample(segment, CENTERLINE_SPACING) for segment in ends])
 
 
 def pipes_gap(rules: Sequence) -> float:
@@ -133,6 +145,11 @@ def clashing_pipes(candidate: RoutedPipe, registered: Iterable[RoutedPipe], gap_
         if clearance < gap_mm - REGISTRATION_TOLERANCE_MM:
             clashes.append(PipeClash(pipe.id, clearance, gap_mm))
     return clashes
+
+
+def _bounds(zrt: np.ndarray) -> CylindricalBounds:
+    start, width = theta_span(zrt[:, 2])
+    return CylindricalBounds(zrt[:, 0].min(), zrt[:, 0].max(), zrt[:, 1].min(), zrt[:, 1].max(), start, width)
 
 
 def _resample(polyline: np.ndarray, spacing: float) -> np.ndarray:

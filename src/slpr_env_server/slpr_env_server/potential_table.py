@@ -35,7 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from slpr_env_server.components import ExternalComponent
+from slpr_env_server.components import CylindricalBounds, ExternalComponent
 from slpr_env_server.layout_space import BoundaryDistances, LayoutSpace, ShiftedDistances
 from slpr_env_server.rules import RuleSet
 
@@ -316,10 +316,15 @@ class PotentialTable:
 
     # ----- EC fields and incremental updates ----------------------------------------------
     def _influence_cells(self, component: ExternalComponent, reach: float) -> np.ndarray:
-        """Sorted flat indices of the cells whose centres can lie within ``reach`` mm of the EC."""
+        """Sorted flat indices of the cells whose centres can lie within ``reach`` mm of the EC:
+        those near one of its pieces (`ExternalComponent.pieces`)."""
+        boxes = [self._box_cells(piece, reach) for piece in component.pieces]
+        return boxes[0] if len(boxes) == 1 else np.unique(np.concatenate(boxes))
+
+    def _box_cells(self, b: CylindricalBounds, reach: float) -> np.ndarray:
+        """Sorted flat indices of the cells whose centres can lie within ``reach`` mm of b."""
         n_z, n_rho, n_theta = self.shape
         s = self.cell_size
-        b = component.bounds
         iz = np.arange(
             max(0, math.floor((b.z_lo - reach - self.z_min) / s) - 1),
             min(n_z - 1, math.floor((b.z_hi + reach - self.z_min) / s) + 1) + 1,
