@@ -1,6 +1,7 @@
 <?xml version="1.0" encoding="UTF-8" ?>
-<!-- The SLPR nodes' Fast DDS participant profile (slpr_env_server/discovery.py says why):
-     10 initial announcements 100 ms apart, then one every second instead of every 3 s. -->
+<!-- The SLPR nodes' Fast DDS profile (slpr_env_server/discovery.py says why):
+     10 initial participant announcements 100 ms apart, then one every second instead of every 3 s;
+     reliable writers send a heartbeat every 100 ms instead of every 3 s. -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <participant profile_name="slpr_discovery" is_default_profile="true">
     <rtps>
@@ -15,4 +16,9 @@
       </builtin>
     </rtps>
   </participant>
+  <data_writer profile_name="slpr_writer" is_default_profile="true">
+    <times>
+      <heartbeatPeriod><sec>0</sec><nanosec>100000000</nanosec></heartbeatPeriod>
+    </times>
+  </data_writer>
 </profiles>

@@ -10,6 +10,7 @@ MAX_TRIANGLES triangles, a pipe centreline of at most MAX_CENTERLINE_POINTS poin
 
 from __future__ import annotations
 
+import array
 import hashlib
 import math
 
@@ -187,11 +188,9 @@ def table_to_msg(table: Table, version: int, frame_id: str, stamp) -> PotentialT
     msg = PotentialTable(version=version, diameter=table.diameter / MM_PER_M, z_min=table.z_min / MM_PER_M,
                          rho_min=table.rho_min / MM_PER_M, cell_size=table.cell_size / MM_PER_M,
                          shape=[int(n) for n in table.shape])
-    # Not as an array.array, which rosidl's setter takes without checking each element (18 ms less a
-    # table): the two tables then left back to back, and in a 23-goal service run over Fast DDS 4 of
-    # 24 states reached the planner 1.4-2.3 s late (otherwise 0.05-0.26 s; none late in the run
-    # before), as a lost fragment's repair would.
-    msg.data = np.ascontiguousarray(table.data, dtype=np.float32).ravel()
+    # As an array.array, which rosidl's setter takes as it is: a numpy array it copies element by
+    # element in Python (25-30 ms of the env_server's every state for the default engine's tables).
+    msg.data = array.array("f", np.ascontiguousarray(table.data, dtype=np.float32).tobytes())
     msg.repulsive_sha256 = repulsive_sha256(table)
     msg.header.frame_id, msg.header.stamp = frame_id, stamp
     return msg
