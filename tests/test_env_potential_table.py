@@ -10,6 +10,7 @@ import yaml
 from slpr_env_server.environment import EngineEnvironment
 from slpr_env_server.layout_space import to_cartesian
 from slpr_env_server.scene import load_scene, scene_from_dict
+from table_truth import truly_violated
 
 SMALL = Path(__file__).resolve().parents[1] / "configs" / "scenes" / "test-small.yaml"
 
@@ -79,8 +80,8 @@ def test_boundary_zone_is_analytic_not_per_cell(small):
 
 
 def test_violations_with_a_margin_cover_the_whole_ball(small):
-    """A point the table calls clean with a margin has every point within the margin clean (the
-    polish's one lookup per sample); the margin is what turns the boundary verdict, 1 mm off."""
+    """A point the table calls clean with a margin has every point within the margin truly clean
+    (the polish's one lookup per sample); the margin is what turns the boundary verdict, 1 mm off."""
     table = small.table(19.0)
     near = to_cartesian(np.array([[60.0, 312.0, 0.1]]))  # 0.5 mm outside the casing's zone
     assert not table.violations(near)[0] and table.violations(near, margin=1.0)[0]
@@ -90,7 +91,8 @@ def test_violations_with_a_margin_cover_the_whole_ball(small):
     assert 500 < len(clean) < 4000  # both verdicts occur
     directions = rng.standard_normal((len(clean), 3))
     offsets = directions / np.linalg.norm(directions, axis=1, keepdims=True) * rng.uniform(0.0, 1.0, (len(clean), 1))
-    assert not table.violations(clean + offsets).any()
+    assert not truly_violated(table, small, clean + offsets).any()
+    assert truly_violated(table, small, centres).any()  # the truth does flag points here
     assert np.array_equal(table.violations(centres, margin=0.0), table.violations(centres))
 
 

@@ -123,7 +123,7 @@ def open_cells(table, points: np.ndarray, reach: float, free: np.ndarray | None 
     return keep
 
 
-def _ellipsoid_grid(a, b, length: float, layout, max_nodes: int) -> tuple[np.ndarray, float]:
+def ellipsoid_grid(a, b, length: float, layout, max_nodes: int) -> tuple[np.ndarray, float]:
     """Cell centres (nx, ny, nz, 3) over the box of the ellipsoid |x-a|+|x-b| <= length (clipped
     to the layout space's box) and the cell size h (mm)."""
     focal = np.linalg.norm(b - a)
@@ -141,17 +141,14 @@ def _ellipsoid_grid(a, b, length: float, layout, max_nodes: int) -> tuple[np.nda
     return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1), h
 
 
-def _shortest(grid: np.ndarray, is_node: np.ndarray, h: float, a, b
-              ) -> tuple[float, float]:
-    """(graph distance between the nodes nearest a and b, the two snapping distances summed)."""
+def grid_graph(is_node: np.ndarray, h: float, steps: np.ndarray):
+    """The undirected graph (CSR, weights in mm) joining the nodes (is_node (nx, ny, nz) bool, in
+    row-major order) of a grid of cell size h along each of the integer steps (S, 3)."""
     shape = is_node.shape
     index = np.full(shape, -1, dtype=np.int64)
     index[is_node] = np.arange(int(is_node.sum()))
-    centres = grid[is_node]
-    if len(centres) < 2:
-        return math.inf, 0.0
     rows, cols, weights = [], [], []
-    for step in stencil_steps():
+    for step in steps:
         src = tuple(slice(max(0, -d), n - max(0, d)) for d, n in zip(step, shape))
         dst = tuple(slice(max(0, d), n - max(0, -d)) for d, n in zip(step, shape))
         i, j = index[src].ravel(), index[dst].ravel()
@@ -159,9 +156,18 @@ def _shortest(grid: np.ndarray, is_node: np.ndarray, h: float, a, b
         rows.append(i[keep])
         cols.append(j[keep])
         weights.append(np.full(int(keep.sum()), h * float(np.linalg.norm(step))))
-    n = len(centres)
-    graph = coo_matrix((np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols))),
-                       shape=(n, n)).tocsr()
+    n = int(is_node.sum())
+    return coo_matrix((np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols))),
+                      shape=(n, n)).tocsr()
+
+
+def _shortest(grid: np.ndarray, is_node: np.ndarray, h: float, a, b
+              ) -> tuple[float, float]:
+    """(graph distance between the nodes nearest a and b, the two snapping distances summed)."""
+    centres = grid[is_node]
+    if len(centres) < 2:
+        return math.inf, 0.0
+    graph = grid_graph(is_node, h, stencil_steps())
     ends = [int(np.argmin(np.linalg.norm(centres - p, axis=1))) for p in (a, b)]
     snap = sum(float(np.linalg.norm(centres[e] - p)) for e, p in zip(ends, (a, b)))
     distance = dijkstra(graph, directed=False, indices=ends[0])[ends[1]]
@@ -175,7 +181,7 @@ def geodesic_bound(table, a: np.ndarray, b: np.ndarray, max_nodes: int = MAX_NOD
     length = FIRST_ELLIPSE * focal + 4 * MIN_CELL_MM
     free = _obstacle_free_cells(table)
     while True:
-        grid, h = _ellipsoid_grid(a, b, length, layout, max_nodes)
+        grid, h = ellipsoid_grid(a, b, length, layout, max_nodes)
         points = grid.reshape(-1, 3)
         margin = h * math.sqrt(3)
         inside = (np.linalg.norm(points - a, axis=1) + np.linalg.norm(points - b, axis=1)

@@ -11,7 +11,8 @@ written with ``save_model``) plus a small ``episodes``; ``episodes=0`` applies t
 With ``engine_model`` (a directory written by `slpr pretrain`, ``rl.engine_model``) nothing is
 trained per pipe unless it must be: ``rollouts`` samples of the engine policy, the most promising
 of their arrivals polished (``polish.rank_starts``; the ``polish_routes`` first, the shortest valid
-result kept; ``rl.engine_routing``);
+result kept; ``rl.engine_routing``), and beside them the shortest way round on a grid
+(``grid_path``, every slpr plan: the way round the proposal's starts may all miss);
 only when none is valid, a search of WIDER_SEARCH times the rollouts on other samples, then a
 fine-tune of ``finetune_episodes`` from the engine policy, and when that finds nothing valid
 either, the pipe trained alone as without an engine model. With
@@ -51,7 +52,9 @@ class SlprPlanner:
     rollouts (K samples per task with it), finetune_episodes (when none of them is valid),
     polish_routes (the first routes of the ranked starts polished in full, the shortest valid
     result kept), fallbacks
-    (False: no fine-tune and no training alone when the rollouts find nothing valid). With
+    (False: no fine-tune and no training alone when the rollouts find nothing valid),
+    grid_start (also polish the grid path's start, ``grid_path``, and keep the shorter valid
+    route; False: the proposal's starts alone). With
     an engine model, from_model is not used (a re-route after a change searches the engine
     policy again; the routing service offers a task's saved model to every method that takes
     one), and episodes only bounds the last resort: training the pipe alone when the fine-tune
@@ -64,7 +67,8 @@ class SlprPlanner:
                  save_model: str | Path | None = None, training_csv: str | Path | None = None,
                  recording=None, polish: bool | None = None, training_progress=None,
                  engine_model: str | Path | None = None, rollouts: int = 256,
-                 finetune_episodes: int = 1500, polish_routes: int = 1, fallbacks: bool = True) -> None:
+                 finetune_episodes: int = 1500, polish_routes: int = 1, fallbacks: bool = True,
+                 grid_start: bool = True) -> None:
         from dataclasses import replace
 
         from slpr_planner.rl.config import AgentConfig, load_config
@@ -89,6 +93,7 @@ class SlprPlanner:
         self.finetune_episodes = int(finetune_episodes)
         self.polish_routes = int(polish_routes)
         self.fallbacks = bool(fallbacks)
+        self.grid_start = bool(grid_start)
 
     def engine_policy(self, environment):
         """The engine policy of ``engine_model`` (loaded once per process, as a planner is made
@@ -212,11 +217,27 @@ class SlprPlanner:
                 polished = polish_route(environment, task, points, weights, self.config.polish,
                                         self.config.env).route
                 best = polished if polished.success else None
+            if self.grid_start and (best is None or best.metrics.length > _port_distance(task) + ON_LINE_MM):
+                best = self._grid_route(task, environment, best)
             route = best or route or first
         elif route is None and required:
             raise NoValidRouteFound(f"no clean training route of {task.id} passed the rules "
                                     f"(polishing is off)")
         return route
+
+    def _grid_route(self, task, environment, best: Route | None) -> Route | None:
+        """best, or the grid path's start polished (``grid_path``) when that is valid and shorter:
+        the way round that the proposal's starts may all miss."""
+        from slpr_planner.grid_path import grid_start
+        from slpr_planner.polish import polish_route
+
+        free = grid_start(environment, task)
+        if free is None:
+            return best
+        polished = polish_route(environment, task, free, None, self.config.polish, self.config.env).route
+        if polished.success and (best is None or polished.metrics.length < best.metrics.length):
+            return polished
+        return best
 
     def _straight(self, task, environment) -> Route:
         """The port stubs joined with no free control point (the `straight` method's tube), judged."""

@@ -124,9 +124,9 @@ class PolishConfig:
       more only when it fails). 300 ms gave lengths on par with the former Powell polish (1-5 s)
       on the default scene (benchmarks/bench_polish.py); 250 ms since screen_ms picks the start
       (it has a head start then), so that an engine policy's answer stays within about a second;
-      200 ms since the table test of a sample is one lookup (`PotentialTable.violations` with a
-      margin: about twice the evaluations a millisecond), the time going to screen_ms instead.
-      Every method's polish has this budget.
+      150 ms since the table test of a sample is one lookup (`PotentialTable.violations` with a
+      margin: about twice the evaluations a millisecond) and slpr polishes a second start, the
+      grid path's (``grid_path``). Every method's polish has this budget.
     max_evaluations: route shapes the shortening may evaluate (the optimizer evaluates them in
       batches: a line search is a dozen, a compass step eight per free point).
     violation_penalty_mm: length penalty per table violation sample (mm), far above any gain.
@@ -142,10 +142,11 @@ class PolishConfig:
       Measured on the default engine (22 new tasks, engine model, seeds 0-2, with budget_ms 250;
       off: 300): 21, 19, 20 routes within 3% of the last version's per-pipe training where
       polishing the shortest valid arrival made 19, 17, 18; median planning time 0.63-0.65 s
-      against 0.59-0.60 s. 200 ms (and budget_ms 200) since the one-lookup table test: the 22
-      tasks' lengths, two runs each, 19,094 and 19,215 mm in all where 100 / 250 ms made 19,440
-      and 19,322 mm (new-27-0 1030 mm, per-pipe training 1035 mm, where the screening had picked
-      a 1173 mm way; new-19-1 805-870 mm against 861-864 mm), median 0.61 s against 0.54 s.
+      against 0.59-0.60 s. With the one-lookup table test and the grid start, the same 22 tasks
+      in one run each (screen_ms / budget_ms): 100 / 150 19,057 mm in all, median 0.64 s;
+      150 / 150 18,981 mm, 0.71 s; 200 / 200 18,923 mm, 0.85 s; without the grid start 200 / 200
+      19,237 mm, 0.58 s. The longer screenings mostly found new-27-0's 1030 mm way (1081-1106 mm
+      at 100-150 ms); 100 / 150 keeps the service's median goal under a second.
     shortcuts: runs of free control points a start may have cut out before it is screened
       (``polish._shortcuts``: those that shorten the control polygon most; the best by the
       objective is screened beside the start when it lowers the objective by 5% and breaks the
@@ -154,7 +155,7 @@ class PolishConfig:
     """
 
     enabled: bool = True
-    budget_ms: float = 200.0
+    budget_ms: float = 150.0
     max_evaluations: int = 3000
     violation_penalty_mm: float = 1000.0
     bend_penalty: float = 200.0
@@ -163,7 +164,7 @@ class PolishConfig:
     drop_tolerance: float = 0.02
     drop_tries: int = 3
     drop_evaluations: int = 1500
-    screen_ms: float = 200.0
+    screen_ms: float = 100.0
     shortcuts: int = 8
 
 
