@@ -6,6 +6,7 @@ from collections.abc import Callable
 
 import rclpy
 from rclpy.executors import Executor, ExternalShutdownException
+from rclpy.impl.implementation_singleton import rclpy_implementation
 from rclpy.node import Node
 
 from slpr_env_server.discovery import use_discovery_profile
@@ -30,6 +31,12 @@ def run_node(name: str, make_node: Callable[[], Node], make_executor: Callable[[
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except rclpy_implementation.RCLError:
+        # Ctrl-C (rclpy's handler shuts the context down) can land while the executor builds its
+        # wait set, which then fails on the shut context: the same shutdown (seen in 2 of about
+        # 40 benchmark runs), not a crash
+        if rclpy.ok():
+            raise
     finally:
         executor.shutdown()
         node.destroy_node()
