@@ -8,6 +8,7 @@ import pytest
 
 from slpr_env_server.environment import EngineEnvironment
 from slpr_env_server.scene import load_scene
+from slpr_planner import grid_path as grid_path_module
 from slpr_planner.grid_path import _clean, grid_path, grid_start
 from slpr_planner.planners import get_planner, run_planner
 from slpr_planner.ports import stub_entry
@@ -35,6 +36,25 @@ def test_the_grid_path_goes_round_the_block_on_truly_clean_segments(small):
     length = np.linalg.norm(np.diff(path, axis=0), axis=1).sum()
     assert np.linalg.norm(b - a) < length < 1.3 * np.linalg.norm(b - a)  # round the block, not far
     assert 2 <= len(path) <= 6  # string-pulled: a few corners, not the grid's steps
+
+
+def test_the_grid_start_follows_the_path_with_a_point_every_spacing(small, monkeypatch):
+    monkeypatch.setattr(grid_path_module, "START_SPACING_MM", 40.0)  # the small scene's path is short
+    task = small.scene.task("around-block")
+    a, b = stub_entry(task, small.manufacturing(task).port_straight_mm)
+    path = grid_path(small.table(task.diameter), a, b)
+    free = grid_start(small, task)
+    on_path = [point for point in free if _distance_to(path, point) < 1e-9]  # not the lead points
+    assert len(on_path) > len(path) - 2  # the corners and points in between
+    assert np.linalg.norm(np.diff(np.vstack([a, *on_path, b]), axis=0), axis=1).max() <= 40.0 + 1e-9
+    for vertex in path[1:-1]:  # every corner of the path is a control point
+        assert np.linalg.norm(np.array(on_path) - vertex, axis=1).min() < 1e-9
+
+
+def _distance_to(polyline: np.ndarray, point: np.ndarray) -> float:
+    a, b = polyline[:-1], polyline[1:]
+    t = np.clip(np.einsum("ij,ij->i", point - a, b - a) / np.einsum("ij,ij->i", b - a, b - a), 0.0, 1.0)
+    return float(np.linalg.norm(a + t[:, None] * (b - a) - point, axis=1).min())
 
 
 def test_no_grid_path_into_a_sealed_cage(small):

@@ -13,8 +13,8 @@ half diagonal (`PotentialTable.violations` with that margin), so every segment b
 26-neighbours is clean by the rules (each of its points is within that of an end). Dijkstra joins
 the nodes nearest P_1 and P_{t-2} that a clean segment reaches; the path is string-pulled (each
 vertex to the farthest later one a clean segment reaches). L grows until a path is found, a few
-times at most. The polish start is the path's inner vertices with a lead point beyond each port
-stub (`nurbs_fit.lead_points`): the grid knows nothing of the bend radius, and the polish bends
+times at most. The polish start is the path's inner vertices, a point at least every
+START_SPACING_MM, with a lead point beyond each port stub (`nurbs_fit.lead_points`): the grid knows nothing of the bend radius, and the polish bends
 the start open under the validity gate. The table guides; the gate judges.
 """
 from __future__ import annotations
@@ -34,6 +34,10 @@ FIRST_ELLIPSE, FIRST_MARGIN_MM = 1.6, 100.0  # L = 1.6 |P_1 - P_{t-2}| + 100 mm,
 GROWTHS = 3  # ellipse growths before giving up (the search then offers no start)
 SEGMENT_STEP_MM = 2.0  # samples along a segment the table checks (each within half of it)
 END_CANDIDATES = 30  # nodes nearest each end tried for a clean segment to it
+# the start gets a control point at least this often along the pulled path (a corner-only start
+# left the polish too few points: pipe-13 1187-1199 mm, pipe-12 1492 mm or invalid; with 300 mm
+# 1180 mm and 1461 mm; with 150 mm pipe-13 1191-1200 mm)
+START_SPACING_MM = 300.0
 _NEIGHBOURS = np.array([step for step in itertools.product((-1, 0, 1), repeat=3) if step > (0, 0, 0)])
 
 
@@ -69,7 +73,16 @@ def grid_start(environment, task) -> np.ndarray | None:
     path = grid_path(environment.table(task.diameter), a, b)
     if path is None:
         return None
-    return np.vstack(lead_points(environment, task, path[1:-1]))
+    return np.vstack(lead_points(environment, task, _spaced(path, START_SPACING_MM)[1:-1]))
+
+
+def _spaced(polyline: np.ndarray, spacing: float) -> np.ndarray:
+    """The polyline with points inserted evenly so that no segment is longer than spacing."""
+    points = [polyline[:1]]
+    for p, q in zip(polyline[:-1], polyline[1:]):
+        n = max(1, math.ceil(float(np.linalg.norm(q - p)) / spacing))
+        points.append(p + (q - p) * (np.arange(1, n + 1)[:, None] / n))
+    return np.vstack(points)
 
 
 def _clean(table, p: np.ndarray, targets: np.ndarray) -> np.ndarray:
