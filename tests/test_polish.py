@@ -1,5 +1,6 @@
 """Route polishing: the batched objective and its gradient, the validity gate, the time budget."""
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -105,7 +106,10 @@ def test_polishing_off_judges_the_start_as_it_is(environment, task):
 def test_ranking_puts_first_the_start_that_polishes_shorter_not_the_shorter_one(environment, task):
     """Round the block beside it (a jittered, longer start) or squeezed over it under the nacelle (a
     shorter start that breaks the table): the polish makes the first one the shorter route, and
-    the successive halving on the polish objective says so before polishing either in full."""
+    the successive halving on the polish objective says so before polishing either in full.
+    The two polish to within a few mm of each other, so the budgets here are ones no machine
+    spends: the evaluation counts bound every descent, and the outcome is the same everywhere."""
+    counted = PolishConfig(budget_ms=60_000.0, screen_ms=60_000.0, max_evaluations=400)
     rng = np.random.default_rng(0)
     z = np.linspace(90.0, 310.0, 6)
     beside = np.column_stack([np.full(6, 100.0), np.full(6, 355.0), z]) + rng.normal(0.0, 12.0, (6, 3)) * [1, 0.3, 1]
@@ -113,15 +117,16 @@ def test_ranking_puts_first_the_start_that_polishes_shorter_not_the_shorter_one(
     raw = {name: route_curve(task, points, straight_mm=environment.manufacturing(task).port_straight_mm).length()
            for name, points in (("beside", beside), ("over", over))}
     assert raw["over"] < raw["beside"]
-    polished = {name: polish_route(environment, task, points).route for name, points in (("beside", beside), ("over", over))}
+    polished = {name: polish_route(environment, task, points, config=counted).route
+                for name, points in (("beside", beside), ("over", over))}
     assert polished["beside"].success and polished["beside"].metrics.length < polished["over"].metrics.length
 
     # the ranking alone: a start's shortcut is a start of its own (the next test)
     ranked = polish.rank_starts(environment, task, [(over, None), (beside, None)],
-                                PolishConfig(screen_ms=100.0, shortcuts=0))
+                                replace(counted, shortcuts=0))
     assert [start.raw_length_mm for start in ranked] == pytest.approx([raw["beside"], raw["over"]])
     first = polish_route(environment, task, ranked[0].free_points, ranked[0].free_weights,
-                         raw_length_mm=ranked[0].raw_length_mm).route
+                         raw_length_mm=ranked[0].raw_length_mm, config=counted).route
     assert first.success and first.metrics.raw_length == pytest.approx(raw["beside"])
     assert first.metrics.length < polished["over"].metrics.length
     kept = polish.rank_starts(environment, task, [(over, None), (beside, None)], PolishConfig(screen_ms=0.0))
