@@ -140,7 +140,8 @@ def test_two_planners_never_register_clashing_pipes(tmp_path):
 def test_pipes_moved_in_one_burst_are_registered_against_where_the_others_end_up():
     """A burst that moves pipe a onto where pipe b is and pipe b out of the way (in that order, as a
     planner putting moved pipes back sends them) is one batch: a is checked again once b has moved,
-    and both are registered; a pipe that still clashes after its batch is refused."""
+    and both are registered. A burst that swaps them (each clashes with where the other is) is
+    registered together; a pipe that still clashes after its batch is refused."""
     line = np.column_stack([np.full(11, 390.0), np.zeros(11), np.linspace(100.0, 200.0, 11)])
     at = lambda y: line + np.array([0.0, y, 0.0])
     update = lambda op, key, y: ObstacleUpdate(operation=op, obstacle=pipe_to_msg(key, at(y), 19.0))
@@ -157,16 +158,21 @@ def test_pipes_moved_in_one_burst_are_registered_against_where_the_others_end_up
             graph.updates.publish(update(ObstacleUpdate.MODIFY, "pipe:a", 40.0))  # onto b, which moves next
             graph.updates.publish(update(ObstacleUpdate.MODIFY, "pipe:b", 80.0))
             assert graph.wait(lambda: answer("pipe:a", 2) and answer("pipe:b", 2), 30.0, env_server)
-            graph.updates.publish(update(ObstacleUpdate.MODIFY, "pipe:b", 43.0))  # 3 mm from a: a clash
-            assert graph.wait(lambda: answer("pipe:b", 3), 30.0, env_server)
-            assert graph.wait(lambda: states and states[-1].version == 4, 10.0, env_server)
+            graph.updates.publish(update(ObstacleUpdate.MODIFY, "pipe:a", 80.0))  # a swap: neither fits alone
+            graph.updates.publish(update(ObstacleUpdate.MODIFY, "pipe:b", 40.0))
+            assert graph.wait(lambda: answer("pipe:a", 3) and answer("pipe:b", 3), 30.0, env_server)
+            graph.updates.publish(update(ObstacleUpdate.MODIFY, "pipe:b", 83.0))  # 3 mm from a: a clash
+            assert graph.wait(lambda: answer("pipe:b", 4), 30.0, env_server)
+            assert graph.wait(lambda: states and states[-1].version == 6, 10.0, env_server)
     moved_a, moved_b = answer("pipe:a", 2)[0], answer("pipe:b", 2)[0]
     assert moved_a.accepted and moved_b.accepted, (moved_a.message, moved_b.message)
     assert moved_b.version < moved_a.version  # a went in after b had moved
+    swapped = answer("pipe:a", 3)[0], answer("pipe:b", 3)[0]
+    assert all(event.accepted for event in swapped), [event.message for event in swapped]
     pipes = pipes_from_msg(states[-1])
-    np.testing.assert_allclose(pipes["pipe:a"][0], at(40.0), atol=1e-6)
-    np.testing.assert_allclose(pipes["pipe:b"][0], at(80.0), atol=1e-6)
-    clash = answer("pipe:b", 3)[0]
+    np.testing.assert_allclose(pipes["pipe:a"][0], at(80.0), atol=1e-6)
+    np.testing.assert_allclose(pipes["pipe:b"][0], at(40.0), atol=1e-6)
+    clash = answer("pipe:b", 4)[0]
     assert not clash.accepted and clash.reason == EnvironmentEvent.PIPE_CLASH and "pipe:a" in clash.clashing_ids
 
 

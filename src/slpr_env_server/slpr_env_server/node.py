@@ -18,7 +18,8 @@ A pipe is registered atomically: within the batch, it is checked against the pip
 that moment and the reserved port straights (`pipes.clashing_pipes`, the validity check's pipes
 rule) and refused with reason
 PIPE_CLASH, naming the pipes it comes too close to, when it would break the pipes gap even after
-the rest of its batch is applied (a burst that moves several pipes at once). Several
+the rest of its batch is applied (a burst that moves several pipes at once; pipes that fit
+only where they all end up, as in a swap, are registered together). Several
 planners route one layout by taking its tasks from the layout queue this node owns
 (`/slpr/claim_task`, `layout_queue.py`; holders latched on `/slpr/layout_queue`); a planner's pipe
 of a task another planner holds is refused with reason NOT_OWNER.
@@ -190,14 +191,17 @@ class EnvServer(Node):
         something (an update waits behind an earlier one of the same id), and refused only then:
         a planner that puts several moved pipes back sends them in one burst, and one of them may
         clash only with where another still is. Measured: a goal's undo had pipe-13 refused for
-        new-4's moved route, which the next update of the burst put back."""
+        new-4's moved route, which the next update of the burst put back. The pipes still refused
+        then are registered together when they keep the gap where they all end up (`_clean_together`):
+        a rip-up that swaps two pipes' room leaves each clashing with the other's old route
+        (measured: a goal's four moved pipes refused, then 80 s of re-routing)."""
         answers: list[Answer] = []
         waiting = batch
         while True:
             deferred: list[ObstacleUpdate] = []
             for update in waiting:
                 after = any(d.obstacle.id == update.obstacle.id for d in deferred)
-                answer = None if after else self._apply(update, defer_clash=True)
+                answer = None if after else self._apply(update, clash="defer")
                 if answer is None:
                     deferred.append(update)
                 else:
@@ -206,14 +210,33 @@ class EnvServer(Node):
             if not deferred or len(deferred) == len(waiting):
                 break
             waiting = deferred
-        for update in deferred:  # nothing more of the batch got in: refused as they stand
-            answer = self._apply(update)
+        together = self._clean_together(deferred)
+        for update in deferred:  # nothing more of the batch got in alone: together, or refused as they stand
+            answer = self._apply(update, clash="checked" if together else "refuse")
             answer.version = self.environment.version
             answers.append(answer)
         return answers
 
-    def _apply(self, update: ObstacleUpdate, defer_clash: bool = False) -> Answer | None:
-        """Apply one update: its answer, or None when defer_clash and it is a pipe that clashes."""
+    def _clean_together(self, updates: list[ObstacleUpdate]) -> bool:
+        """Whether the pipes of updates (one update each) keep the pipes gap from each other's new
+        routes, from every other registered pipe and from the reserved port straights."""
+        if len({update.obstacle.id for update in updates}) < len(updates) or len(updates) < 2:
+            return False
+        try:
+            changes = [messages.change_from_msg(update) for update in updates]
+            candidates = [RoutedPipe(change.id, *change.pipe) for change in changes if change.pipe is not None]
+        except (SceneError, ValueError):
+            return False  # refused one by one, each with its own reason
+        if len(candidates) < len(updates):
+            return False
+        moving = {candidate.id for candidate in candidates}
+        fixed = [pipe for pipe in self.environment.pipes() if pipe.id not in moving]
+        fixed += self.environment.reserved_straights()
+        return not any(clashing_pipes(candidate, [*fixed, *candidates], self.pipes_gap) for candidate in candidates)
+
+    def _apply(self, update: ObstacleUpdate, clash: str = "refuse") -> Answer | None:
+        """Apply one update: its answer, or None when clash is "defer" and it is a pipe that
+        clashes; clash "checked": the batch's pipes were found clean together (`_clean_together`)."""
         env, obstacle = self.environment, update.obstacle
         # Never more than the id limit in a log line: rosout log messages thousands of characters
         # long stalled this node's publishers, so that whole bursts of events were lost (measured).
@@ -221,8 +244,10 @@ class EnvServer(Node):
         try:
             change = messages.change_from_msg(update)
             refusal = self._refusal(change, update.source)
-            if refusal is not None and defer_clash and refusal.reason == EnvironmentEvent.PIPE_CLASH:
-                return None
+            if refusal is not None and refusal.reason == EnvironmentEvent.PIPE_CLASH and clash != "refuse":
+                if clash == "defer":
+                    return None
+                refusal = None
             if refusal is not None:
                 self.get_logger().warning(f"refused {change.operation} {shown}: {refusal.message}")
                 return refusal

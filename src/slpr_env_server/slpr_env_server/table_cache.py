@@ -17,7 +17,9 @@ a table is computed from:
   loading, so one file serves every set of reserved tasks;
 - the pipe diameter, the cell size, the surface sample spacing, the octree depth, the ray range;
 - the code: the source of this package and the numpy / scipy / trimesh versions, so a change to
-  how a table is computed never meets an old file.
+  how a table is computed never meets an old file. Not the ROS node and its bookkeeping
+  (`ADAPTER_MODULES`): they compute no table, and a change to them would make every saved
+  engine model's tables stale.
 A file with another key (another scene, state or version of the code) is ignored, as is a file
 that cannot be read; nothing is ever used on a near match.
 
@@ -53,6 +55,9 @@ FORMAT = 1  # bump when the file layout changes
 CACHE_DIR_VARIABLE = "SLPR_CACHE_DIR"  # slpr's cache folder; the tables live in its tables/
 DISABLE_VARIABLE = "SLPR_NO_TABLE_CACHE"  # set to anything but "" or "0": no default cache
 _FIELD_ARRAYS = ("cells", "potential", "repulsive", "slack")
+# the env_server node, its messages, journal, layout queue, recording and DDS set-up: no table
+ADAPTER_MODULES = frozenset({"node.py", "node_main.py", "messages.py", "journal.py", "layout_queue.py",
+                             "recording.py", "discovery.py"})
 
 
 def default_directory() -> Path | None:
@@ -69,9 +74,12 @@ def default_directory() -> Path | None:
 
 @functools.cache
 def _code_fingerprint() -> bytes:
-    """Digest of this package's source and of the numerical libraries' versions."""
+    """Digest of this package's source (its ADAPTER_MODULES aside) and of the numerical libraries'
+    versions."""
     digest = hashlib.sha256()
     for path in sorted(Path(__file__).parent.glob("*.py")):
+        if path.name in ADAPTER_MODULES:
+            continue
         digest.update(path.name.encode() + b"\0" + path.read_bytes())
     for name in ("numpy", "scipy", "trimesh"):
         digest.update(f"{name}=={package_version(name)}".encode())
