@@ -354,12 +354,14 @@ def make_room(environment: EngineEnvironment, router: Router, task: TaskSpec, fa
 def recheck_layout(environment: EngineEnvironment, router: Router, routes: dict[str, Route], *,
                    tasks: Sequence[TaskSpec] | None = None, order: Sequence[str] | None = None,
                    max_rounds: int = DEFAULT_MAX_ROUNDS, judged: Collection[str] = (),
-                   progress: ProgressCallback | None = None) -> LayoutResult:
+                   progress: ProgressCallback | None = None,
+                   interrupt: Callable[[], bool] | None = None) -> LayoutResult:
     """After an environment change: judge each route (task id -> Route, as route_layout left
     them, their pipes registered) again, re-route the invalid and unrouted tasks in order with
-    rip-up, then give the pipes next to a moved pipe one chance to get shorter. judged: tasks
-    whose routes were already judged valid on this environment (kept as they are: a re-routed pipe
-    keeps the gap from every registered pipe, so it cannot make them invalid)."""
+    rip-up, then give the pipes next to a moved pipe one chance to get shorter (no more chances
+    once `interrupt` says something more urgent waits). judged: tasks whose routes were already
+    judged valid on this environment (kept as they are: a re-routed pipe keeps the gap from every
+    registered pipe, so it cannot make them invalid)."""
     started = time.perf_counter()
     tasks = list(environment.scene.tasks if tasks is None else tasks)
     layout = _Layout(environment, router, tasks, routing_order(tasks, order), progress)
@@ -370,7 +372,7 @@ def recheck_layout(environment: EngineEnvironment, router: Router, routes: dict[
         if not layout.recheck(task_id) and not layout.route(task_id, "recheck"):
             failed.append(task_id)
     rounds = layout.rip_up(failed, max_rounds)
-    layout.shorten_neighbours()
+    layout.shorten_neighbours(interrupt)
     return layout.result(rounds, time.perf_counter() - started)
 
 
@@ -480,15 +482,17 @@ class _Layout:
         self.plan_in_full()
         return rounds
 
-    def shorten_neighbours(self) -> None:
+    def shorten_neighbours(self, interrupt: Callable[[], bool] | None = None) -> None:
         """Plan once more each valid pipe that has not moved and runs within NEIGHBOUR_REACH_MM
-        of a moved pipe's old centreline; keep the new route only when it is valid and at least
-        SHORTER_BY_MM shorter."""
+        of a moved pipe's old centreline, until `interrupt`; keep the new route only when it is
+        valid and at least SHORTER_BY_MM shorter."""
         moved = dict(self.moved)
         for task_id in self.order:
             route = self.routes.get(task_id)
             if task_id in moved or route is None or not route.success:
                 continue
+            if interrupt is not None and interrupt():
+                return
             points = route.curve.sample_by_arc_length(CLEARANCE_STEP_MM)
             diameter = self.tasks[task_id].diameter
             if not any(cKDTree(old).query(points)[0].min()

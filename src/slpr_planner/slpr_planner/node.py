@@ -19,7 +19,9 @@ newcomer and routes the task again. A task another planner took over (`/slpr/lay
 dropped: never re-checked, registered or published again by this planner.
 
 Goals are checked on arrival (`goals.checked_goal`): one out of bounds is accepted and aborted at
-once with its code, never queued. Only a successful goal changes the latched topics. On its first
+once with its code, never queued. Only a successful goal changes the latched topics. A goal goes
+before the optional part of a re-check (plans that could only make valid routes shorter): what is
+left of it runs as a job of its own after the goal. On its first
 state the planner restores every route saved in model_dir (whatever route_on_start says),
 re-checks it and republishes or re-routes it before it plans any goal.
 
@@ -325,6 +327,8 @@ class PlannerNode(Node):
                     self._sync()
                 elif job == "markers":
                     self._publish_markers()
+                elif job == "shorter":
+                    self._shorten_deferred()
                 else:
                     self._route(job)
             except Exception as error:  # the node must stay up whatever a plan does
@@ -660,7 +664,8 @@ class PlannerNode(Node):
             for decision in decisions.values():
                 self.get_logger().info(f"{decision.task_id}: {decision.action} ({decision.reason})")
             try:
-                problems = self.service.carry_out(decisions, progress=self._on_layout_step)
+                problems = self.service.carry_out(decisions, progress=self._on_layout_step,
+                                                  interrupt=self._goal_waiting)
             except Exception as error:  # a planner crashed: the re-check stops, invalid routes go out as failures
                 self.get_logger().error(f"re-check failed: {type(error).__name__}: {error}")
                 break
@@ -673,6 +678,26 @@ class PlannerNode(Node):
             return  # nothing is republished for an environment the planner cannot plan on
         # a task whose layout was cut short has no result
         self.publish(*[self.service.results[t] for t in self.service.layout_order() if t in self.service.results])
+        if self.service.deferred:
+            self.jobs.put("shorter")  # after the goals waiting now
+
+    def _goal_waiting(self) -> bool:
+        """Whether a goal waits in the job queue (optional re-plans then go after it)."""
+        with self.jobs.mutex:
+            return any(isinstance(job, RouteJob) for job in self.jobs.queue)
+
+    def _shorten_deferred(self) -> None:
+        """The "shorter" re-plans a goal went before (`RoutingService.carry_out`), until the next goal."""
+        if self.refusal or not self.service.deferred:
+            return
+        planned, problems = self.service.carry_out_deferred(progress=self._on_layout_step,
+                                                            interrupt=self._goal_waiting)
+        for problem in problems:
+            self.get_logger().error(problem)
+        self._push_pipes()
+        self.publish(*[self.service.results[t] for t in planned if t in self.service.results])
+        if self.service.deferred:
+            self.jobs.put("shorter")
 
     def _on_layout_step(self, step: LayoutProgress) -> None:
         if step.route is None:

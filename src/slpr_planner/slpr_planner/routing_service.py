@@ -102,6 +102,7 @@ class RoutingService:
         self.tasks: dict[str, TaskSpec] = {}
         self.restored: set[str] = set()
         self.methods: dict[str, str] = {}  # the method each task was last planned with
+        self.deferred: list[RerouteDecision] = []  # optional "shorter" re-plans a goal went before (`carry_out`)
         self._stage = "layout"  # the layout step being planned (from its progress report)
 
     # ----- the environment mirror ---------------------------------------------------------
@@ -462,12 +463,15 @@ class RoutingService:
         return decisions
 
     def carry_out(self, decisions: dict[str, RerouteDecision],
-                  progress: Callable[[LayoutProgress], None] | None = None) -> list[str]:
+                  progress: Callable[[LayoutProgress], None] | None = None,
+                  interrupt: Callable[[], bool] | None = None) -> list[str]:
         """Act on `decide`'s verdicts: the invalid and unrouted tasks re-routed in order with rip-up
         (layout.recheck_layout, which judges every route once more and lets the neighbours of a pipe
-        it moved get shorter); then each route the change could shorten planned once more.
-        Returns what went wrong on the way (a planner's crash), one sentence per task."""
-        problems = []
+        it moved get shorter); then each route the change could shorten planned once more, unless
+        `interrupt` says a goal waits: those plans are optional, and what is left of them goes to
+        `deferred` (`carry_out_deferred`). Returns what went wrong on the way (a planner's crash),
+        one sentence per task."""
+        self.deferred = []  # these decisions judge every task anew
         if self.register_pipes:
             before = {task_id: route.curve for task_id, route in self.routes.items()}
             order = self.layout_order()
@@ -476,6 +480,7 @@ class RoutingService:
             try:
                 result = recheck_layout(self.environment, self._router(), dict(self.routes), tasks=tasks,
                                         order=[t.id for t in tasks], progress=self._tracked(progress),
+                                        interrupt=interrupt,
                                         judged=[t for t, d in decisions.items() if d.still_valid])
             except Exception:  # a planner crashed: an invalid route must not stay a success
                 for decision in decisions.values():
@@ -488,11 +493,31 @@ class RoutingService:
                        and d.task_id in self.routes and self.routes[d.task_id].curve is before.get(d.task_id)]
         else:
             shorter = [d for d in decisions.values() if d.action != "kept"]
+        return self._replan(shorter, progress, interrupt if self.register_pipes else None)  # valid ones only
+
+    def carry_out_deferred(self, progress: Callable[[LayoutProgress], None] | None = None,
+                           interrupt: Callable[[], bool] | None = None) -> tuple[list[str], list[str]]:
+        """The deferred "shorter" re-plans (until `interrupt` again); -> (the tasks planned, problems)."""
+        decisions, self.deferred = self.deferred, []
+        decisions = [d for d in decisions if d.task_id in self.routes]  # a goal's failure may have dropped one
+        problems = self._replan(decisions, progress, interrupt)
+        planned = [d.task_id for d in decisions if d not in self.deferred]
+        return planned, problems
+
+    def _replan(self, decisions: list[RerouteDecision], progress: Callable[[LayoutProgress], None] | None,
+                interrupt: Callable[[], bool] | None) -> list[str]:
+        """`reroute` each decision in turn; the ones left when `interrupt` says so go to `deferred`
+        (give an interrupt only for decisions that keep a valid route: an invalid one must not
+        wait). -> problems, one sentence each."""
+        problems = []
         step = self._tracked(progress)
-        for index, decision in enumerate(shorter, start=1):
+        for index, decision in enumerate(decisions, start=1):
+            if interrupt is not None and interrupt():
+                self.deferred = decisions[index - 1:]
+                break
             # One plan at a time: the node registers each moved pipe before the next is planned, so
             # every registration holds against the pipes registered before it.
-            step(LayoutProgress(index, len(shorter), decision.task_id, "shorter"))
+            step(LayoutProgress(index, len(decisions), decision.task_id, "shorter"))
             try:
                 self.reroute(decision)
             except Exception as error:  # one planner's crash must not skip the other routes
