@@ -194,7 +194,7 @@ def test_pretrain_then_route_with_the_engine_model(tmp_path):
     """The real commands: a small pretrain writes an engine model; a route uses it; a scene
     with other rules refuses it in one line."""
     model = tmp_path / "engine"
-    result = _slpr("pretrain", "--scene", SMALL, "--out", str(model), "--budget-min", "0.25",
+    result = _slpr("pretrain", "--scene", SMALL, "--out", str(model), "--budget-min", "0.05",
                    timeout=300)
     assert result.returncode == 0, result.stderr
     assert "held-out random tasks solved" in result.stdout and "episodes, clean" in result.stderr

@@ -31,7 +31,7 @@ from slpr_planner.validity import check_route
 from conftest import REPO
 
 SMALL = REPO / "configs" / "scenes" / "test-small.yaml"
-SETTINGS = PretrainConfig(budget_s=25.0, pool_per_diameter=300, heldout_per_diameter=8,
+SETTINGS = PretrainConfig(budget_s=16.0, pool_per_diameter=300, heldout_per_diameter=8,
                           heldout_rollouts=16, eval_every_s=8.0)
 
 

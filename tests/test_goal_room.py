@@ -95,11 +95,11 @@ def test_when_moving_the_pipes_cannot_route_them_all_every_route_stays_as_it_was
 
 @pytest.fixture(scope="module")
 def layout_model(tmp_path_factory):
-    """A small engine model of test-layout.yaml (20 s of pretraining)."""
+    """A small engine model of test-layout.yaml (14 s of pretraining)."""
     from slpr_planner.rl.pretrain import PretrainConfig, pretrain
 
     environment = EngineEnvironment.from_scene(load_scene(SCENES / "test-layout.yaml"))
-    settings = PretrainConfig(budget_s=20.0, pool_per_diameter=300, heldout_per_diameter=8, heldout_rollouts=16,
+    settings = PretrainConfig(budget_s=14.0, pool_per_diameter=300, heldout_per_diameter=8, heldout_rollouts=16,
                               eval_every_s=8.0)
     return pretrain(environment, settings=settings, seed=0).save(tmp_path_factory.mktemp("layout-model"), environment)
 
