@@ -128,3 +128,33 @@ def test_with_an_engine_model_a_blocked_goal_moves_the_pipe_by_the_search_alone(
     service.hold_pipe("short-stub")
     with service.environment.lifted([pipe_id("axial")]):
         assert check_route(service.environment, scene.task("axial"), moved.curve).valid
+
+
+def test_when_the_early_move_is_refused_the_full_move_comes_before_the_slow_chain(layout_model, monkeypatch):
+    """The early move's bound set to no growth at all: axial's move round short-stub is refused, so
+    own pipes are known to block the goal; the move with full plans comes next and routes it, and
+    the goal's own wider search, fine-tune and training alone never run."""
+    from slpr_planner import routing_service
+
+    monkeypatch.setattr(routing_service, "EARLY_ROOM_MAX_ADDED", 0.0)
+    scene = load_scene(SCENES / "test-layout.yaml")
+    service = RoutingService(EngineEnvironment.from_scene(scene), method="slpr",
+                             method_options={"slpr": {"engine_model": str(layout_model)}})
+    axial = _routed(service, scene.task("axial"))
+    steps, own_plans = [], []
+    report = lambda message, fraction: None
+    plan = service._plan
+
+    def recorded(task, method, **options):  # the goal's own plans get its progress; a layout's do not
+        if options.get("progress") is report:
+            own_plans.append((task.id, options.get("quick", False)))
+        return plan(task, method, **options)
+
+    monkeypatch.setattr(service, "_plan", recorded)
+    route = service.route(scene.task("short-stub"), layout_progress=steps.append, progress=report)
+    assert route.success and route.metrics.length == pytest.approx(140.0, abs=0.5), route.message
+    rip_up = [("short-stub", "probe"), ("short-stub", "rip-up"), ("axial", "re-route")]
+    assert [(s.task, s.stage) for s in steps if s.route is not None] == rip_up + rip_up  # early, then full
+    assert own_plans == [("short-stub", True)]  # its quick plan alone: no slow chain
+    assert service.routes["axial"].metrics.length > axial.metrics.length
+    assert check_route(service.environment, scene.task("short-stub"), route.curve).valid

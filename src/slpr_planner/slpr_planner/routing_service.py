@@ -221,17 +221,23 @@ class RoutingService:
         With an engine model the quick plan comes first, and when own pipes block it they are moved
         at once with quick plans, kept only when they grow by at most EARLY_ROOM_MAX_ADDED in all:
         a moved pipe can come out much longer (pipe-11 of the default engine 1975 mm, not 1295, for
-        a 548 mm pipe), and such a move waits for the slow chain, as the last resort.
+        a 548 mm pipe). When that early move was tried (own pipes block the task) and failed, the
+        move with full plans comes next, before the task's own slow chain (the wider search, the
+        fine-tune, training it alone), which goes on only when that fails too: measured on the
+        service benchmark, new-1's chain took 48 s and failed, then the move took 5 s.
 
         progress(message, fraction) as for every planner; training_progress(TrainingProgress)
         after each training update (methods that take it: the action feedback).
         """
         method = method or self.method
+        blocked = False  # own pipes block the task (the early move's probe said so)
         if self._moves_early(task, method):
             route = self._plan(task, method, quick=True, progress=progress, cancel_checker=cancel_checker,
                                budget_s=budget_s)
             if not route.success and not cancel_checker():
-                route = self._make_room(task, route, layout_progress, max_added=EARLY_ROOM_MAX_ADDED)
+                route, blocked = self._make_room(task, route, layout_progress, max_added=EARLY_ROOM_MAX_ADDED)
+            if blocked and not route.success and not cancel_checker():
+                route, _ = self._make_room(task, route, layout_progress, blocked=True)
             if route.success:
                 self.methods[task.id] = method
                 self._remember(task, route, keep_valid=True)
@@ -249,8 +255,8 @@ class RoutingService:
             left = None if budget_s is None else budget_s - (time.perf_counter() - started)
             method = self.fallback_method
             route = self._plan(task, method, progress=progress, cancel_checker=cancel_checker, budget_s=left)
-        if not route.success and method == self.method and not cancel_checker():
-            route = self._make_room(task, route, layout_progress)
+        if not route.success and method == self.method and not cancel_checker() and not blocked:
+            route, _ = self._make_room(task, route, layout_progress)
         if route.success:
             self.methods[task.id] = method
             self._remember(task, route, keep_valid=True)
@@ -264,28 +270,30 @@ class RoutingService:
                 and task.id not in self.routes and bool(self.method_options.get(method, {}).get("engine_model")))
 
     def _make_room(self, task: TaskSpec, failed: Route,
-                   progress: Callable[[LayoutProgress], None] | None, max_added: float | None = None) -> Route:
+                   progress: Callable[[LayoutProgress], None] | None, max_added: float | None = None,
+                   blocked: bool = False) -> tuple[Route, bool]:
         """A goal's task (holding no valid route) whose failure names a rule broken against a pipe
-        of this planner's other tasks (a second search is spent only where pipes are in the way):
-        when they block it, rip them up and re-route them around it (layout.make_room). Kept only
-        when the task and every moved task come out valid; otherwise each moved task takes its old
-        route back and the goal stays `failed` (pipes are not moved for nothing, nor lose a route).
-        max_added: the early move (`_moves_early`): quick plans only, and kept only when the moved
-        pipes together come out at most this share longer than they were."""
+        of this planner's other tasks (a second search is spent only where pipes are in the way;
+        blocked: an earlier probe found them in the way): when they block it, rip them up and
+        re-route them around it (layout.make_room). Kept only when the task and every moved task
+        come out valid; otherwise each moved task takes its old route back and the goal stays
+        `failed` (pipes are not moved for nothing, nor lose a route). max_added: the early move
+        (`_moves_early`): quick plans only, and kept only when the moved pipes together come out at
+        most this share longer than they were. -> (the route, whether own pipes block the task)."""
         held = {task_id: self.tasks[task_id] for task_id in self.routes if task_id != task.id}
         # The early move's probe is one quick plan, so it asks the probe itself whether pipes block
         # (a failure may name only the rule its best attempt broke: pipe-11's a bend radius); the
         # last resort's probe may be a full plan, spent only where the failure names a pipe.
         if not (self.move_pipes_for_goals and self.register_pipes) or task.id in self.routes \
-                or (max_added is None and not _broken_against(failed, held)):
-            return failed
+                or (max_added is None and not blocked and not _broken_against(failed, held)):
+            return failed, False
         before = dict(self.routes)
         self.room_for.add(task.id)  # its pipe goes to the env_server with the moved ones (pipe_updates)
         result = make_room(self.environment, self._router(), task, failed, held=held, routes=self.routes,
                            order=self._first({*held, task.id}),
                            progress=self._tracked(progress), quick_only=max_added is not None)
         if result is None:
-            return failed
+            return failed, False
         moved = [task_id for task_id in result.order if task_id != task.id]
         valid = all(result.routes[task_id].success for task_id in [task.id, *moved])
         if valid and max_added is not None:
@@ -294,13 +302,13 @@ class RoutingService:
         if valid:
             for task_id in moved:
                 self._remember(self.tasks[task_id], result.routes[task_id], keep_valid=False)
-            return result.routes[task.id]
+            return result.routes[task.id], True
         for task_id in moved:  # put back what was there
             self._remember(self.tasks[task_id], before[task_id], keep_valid=False)
             self.hold_pipe(task_id)
         self.mirror.hold_pipe(task.id, None)
         self.store.forget(task.id)
-        return failed
+        return failed, True
 
     def _falls_back(self, route: Route, method: str) -> bool:
         """Whether to try the fallback method: the task's own found no valid route (not cancelled,
