@@ -6,7 +6,10 @@ a loaded machine), two processes match only at the next periodic one: a latched 
 subscriber started just after its publisher 2.8 s late in one of six trials here, and a
 two-planner layout waited 2.8 s for the env_server's first state (its wall time 16.5 s; 11.9 s
 and 14.3 s in the two runs after, with this profile). The profile shipped beside this module
-announces 10 times, then every second.
+announces 10 times, then every second, and declares a participant gone when it has not been
+heard from for 5 s instead of 20 s: a crashed planner's layout tasks go back to the queue
+(`planner_timeout_s` later) within about 10 s, not 25 s. Five announcements in a row must be lost
+for a live process to be taken for gone.
 
 It also gives reliable writers a heartbeat every 100 ms instead of every 3 s. A reader asks again
 for a lost sample or fragment only when a heartbeat comes, and the env_server's latched tables
