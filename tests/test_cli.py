@@ -212,6 +212,19 @@ def test_pretrain_then_route_with_the_engine_model(tmp_path):
     assert result.returncode == 2 and "the rules differ" in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
 
+    # --tables-only: the tables written again, a file of another key (an older code's) gone
+    (tables,) = {path.parent for path in (model / "tables").glob("table-*.npz")}
+    current = sorted(tables.glob("table-*.npz"))
+    stale = tables / ("table-19.0mm-" + "0" * 64 + ".npz")
+    stale.write_bytes(current[0].read_bytes())
+    for path in current:
+        path.unlink()
+    result = _slpr("pretrain", "--scene", SMALL, "--out", str(model), "--tables-only", timeout=120)
+    assert result.returncode == 0 and "(1 table)" in result.stdout, result.stderr
+    assert not stale.exists() and [p.name for p in tables.glob("table-*.npz")] == [p.name for p in current]
+    refused = _slpr("pretrain", "--scene", str(other), "--out", str(model), "--tables-only", timeout=120)
+    assert refused.returncode == 2 and "the rules differ" in refused.stderr
+
 
 @pytest.mark.parametrize("argv, needle", [
     (["--method", "slpr", "--engine-model", "{tmp}", "--episodes", "5"], "leave out --from-model"),

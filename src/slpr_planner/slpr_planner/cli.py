@@ -6,6 +6,7 @@
              [--from-model DIR] [--training-csv FILE]          (methods that train: slpr)
              [--engine-model DIR]                     (slpr: route with a pretrained engine model)
   slpr pretrain --scene FILE --out DIR [--budget-min N] [--seed N] [--include-scene-tasks]
+                [--tables-only]                          (write DIR's cached tables again)
              [--config FILE] [--set KEY=VALUE ...]     (one policy for every pipe of the engine)
   slpr evaluate --scene FILE ROUTE.json [--scenario ID] [--pipes ROUTE.json ...] [--out FILE.json]
              [--no-table-cache]
@@ -281,6 +282,8 @@ def cmd_pretrain(args) -> int:
     if not args.budget_min > 0:
         raise CliError(f"--budget-min must be > 0, got {args.budget_min}")
     _, environment = _load_environment(args.scene, None)
+    if args.tables_only:
+        return _refresh_tables(args, environment)
     diameters = scene_diameters(environment)
     _cached_tables(environment, diameters, args)
     config = load_config(args.config, _config(args.set, "--set", dotted=True))
@@ -304,6 +307,21 @@ def cmd_pretrain(args) -> int:
           f"{model.episodes} episodes, held-out random tasks solved "
           f"{best['solved']:.0%} (check at {best['time_s']:.0f} s, the best of "
           f"{len(model.heldout)}), {model.pretrain['wall_s']:.0f} s")
+    return 0
+
+
+def _refresh_tables(args, environment) -> int:
+    """`slpr pretrain --tables-only`: the engine model in --out, checked against the scene, gets
+    its tables written again for this code (after an update of slpr_env_server a model's saved
+    tables no longer match, and every new process would build them), trained nothing."""
+    from slpr_planner.rl.engine_model import TABLES_DIR, EngineModel
+
+    model = EngineModel.load(args.out)
+    model.check_compatible(environment, args.out)
+    _cached_tables(environment, model.diameters, args)
+    written = model.save_tables(args.out, environment)
+    print(f"tables of '{environment.scene.name}' (pipe diameters {', '.join(f'{d:g}' for d in model.diameters)} "
+          f"mm) written to {Path(args.out) / TABLES_DIR} ({len(written)} table{'' if len(written) == 1 else 's'})")
     return 0
 
 
@@ -420,6 +438,9 @@ def build_parser() -> argparse.ArgumentParser:
     pretrain.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     pretrain.add_argument("--include-scene-tasks", action="store_true",
                           help="train on the scene's own tasks too (default: held out)")
+    pretrain.add_argument("--tables-only", action="store_true",
+                          help="train nothing: write the potential tables of the engine model in --out "
+                               "again (after an update of slpr, its saved tables no longer match)")
     pretrain.add_argument("--config", help="hyperparameter YAML (default: the shipped defaults)")
     pretrain.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                           help="hyperparameter override, dotted, e.g. ppo.actor_lr=3e-4")

@@ -125,10 +125,20 @@ class EngineModel:
         tmp.write_text(json.dumps(meta, indent=2) + "\n")
         tmp.replace(directory / ENGINE_FILE)
         if environment is not None:
-            for diameter in self.diameters:
-                environment.table(diameter)
-            environment.save_tables(directory / TABLES_DIR)
+            self.save_tables(directory, environment)
         return directory
+
+    def save_tables(self, directory: str | Path, environment) -> list[Path]:
+        """Write the environment's tables of the model's diameters into directory's tables, and
+        delete every other table file there: a file of another key (an older slpr_env_server, a
+        changed scene) is never read again. -> the files written."""
+        tables = Path(directory) / TABLES_DIR
+        for diameter in self.diameters:
+            environment.table(diameter)
+        written = environment.save_tables(tables)
+        for stale in set(tables.glob("table-*.npz")) - set(written):
+            stale.unlink()
+        return written
 
     @classmethod
     def load(cls, directory: str | Path) -> "EngineModel":
