@@ -130,13 +130,17 @@ def test_with_an_engine_model_a_blocked_goal_moves_the_pipe_by_the_search_alone(
         assert check_route(service.environment, scene.task("axial"), moved.curve).valid
 
 
-def test_when_the_early_move_is_refused_the_full_move_comes_before_the_slow_chain(layout_model, monkeypatch):
-    """The early move's bound set to no growth at all: axial's move round short-stub is refused, so
-    own pipes are known to block the goal; the move with full plans comes next and routes it, and
-    the goal's own wider search, fine-tune and training alone never run."""
+@pytest.mark.parametrize("early_move", ["fails", "grows"])
+def test_a_failed_early_move_is_followed_by_the_full_move_a_grown_one_by_the_slow_chain(layout_model, monkeypatch,
+                                                                                        early_move):
+    """fails: axial's quick re-route round short-stub finds nothing (as in a congested engine), so
+    own pipes are known to block the goal: the move with full plans comes next (axial's re-route
+    planned in full) and routes it, and the goal's own slow chain never runs. grows: the early
+    move's bound set to no growth, so the move round short-stub is refused for axial's growth;
+    the goal's own slow chain goes first (another way may need no move), the move after it."""
     from slpr_planner import routing_service
+    from slpr_planner.route import Route
 
-    monkeypatch.setattr(routing_service, "EARLY_ROOM_MAX_ADDED", 0.0)
     scene = load_scene(SCENES / "test-layout.yaml")
     service = RoutingService(EngineEnvironment.from_scene(scene), method="slpr",
                              method_options={"slpr": {"engine_model": str(layout_model)}})
@@ -148,13 +152,25 @@ def test_when_the_early_move_is_refused_the_full_move_comes_before_the_slow_chai
     def recorded(task, method, **options):  # the goal's own plans get its progress; a layout's do not
         if options.get("progress") is report:
             own_plans.append((task.id, options.get("quick", False)))
+        if early_move == "fails" and task.id == "axial" and options.get("quick"):
+            return Route(task="axial", method=method, scene=scene.name, diameter=task.diameter, success=False,
+                         message="NoValidRouteFound: nothing quick", error_code="NO_VALID_ROUTE")
         return plan(task, method, **options)
 
     monkeypatch.setattr(service, "_plan", recorded)
+    if early_move == "grows":
+        monkeypatch.setattr(routing_service, "EARLY_ROOM_MAX_ADDED", 0.0)
     route = service.route(scene.task("short-stub"), layout_progress=steps.append, progress=report)
     assert route.success and route.metrics.length == pytest.approx(140.0, abs=0.5), route.message
+    stages = [(s.task, s.stage) for s in steps if s.route is not None]
     rip_up = [("short-stub", "probe"), ("short-stub", "rip-up"), ("axial", "re-route")]
-    assert [(s.task, s.stage) for s in steps if s.route is not None] == rip_up + rip_up  # early, then full
-    assert own_plans == [("short-stub", True)]  # its quick plan alone: no slow chain
+    if early_move == "fails":
+        # the early move (axial's quick plans, its probe among them, fail), then the full move
+        assert stages[:3] == rip_up and stages.count(("short-stub", "rip-up")) == 2
+        assert stages[-1] == ("axial", "full")
+        assert own_plans == [("short-stub", True)]  # its quick plan alone: no slow chain
+    else:
+        assert stages == rip_up + rip_up
+        assert own_plans == [("short-stub", True), ("short-stub", False)]  # the slow chain, then the move
     assert service.routes["axial"].metrics.length > axial.metrics.length
     assert check_route(service.environment, scene.task("short-stub"), route.curve).valid

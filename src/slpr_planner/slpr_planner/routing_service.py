@@ -221,16 +221,17 @@ class RoutingService:
         With an engine model the quick plan comes first, and when own pipes block it they are moved
         at once with quick plans, kept only when they grow by at most EARLY_ROOM_MAX_ADDED in all:
         a moved pipe can come out much longer (pipe-11 of the default engine 1975 mm, not 1295, for
-        a 548 mm pipe). When that early move was tried (own pipes block the task) and failed, the
-        move with full plans comes next, before the task's own slow chain (the wider search, the
-        fine-tune, training it alone), which goes on only when that fails too: measured on the
-        service benchmark, new-1's chain took 48 s and failed, then the move took 5 s.
+        a 548 mm pipe), and such a move waits for the slow chain, as the last resort. When the
+        early move could not route the pipes (own pipes block the task, and a quick plan failed),
+        the move with full plans comes next, before the task's own slow chain (the wider search,
+        the fine-tune, training it alone), which goes on only when that fails too: measured on
+        the service benchmark, new-1's chain took 48 s and failed, then the move took 5 s.
 
         progress(message, fraction) as for every planner; training_progress(TrainingProgress)
         after each training update (methods that take it: the action feedback).
         """
         method = method or self.method
-        blocked = False  # own pipes block the task (the early move's probe said so)
+        blocked = False  # own pipes block the task and the early move's quick plans could not move them
         if self._moves_early(task, method):
             route = self._plan(task, method, quick=True, progress=progress, cancel_checker=cancel_checker,
                                budget_s=budget_s)
@@ -279,7 +280,8 @@ class RoutingService:
         come out valid; otherwise each moved task takes its old route back and the goal stays
         `failed` (pipes are not moved for nothing, nor lose a route). max_added: the early move
         (`_moves_early`): quick plans only, and kept only when the moved pipes together come out at
-        most this share longer than they were. -> (the route, whether own pipes block the task)."""
+        most this share longer than they were. -> (the route, whether own pipes block the task;
+        False too when the move routed everything and was refused only for the moved pipes' growth)."""
         held = {task_id: self.tasks[task_id] for task_id in self.routes if task_id != task.id}
         # The early move's probe is one quick plan, so it asks the probe itself whether pipes block
         # (a failure may name only the rule its best attempt broke: pipe-11's a bend radius); the
@@ -295,7 +297,7 @@ class RoutingService:
         if result is None:
             return failed, False
         moved = [task_id for task_id in result.order if task_id != task.id]
-        valid = all(result.routes[task_id].success for task_id in [task.id, *moved])
+        valid = routed = all(result.routes[task_id].success for task_id in [task.id, *moved])
         if valid and max_added is not None:
             old = sum(before[task_id].metrics.length for task_id in moved)
             valid = sum(result.routes[task_id].metrics.length for task_id in moved) <= (1.0 + max_added) * old
@@ -308,7 +310,7 @@ class RoutingService:
             self.hold_pipe(task_id)
         self.mirror.hold_pipe(task.id, None)
         self.store.forget(task.id)
-        return failed, True
+        return failed, not routed
 
     def _falls_back(self, route: Route, method: str) -> bool:
         """Whether to try the fallback method: the task's own found no valid route (not cancelled,
