@@ -1,8 +1,8 @@
 """env_server: owns the engine scene, keeps the potential tables current, publishes every change.
 
 A thin rclpy adapter over ``EngineEnvironment``. Obstacle updates are queued as they arrive and
-applied in one batch per timer tick, so a burst is coalesced: tables and the obstacle set are
-published once per batch, always for a fully applied state. Every update, accepted or not, gets an
+applied in one batch once none has arrived for `coalesce_s`, so a burst is coalesced: tables and
+the obstacle set are published once per batch, always for a fully applied state. Every update, accepted or not, gets an
 EnvironmentEvent; a rejected one leaves the environment exactly as it was. The state carries the
 scene name, the table cell size and the tasks whose port straights it reserves, and each table
 the SHA-256 of its repulsive grid, so a planner builds the same tables and can prove it (it is the
@@ -65,6 +65,9 @@ SERVICE_CLAIM = "/slpr/claim_task"
 # overwrites samples not yet acknowledged, so a burst larger than either depth loses events.
 UPDATE_DEPTH = 1000
 PRESENCE_CHECK_S = 1.0  # how often the layout queue's holders are looked for in the graph
+# a batch waits until no update has arrived for coalesce_s, but never longer than this many periods:
+# a planner's burst of moved pipes split over two batches had each refused for where another was
+COALESCE_MAX = 10
 
 
 def latched(depth: int) -> QoSProfile:
@@ -93,7 +96,8 @@ class EnvServer(Node):
             description="potential table cell size in mm; 0 = the pipe diameter (the paper's choice)"))
         self.declare_parameter("rrd", "", ParameterDescriptor(description="Rerun recording path; empty = none"))
         self.declare_parameter("coalesce_s", 0.02, ParameterDescriptor(
-            description="updates arriving within this period are applied and published as one batch"))
+            description="updates are applied and published as one batch once none has arrived for this "
+                        "long (at most COALESCE_MAX times this after the first)"))
         self.declare_parameter("planner_timeout_s", 5.0, ParameterDescriptor(
             description="a planner gone from the graph this long loses its layout-queue tasks to the others"))
         self.declare_parameter("scenario", "", ParameterDescriptor(
@@ -119,6 +123,7 @@ class EnvServer(Node):
         self.obstacles_pub = self.create_publisher(ObstacleSet, TOPIC_OBSTACLES, latched(1))
         self.event_pub = self.create_publisher(EnvironmentEvent, TOPIC_EVENTS, UPDATE_DEPTH)
         self.pending: deque[ObstacleUpdate] = deque()
+        self.pending_since = self.last_arrival = 0.0  # monotonic s: the first pending update's arrival, the last's
         self._messages: dict[str, tuple[object, Obstacle]] = {}  # id -> (its EC, its message): see publish_state
         self.queue_pub = self.create_publisher(LayoutQueueMsg, TOPIC_LAYOUT_QUEUE, latched(1))
         self.create_subscription(ObstacleUpdate, TOPIC_UPDATES, self._on_update, UPDATE_DEPTH)
@@ -126,7 +131,8 @@ class EnvServer(Node):
         self.planner_timeout_s = float(self.get_parameter("planner_timeout_s").value)
         self.missing_since: dict[str, float] = {}  # holder -> when it was first missing from the graph
         self.create_timer(PRESENCE_CHECK_S, self.release_vanished)
-        self.create_timer(self.get_parameter("coalesce_s").value, self.apply_pending)
+        self.coalesce_s = float(self.get_parameter("coalesce_s").value)
+        self.create_timer(self.coalesce_s, self.apply_pending)
         self.add_on_set_parameters_callback(self._on_parameters)
 
         try:  # the user's table cache, as `slpr` uses it: a restart or a second env_server skips the build
@@ -164,6 +170,9 @@ class EnvServer(Node):
         return rec
 
     def _on_update(self, update: ObstacleUpdate) -> None:
+        self.last_arrival = time.monotonic()
+        if not self.pending:
+            self.pending_since = self.last_arrival
         self.pending.append(update)
 
     def apply_pending(self) -> None:
@@ -172,6 +181,9 @@ class EnvServer(Node):
         and publish the final state once."""
         if not self.pending:
             return
+        now = time.monotonic()
+        if now - self.last_arrival < self.coalesce_s and now - self.pending_since < COALESCE_MAX * self.coalesce_s:
+            return  # a burst still arriving: a planner's moved pipes must land in one batch (`_apply_batch`)
         answers = self._apply_batch([self.pending.popleft() for _ in range(len(self.pending))])
         changed = [answer.obstacle_id for answer in answers if answer.accepted]
         if changed and self.journal is not None:

@@ -480,9 +480,10 @@ class PlannerNode(Node):
             for update in updates:
                 self.refusals.pop(update.pipe_id, None)
                 self.acceptances.pop(update.pipe_id, None)
-        for update in updates:
-            self.updates_pub.publish(messages.pipe_update(update.operation, update.pipe_id, update.centerline,
-                                                          update.diameter, self.frame_id, source=self.name))
+        burst = [messages.pipe_update(update.operation, update.pipe_id, update.centerline, update.diameter,
+                                      self.frame_id, source=self.name) for update in updates]
+        for msg in burst:  # back to back, so that the env_server takes them as one batch
+            self.updates_pub.publish(msg)
         if not self.synced_once:
             return []  # no env_server (yet): the mirror alone holds them
         deadline, seen = time.monotonic() + CONFIRM_WAIT_S, None
