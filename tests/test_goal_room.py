@@ -137,7 +137,8 @@ def test_a_failed_early_move_is_followed_by_the_full_move_a_grown_one_by_the_slo
     own pipes are known to block the goal: the move with full plans comes next (axial's re-route
     planned in full) and routes it, and the goal's own slow chain never runs. grows: the early
     move's bound set to no growth, so the move round short-stub is refused for axial's growth;
-    the goal's own slow chain goes first (another way may need no move), the move after it."""
+    the goal's own slow chain goes first for GROWN_CHAIN_S (another way may need no move), the
+    move after it."""
     from slpr_planner import routing_service
     from slpr_planner.route import Route
 
@@ -151,7 +152,7 @@ def test_a_failed_early_move_is_followed_by_the_full_move_a_grown_one_by_the_slo
 
     def recorded(task, method, **options):  # the goal's own plans get its progress; a layout's do not
         if options.get("progress") is report:
-            own_plans.append((task.id, options.get("quick", False)))
+            own_plans.append((task.id, options.get("quick", False), options.get("budget_s")))
         if early_move == "fails" and task.id == "axial" and options.get("quick"):
             return Route(task="axial", method=method, scene=scene.name, diameter=task.diameter, success=False,
                          message="NoValidRouteFound: nothing quick", error_code="NO_VALID_ROUTE")
@@ -168,9 +169,10 @@ def test_a_failed_early_move_is_followed_by_the_full_move_a_grown_one_by_the_slo
         # the early move (axial's quick plans, its probe among them, fail), then the full move
         assert stages[:3] == rip_up and stages.count(("short-stub", "rip-up")) == 2
         assert stages[-1] == ("axial", "full")
-        assert own_plans == [("short-stub", True)]  # its quick plan alone: no slow chain
+        assert own_plans == [("short-stub", True, None)]  # its quick plan alone: no slow chain
     else:
         assert stages == rip_up + rip_up
-        assert own_plans == [("short-stub", True), ("short-stub", False)]  # the slow chain, then the move
+        # the slow chain, cut short (a move is known to work), then the move
+        assert own_plans == [("short-stub", True, None), ("short-stub", False, routing_service.GROWN_CHAIN_S)]
     assert service.routes["axial"].metrics.length > axial.metrics.length
     assert check_route(service.environment, scene.task("short-stub"), route.curve).valid

@@ -44,6 +44,10 @@ from slpr_planner.route import Route
 from slpr_planner.route_store import RouteStore
 
 EARLY_ROOM_MAX_ADDED = 0.15  # an early move for a goal is kept when the moved pipes grow by at most this share
+# an early move refused for that growth alone is known to work: the goal's own slow chain then gets
+# this long to find a way that moves nothing (it never had on the service benchmark: 24-28 s each
+# time, then the same move), before the move is made
+GROWN_CHAIN_S = 3.0
 KEPT_STAGES = ("layout", "rip-up", "re-route", "recheck", "full")  # layout steps whose valid route becomes the task's
 _BROKEN_AGAINST = re.compile(r"\((pipe:[^)\s]+)\)")  # "pipe-spacing (pipe:pipe-3) broken by ..."
 
@@ -221,43 +225,48 @@ class RoutingService:
         With an engine model the quick plan comes first, and when own pipes block it they are moved
         at once with quick plans, kept only when they grow by at most EARLY_ROOM_MAX_ADDED in all:
         a moved pipe can come out much longer (pipe-11 of the default engine 1975 mm, not 1295, for
-        a 548 mm pipe), and such a move waits for the slow chain, as the last resort. When the
-        early move could not route the pipes (own pipes block the task, and a quick plan failed),
-        the move with full plans comes next, before the task's own slow chain (the wider search,
-        the fine-tune, training it alone), which goes on only when that fails too: measured on
-        the service benchmark, new-1's chain took 48 s and failed, then the move took 5 s.
+        a 548 mm pipe), and such a move waits for the slow chain, cut to GROWN_CHAIN_S, and is
+        made when that finds nothing. When the early move could not route the pipes (own pipes
+        block the task, and a quick plan failed), the move with full plans comes next, before the
+        task's own slow chain (the wider search, the fine-tune, training it alone), which goes on
+        only when that fails too: measured on the service benchmark, new-1's chain took 48 s and
+        failed, then the move took 5 s.
 
         progress(message, fraction) as for every planner; training_progress(TrainingProgress)
         after each training update (methods that take it: the action feedback).
         """
         method = method or self.method
-        blocked = False  # own pipes block the task and the early move's quick plans could not move them
+        goal_started = time.perf_counter()
+        early = "not tried"  # the early move's outcome (`_make_room`)
         if self._moves_early(task, method):
             route = self._plan(task, method, quick=True, progress=progress, cancel_checker=cancel_checker,
                                budget_s=budget_s)
             if not route.success and not cancel_checker():
-                route, blocked = self._make_room(task, route, layout_progress, max_added=EARLY_ROOM_MAX_ADDED)
-            if blocked and not route.success and not cancel_checker():
+                route, early = self._make_room(task, route, layout_progress, max_added=EARLY_ROOM_MAX_ADDED)
+            if early == "unroutable" and not cancel_checker():
                 route, _ = self._make_room(task, route, layout_progress, blocked=True)
             if route.success:
                 self.methods[task.id] = method
                 self._remember(task, route, keep_valid=True)
                 return route
+        chain_s = budget_s if early != "grown" else min(GROWN_CHAIN_S, budget_s or GROWN_CHAIN_S)
         fine_tune = not fresh_start and self._can_fine_tune(task.id, method)
         started = time.perf_counter()
         route = self._plan(task, method, episodes=(episodes or self.finetune_episodes) if fine_tune else episodes,
                            from_model=self.task_dir(task.id) if fine_tune else None, progress=progress,
-                           training_progress=training_progress, cancel_checker=cancel_checker, budget_s=budget_s)
+                           training_progress=training_progress, cancel_checker=cancel_checker, budget_s=chain_s)
         if fine_tune and not route.success and route.code not in (ErrorCode.CANCELLED, ErrorCode.TIMED_OUT):
-            left = None if budget_s is None else budget_s - (time.perf_counter() - started)
+            left = None if chain_s is None else chain_s - (time.perf_counter() - started)
             route = self._plan(task, method, episodes=episodes, progress=progress, training_progress=training_progress,
                                cancel_checker=cancel_checker, budget_s=left)
         if self._falls_back(route, method):
-            left = None if budget_s is None else budget_s - (time.perf_counter() - started)
+            left = None if chain_s is None else chain_s - (time.perf_counter() - started)
             method = self.fallback_method
             route = self._plan(task, method, progress=progress, cancel_checker=cancel_checker, budget_s=left)
-        if not route.success and method == self.method and not cancel_checker() and not blocked:
-            route, _ = self._make_room(task, route, layout_progress)
+        out_of_time = budget_s is not None and time.perf_counter() - goal_started >= budget_s
+        if not route.success and method == self.method and not cancel_checker() and not out_of_time \
+                and early != "unroutable":  # that one was moved in full already
+            route, _ = self._make_room(task, route, layout_progress, blocked=early == "grown")
         if route.success:
             self.methods[task.id] = method
             self._remember(task, route, keep_valid=True)
@@ -272,7 +281,7 @@ class RoutingService:
 
     def _make_room(self, task: TaskSpec, failed: Route,
                    progress: Callable[[LayoutProgress], None] | None, max_added: float | None = None,
-                   blocked: bool = False) -> tuple[Route, bool]:
+                   blocked: bool = False) -> tuple[Route, str]:
         """A goal's task (holding no valid route) whose failure names a rule broken against a pipe
         of this planner's other tasks (a second search is spent only where pipes are in the way;
         blocked: an earlier probe found them in the way): when they block it, rip them up and
@@ -280,22 +289,23 @@ class RoutingService:
         come out valid; otherwise each moved task takes its old route back and the goal stays
         `failed` (pipes are not moved for nothing, nor lose a route). max_added: the early move
         (`_moves_early`): quick plans only, and kept only when the moved pipes together come out at
-        most this share longer than they were. -> (the route, whether own pipes block the task;
-        False too when the move routed everything and was refused only for the moved pipes' growth)."""
+        most this share longer than they were. -> (the route, what came of it: "not tried" (nothing
+        blocks, or moves are off), "moved", "unroutable" (a plan of the move failed) or "grown"
+        (every plan valid, the move refused for the moved pipes' growth))."""
         held = {task_id: self.tasks[task_id] for task_id in self.routes if task_id != task.id}
         # The early move's probe is one quick plan, so it asks the probe itself whether pipes block
         # (a failure may name only the rule its best attempt broke: pipe-11's a bend radius); the
         # last resort's probe may be a full plan, spent only where the failure names a pipe.
         if not (self.move_pipes_for_goals and self.register_pipes) or task.id in self.routes \
                 or (max_added is None and not blocked and not _broken_against(failed, held)):
-            return failed, False
+            return failed, "not tried"
         before = dict(self.routes)
         self.room_for.add(task.id)  # its pipe goes to the env_server with the moved ones (pipe_updates)
         result = make_room(self.environment, self._router(), task, failed, held=held, routes=self.routes,
                            order=self._first({*held, task.id}),
                            progress=self._tracked(progress), quick_only=max_added is not None)
         if result is None:
-            return failed, False
+            return failed, "not tried"
         moved = [task_id for task_id in result.order if task_id != task.id]
         valid = routed = all(result.routes[task_id].success for task_id in [task.id, *moved])
         if valid and max_added is not None:
@@ -304,13 +314,13 @@ class RoutingService:
         if valid:
             for task_id in moved:
                 self._remember(self.tasks[task_id], result.routes[task_id], keep_valid=False)
-            return result.routes[task.id], True
+            return result.routes[task.id], "moved"
         for task_id in moved:  # put back what was there
             self._remember(self.tasks[task_id], before[task_id], keep_valid=False)
             self.hold_pipe(task_id)
         self.mirror.hold_pipe(task.id, None)
         self.store.forget(task.id)
-        return failed, not routed
+        return failed, "grown" if routed else "unroutable"
 
     def _falls_back(self, route: Route, method: str) -> bool:
         """Whether to try the fallback method: the task's own found no valid route (not cancelled,
