@@ -142,8 +142,9 @@ def test_pipes_moved_in_one_burst_are_registered_against_where_the_others_end_up
     """A burst that moves pipe a onto where pipe b is and pipe b out of the way (in that order, as a
     planner putting moved pipes back sends them) is one batch: a is checked again once b has moved,
     and both are registered. A burst that swaps them (each clashes with where the other is) is
-    registered together, even when its second update comes 0.6 s after the first (a batch waits
-    until none has arrived for coalesce_s); a pipe that still clashes after its batch is refused."""
+    registered together, even when its second update comes 0.25 s after the first (a batch waits
+    until none has arrived for coalesce_s, here 0.4 s); a pipe that still clashes after its batch
+    is refused."""
     line = np.column_stack([np.full(11, 390.0), np.zeros(11), np.linspace(100.0, 200.0, 11)])
     at = lambda y: line + np.array([0.0, y, 0.0])
     update = lambda op, key, y: ObstacleUpdate(operation=op, obstacle=pipe_to_msg(key, at(y), 19.0))
@@ -151,7 +152,7 @@ def test_pipes_moved_in_one_burst_are_registered_against_where_the_others_end_up
         graph = Graph(node, executor)
         states, _ = listening(node)
         # a long coalescing period: each burst below lands in one batch
-        with process(node_command("env_server", scene=SCENE, coalesce_s=1.0)) as env_server:
+        with process(node_command("env_server", scene=SCENE, coalesce_s=0.4)) as env_server:
             answer = lambda key, n: [e for e in graph.events if list(e.changed_ids) == [key]][n - 1:n]
             assert graph.wait(lambda: states, 30.0, env_server)  # up, and matched with this node
             graph.updates.publish(update(ObstacleUpdate.ADD, "pipe:a", 0.0))
@@ -160,11 +161,11 @@ def test_pipes_moved_in_one_burst_are_registered_against_where_the_others_end_up
             graph.updates.publish(update(ObstacleUpdate.MODIFY, "pipe:a", 40.0))  # onto b, which moves next
             graph.updates.publish(update(ObstacleUpdate.MODIFY, "pipe:b", 80.0))
             assert graph.wait(lambda: answer("pipe:a", 2) and answer("pipe:b", 2), 30.0, env_server)
-            # a swap (neither fits alone), sent 0.7 s after the last batch (the answers came just
-            # after a timer tick) and its halves 0.6 s apart: the next tick falls between them
-            time.sleep(0.7)
+            # a swap (neither fits alone), sent 0.25 s after the last batch (the answers came just
+            # after a timer tick) and its halves 0.25 s apart: the next tick falls between them
+            time.sleep(0.25)
             graph.updates.publish(update(ObstacleUpdate.MODIFY, "pipe:a", 80.0))
-            time.sleep(0.6)
+            time.sleep(0.25)
             graph.updates.publish(update(ObstacleUpdate.MODIFY, "pipe:b", 40.0))
             assert graph.wait(lambda: answer("pipe:a", 3) and answer("pipe:b", 3), 30.0, env_server)
             graph.updates.publish(update(ObstacleUpdate.MODIFY, "pipe:b", 83.0))  # 3 mm from a: a clash
