@@ -2,12 +2,12 @@
 
 A thin rclpy adapter over ``EngineEnvironment``. Obstacle updates are queued as they arrive and
 applied in one batch once none has arrived for `coalesce_s`, so a burst is coalesced: tables and
-the obstacle set are published once per batch, always for a fully applied state. Every update, accepted or not, gets an
-EnvironmentEvent; a rejected one leaves the environment exactly as it was. The state carries the
-scene name, the table cell size and the tasks whose port straights it reserves, and each table
-the SHA-256 of its repulsive grid, so a planner builds the same tables and can prove it (it is the
-one owner of the environment, routed pipes included: planners register their pipes here as PIPE
-updates).
+the obstacle set are published once per batch, always for a fully applied state. Every update,
+accepted or not, gets an EnvironmentEvent; a rejected one leaves the environment exactly as it was.
+The state carries the scene name, the table cell size and the tasks whose port straights it
+reserves, and each table the SHA-256 of its repulsive grid, so a planner builds the same tables and
+can prove it (it is the one owner of the environment, routed pipes included: planners register
+their pipes here as PIPE updates).
 
 With ``reserve_port_straights`` (on by default) every scene task's port straights are ECs of the
 `pipes` rules from the start (`PortStraights`): each task's route must run along its own, so a
