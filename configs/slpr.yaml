@@ -55,11 +55,12 @@ ppo:
   torch_threads: 1        # on 2 cores one thread per training run is as fast as two
 polish:                   # beyond the paper: shorten the chosen route, exact check as final gate
   enabled: true
-  budget_ms: 150.0        # wall time of the search (shortening, then dropping points); the exact
+  budget_ms: 120.0        # wall time of the search (shortening, then dropping points); the exact
                           # check of the result comes on top (benchmarks/bench_polish.py); 300 before
                           # the screening below, which gives the start it picks a head start, 250
                           # before the one-lookup table test and slpr's second start, the grid
-                          # path's (every method's polish has this budget: rl.config.PolishConfig)
+                          # path's, 150 before tighten_ms (every method's polish has this budget:
+                          # rl.config.PolishConfig)
   max_evaluations: 3000   # route shapes the shortening may evaluate (batched)
   violation_penalty_mm: 1000.0
   bend_penalty: 200.0     # mm of length per mm of bend excess: the bend-radius rule as a penalty (gate: validity)
@@ -74,3 +75,6 @@ polish:                   # beyond the paper: shorten the chosen route, exact ch
                           # polish objective picks the one polished first (polish.rank_starts)
   shortcuts: 8            # runs of control points a start may have cut out first (a route that
                           # overshoots and loops back), the best by the objective if it breaks no more
+  tighten_ms: 60.0        # then slpr's chosen route is shortened against the table's estimated zones,
+                          # not its bounds, and judged again (polish.tighten_route): from 19-31 mm of
+                          # wall clearance to 7-12 mm where the obstacles' gap is 5 mm

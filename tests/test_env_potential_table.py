@@ -96,6 +96,24 @@ def test_violations_with_a_margin_cover_the_whole_ball(small):
     assert np.array_equal(table.violations(centres, margin=0.0), table.violations(centres))
 
 
+def test_the_estimated_verdict_is_near_the_truth_where_the_bound_is_cautious(small):
+    """The bound flags points up to a cell diagonal outside the true zones; the estimate (the
+    slack interpolated between cell centres, `polish.tighten_route`'s) disagrees with the truth
+    far less often, and where it misses a violation, by a fraction of a cell."""
+    table = small.table(19.0)
+    rng = np.random.default_rng(3)
+    points = rng.choice(table.cell_centers(), 6000, replace=False) + rng.uniform(-10.0, 10.0, (6000, 3))
+    truth = truly_violated(table, small, points)
+    bound, estimate = table.violations(points), table.violations(points, estimate=True)
+    assert not (truth & ~bound).any() and (bound & ~truth).sum() > 50
+    assert (estimate != truth).sum() < 0.2 * (bound & ~truth).sum()
+    slack = np.full(len(points), np.inf)
+    for component in small.components():
+        slack = np.minimum(slack, table.rules.component_slack(component, component.distance(points))
+                           - component.distance_error)
+    assert np.all(slack[truth & ~estimate] > -0.25 * table.cell_size)
+
+
 def test_a_long_pipes_field_from_its_pieces_equals_the_one_from_its_bounding_box(small, monkeypatch):
     """A table computes a pipe's field only near its pieces' bounds (a 1.7 m pipe's box held 15
     times the cells it reaches): the same field as over the whole box, cell for cell."""

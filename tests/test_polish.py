@@ -9,7 +9,8 @@ from slpr_env_server.scene import load_scene
 
 from slpr_planner import polish
 from slpr_planner.evaluation import judged_route
-from slpr_planner.polish import _Polisher, polish_route
+from slpr_planner.exact_check import axis_clearance
+from slpr_planner.polish import _Polisher, polish_route, tighten_route
 from slpr_planner.ports import route_curve
 from slpr_planner.rl.config import EnvConfig, PolishConfig
 
@@ -86,6 +87,42 @@ def test_the_gate_rejects_a_search_result_that_breaks_the_rules(environment, tas
     assert result.route.success, result.route.message
     assert np.all(result.free_points[:, 0] > 40.0)  # beside the block, not through it
     assert judge(environment, task, result.free_points, result.free_weights).success
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_tightening_takes_a_polished_route_from_the_tables_bound_to_the_true_gap(environment, task, seed):
+    """The polish stops where the table's conservative zone round the block begins (20-30 mm of
+    wall clearance); against the table's estimated zones the route comes within a few mm of the
+    5 mm gap, and the exact check passes it. Counted budgets: no machine reaches the wall-clock ones."""
+    config = PolishConfig(budget_ms=1e5, tighten_ms=1e5)
+    polished = polish_route(environment, task, detour(6, 100.0 if seed else -100.0, np.random.default_rng(seed)),
+                            config=config).route
+    tightened = tighten_route(environment, task, polished, config)
+
+    def block_clearance(route):
+        samples = route.curve.sample_by_arc_length(1.0)
+        return axis_clearance(environment, samples, task.diameter).per_surface["obstacle block"]
+
+    assert polished.success and tightened.success, tightened.message
+    assert judge(environment, task, *_free(tightened)).success
+    assert tightened.metrics.length < polished.metrics.length - 10.0
+    assert block_clearance(polished) > 20.0 and 5.0 <= block_clearance(tightened) < 12.0
+
+
+def test_a_tightened_route_that_breaks_a_rule_is_not_taken(environment, task, monkeypatch):
+    def through_the_block(batch, clock, x0, deadline, max_evaluations):
+        points, weights = batch.unpack(x0)
+        return batch.pack(np.where([True, False, False], 0.0, points), weights), 0.0
+
+    config = PolishConfig(budget_ms=1e5)
+    polished = polish_route(environment, task, detour(5, 100.0, np.random.default_rng(3)), config=config).route
+    monkeypatch.setattr(polish, "_descend", through_the_block)
+    assert tighten_route(environment, task, polished, config) is polished
+    assert tighten_route(environment, task, polished, replace(config, tighten_ms=0.0)) is polished
+
+
+def _free(route):
+    return route.curve.control_points[4:-4], route.curve.weights[4:-4]
 
 
 def test_the_budget_bounds_the_polish(environment, task):

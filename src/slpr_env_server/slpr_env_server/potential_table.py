@@ -41,6 +41,7 @@ from slpr_env_server.rules import RuleSet
 
 TWO_PI = 2.0 * math.pi
 DEFAULT_RAY_RANGE = 500.0  # mm
+ESTIMATE_CAP = 2.0  # cells: the slack `_estimated_slack` gives where the table stores none (inf)
 
 
 def _cylindrical(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -211,13 +212,41 @@ class PotentialTable:
         offset = np.linalg.norm(np.asarray(points, dtype=float) - self._centre_xyz[flat], axis=1)
         return self._ec_slack[flat] < offset + margin
 
-    def violations(self, points: np.ndarray, margin: float = 0.0) -> np.ndarray:
+    def _estimated_slack(self, points: np.ndarray) -> np.ndarray:
+        """(N,) mm: the EC slack trilinearly interpolated in the cell indices between the eight
+        cell centres around each point (theta wraps, z and rho clamp at the table's ends). Slack
+        that no point's verdict needs (a cell diagonal or more: stored as inf) counts as
+        ESTIMATE_CAP cells. Within the EC model's error of the true slack where the distance
+        field is smooth; above it near an obstacle's convex edge, by about s^2 / (8 x clearance)."""
+        z, rho, theta = _cylindrical(points)
+        s = self.cell_size
+        n_z, n_rho, n_theta = self.shape
+        slack = np.minimum(self._ec_slack, ESTIMATE_CAP * s)
+        position = [(z - self.z_min) / s - 0.5, (rho - self.rho_min) / s - 0.5, theta / self.theta_step - 0.5]
+        low = [np.floor(v).astype(np.int64) for v in position]
+        share = [v - l for v, l in zip(position, low)]
+        estimate = np.zeros(len(z))
+        for dz, dr, dt in np.ndindex(2, 2, 2):
+            iz = np.clip(low[0] + dz, 0, n_z - 1)
+            ir = np.clip(low[1] + dr, 0, n_rho - 1)
+            it = (low[2] + dt) % n_theta
+            weight = ((share[0] if dz else 1.0 - share[0]) * (share[1] if dr else 1.0 - share[1])
+                      * (share[2] if dt else 1.0 - share[2]))
+            estimate += weight * slack[(iz * n_rho + ir) * n_theta + it]
+        return estimate
+
+    def violations(self, points: np.ndarray, margin: float = 0.0, estimate: bool = False) -> np.ndarray:
         """(N,3) xyz mm -> (N,) bool: possibly in any repulsive zone (conservative, see the module
         docstring), or outside the layout space; with margin (mm): possibly so somewhere within
         margin of the point. One lookup: every distance the verdict rests on is 1-Lipschitz (the
-        boundary's up to BOUNDARY_LIPSCHITZ), so lowering each by margin covers the whole ball."""
+        boundary's up to BOUNDARY_LIPSCHITZ), so lowering each by margin covers the whole ball.
+        estimate: the EC verdict from the slack interpolated between the nearest cell centres
+        (`_estimated_slack`) instead of its bound, which lies up to a cell diagonal inside the true
+        zone edge; no longer a guarantee either way, for a search whose result the exact check
+        judges (``polish.tighten_route``). The boundary's verdict is exact in both."""
         flat, inside, _, boundary_repulsive = self._lookup(points, margin)
-        return ~inside | boundary_repulsive | self._ec_violated(points, flat, margin)
+        ec = (self._estimated_slack(points) < margin) if estimate else self._ec_violated(points, flat, margin)
+        return ~inside | boundary_repulsive | ec
 
     def sample(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(query(points), violations(points))`` from one lookup: what the RL step and the

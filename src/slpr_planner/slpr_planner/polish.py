@@ -128,8 +128,10 @@ class RouteBatch:
     """
 
     def __init__(self, table, stubs: tuple[np.ndarray, np.ndarray], k: int, sample_mm: float,
-                 rule_radius_mm: float, config: PolishConfig, log_w_range: tuple[float, float]) -> None:
+                 rule_radius_mm: float, config: PolishConfig, log_w_range: tuple[float, float],
+                 estimate: bool = False) -> None:
         self.table, self.k, self.sample_mm, self.rule_radius_mm = table, k, sample_mm, rule_radius_mm
+        self.estimate = estimate  # the table's estimated zones, not its bounds (`tighten_route`)
         # aim a little above the rule: the penalty's dense samples see a bend's peak less sharply
         # than the validity check's 1 mm samples do
         self.radius_mm = config.bend_margin * rule_radius_mm
@@ -214,7 +216,8 @@ class RouteBatch:
         t = np.clip((s - start) / np.maximum(span, _TINY), 0.0, 1.0)[..., None]
         curve = np.arange(b)[:, None]
         samples = dense[curve, at] * (1.0 - t) + dense[curve, at + 1] * t
-        violated = self.table.violations(samples[wanted], margin=_BOUNDARY_MARGIN_MM)
+        violated = self.table.violations(samples[wanted], margin=_BOUNDARY_MARGIN_MM,
+                                         estimate=self.estimate)
         rows, where = (index[violated] for index in np.nonzero(wanted))
         counts = np.bincount(rows, minlength=b).astype(float)
         if not gradient:
@@ -226,7 +229,7 @@ class RouteBatch:
         spread = np.linspace(0, len(rows) - 1, min(len(rows), _PUSHED_SAMPLES)).astype(np.int64)
         rows, where = rows[spread], where[spread]
         push = -self.config.violation_penalty_mm / self.sample_mm * counts.sum() / len(rows) * _outward(
-            self.table, samples[rows, where])
+            self.table, samples[rows, where], self.estimate)
         chord, share = at[rows, where], t[rows, where]
         np.add.at(wall, (rows, chord), (1.0 - share) * push)
         np.add.at(wall, (rows, chord + 1), share * push)
@@ -304,12 +307,12 @@ class RouteBatch:
                                g_weights[:, self.free] * free_weights * inside], axis=1)
 
 
-def _outward(table, points: np.ndarray) -> np.ndarray:
+def _outward(table, points: np.ndarray, estimate: bool = False) -> np.ndarray:
     """Unit directions (V, 3) out of the table's repulsive zones at points (V, 3) inside them:
     the mean of the 26 grid directions free at the smallest probe radius where any is free
     (0 where none is within 32 mm)."""
     probes = (points[:, None, None] + np.multiply.outer(np.array(_PROBE_RADII_MM), _PROBE_DIRECTIONS)[None])
-    free = ~table.violations(probes.reshape(-1, 3)).reshape(probes.shape[:3])  # (V, R, 26)
+    free = ~table.violations(probes.reshape(-1, 3), estimate=estimate).reshape(probes.shape[:3])  # (V, R, 26)
     nearest = np.argmax(free.any(axis=2), axis=1)  # first radius with a free probe (0 if none)
     chosen = free[np.arange(len(points)), nearest]  # (V, 26)
     direction = chosen.astype(float) @ _PROBE_DIRECTIONS
@@ -464,13 +467,14 @@ class _Polisher:
         self.stubs = port_control_points(task, self.straight_mm)
         self.table = environment.table(task.diameter)
         self.log_w_range = tuple(np.log(env_config.weight_range))
-        self._batches: dict[int, RouteBatch] = {}
+        self._batches: dict[tuple[int, bool], RouteBatch] = {}
 
-    def batch(self, k: int) -> RouteBatch:
-        if k not in self._batches:
-            self._batches[k] = RouteBatch(self.table, self.stubs, k, self.env_config.sample_mm,
-                                          self.rule_radius_mm, self.config, self.log_w_range)
-        return self._batches[k]
+    def batch(self, k: int, estimate: bool = False) -> RouteBatch:
+        if (k, estimate) not in self._batches:
+            self._batches[k, estimate] = RouteBatch(
+                self.table, self.stubs, k, self.env_config.sample_mm, self.rule_radius_mm, self.config,
+                self.log_w_range, estimate)
+        return self._batches[k, estimate]
 
     def curve(self, points: np.ndarray, weights: np.ndarray):
         return route_curve(self.task, points, weights, straight_mm=self.straight_mm)
@@ -603,6 +607,34 @@ def polish_route(environment, task, free_points: np.ndarray, free_weights: np.nd
     if config.drop_points:
         shapes += _drop_points(polisher, clock, x)
     return _gate(polisher, clock, shapes[::-1], free_points, free_weights, raw_length)
+
+
+def tighten_route(environment, task, route: Route, config: PolishConfig = PolishConfig(),
+                  env_config: EnvConfig = EnvConfig(), method: str = "slpr") -> Route:
+    """A valid polished route shortened further for ``config.tighten_ms`` against the table's
+    estimated zones (`PotentialTable.violations` with estimate), then judged: the tightened shape,
+    else the one halfway to it; the route as given when neither is valid and shorter. The polish
+    stops where the table's conservative zones begin, up to a cell diagonal plus the EC model's
+    error short of the true gap (19-22 mm of wall clearance where the obstacle gap is 5 mm, on the
+    default engine); the sampling planners' fits (``nurbs_fit``) are judged on the real geometry
+    and get closer."""
+    if not (config.enabled and config.tighten_ms > 0 and route.success and route.curve is not None):
+        return route
+    free_points = route.curve.control_points[STUB_POINTS:-STUB_POINTS]
+    free_weights = route.curve.weights[STUB_POINTS:-STUB_POINTS]
+    if not len(free_points):
+        return route
+    polisher = _Polisher(environment, task, config, env_config, method)
+    clock = _Clock(config.tighten_ms)
+    batch = polisher.batch(len(free_points), estimate=True)
+    x0 = batch.pack(free_points, free_weights)
+    x, _ = _descend(batch, clock, x0, clock.at(1.0), config.max_evaluations)
+    for shape in (x, 0.5 * (x0 + x)) if np.any(x != x0) else ():
+        points, weights = batch.unpack(shape)
+        tightened = polisher.judge(points, weights, route.metrics.raw_length)
+        if tightened.success and tightened.metrics.length < route.metrics.length:
+            return tightened
+    return route
 
 
 def _drop_points(polisher: _Polisher, clock: _Clock, x: np.ndarray) -> list[tuple[int, np.ndarray]]:

@@ -180,7 +180,7 @@ class SlprPlanner:
         else the first start polished as given (not screened), else its chosen route. Raises NoValidRouteFound when there is nothing to polish (None
         instead when not required: the engine search falls back to a fine-tune, the fine-tune to
         training the pipe alone)."""
-        from slpr_planner.polish import polish_route, rank_starts
+        from slpr_planner.polish import polish_route, rank_starts, tighten_route
 
         if self.training_csv is not None:
             result.curve.to_csv(self.training_csv)
@@ -219,6 +219,8 @@ class SlprPlanner:
                 best = polished if polished.success else None
             if self.grid_start and (best is None or best.metrics.length > _port_distance(task) + ON_LINE_MM):
                 best = self._grid_route(task, environment, best)
+            if best is not None:
+                best = tighten_route(environment, task, best, self.config.polish, self.config.env)
             route = best or route or first
         elif route is None and required:
             raise NoValidRouteFound(f"no clean training route of {task.id} passed the rules "

@@ -126,7 +126,8 @@ class PolishConfig:
       (it has a head start then), so that an engine policy's answer stays within about a second;
       150 ms since the table test of a sample is one lookup (`PotentialTable.violations` with a
       margin: about twice the evaluations a millisecond) and slpr polishes a second start, the
-      grid path's (``grid_path``). Every method's polish has this budget.
+      grid path's (``grid_path``); 120 ms since slpr tightens its route after (tighten_ms).
+      Every method's polish has this budget.
     max_evaluations: route shapes the shortening may evaluate (the optimizer evaluates them in
       batches: a line search is a dozen, a compass step eight per free point).
     violation_penalty_mm: length penalty per table violation sample (mm), far above any gain.
@@ -152,10 +153,17 @@ class PolishConfig:
       objective is screened beside the start when it lowers the objective by 5% and breaks the
       table no more); 0: none. Measured on the default engine (22 new tasks, engine model):
       17-18 within 3% of per-pipe training where none made 16, median planning time +17 ms.
+    tighten_ms: wall time (ms) slpr's chosen route is shortened further against the table's
+      estimated zones, not its bounds (``polish.tighten_route``; the exact check judges the
+      result, and the route stays as it was if that fails); 0: not at all. Measured on the
+      default engine (22 new tasks, engine model, seeds 0 and 1, the same hour): 18,981 and 19,447
+      mm in all without it (budget_ms 150), 18,841 and 19,204 mm with 60 ms (budget_ms 120), the
+      median planning time 0.76 s / 0.76 s against 0.75 s / 0.79 s; the routes' least clearance
+      to an obstacle went from 19-31 mm to 7-12 mm where the rule's gap is 5 mm.
     """
 
     enabled: bool = True
-    budget_ms: float = 150.0
+    budget_ms: float = 120.0
     max_evaluations: int = 3000
     violation_penalty_mm: float = 1000.0
     bend_penalty: float = 200.0
@@ -166,6 +174,7 @@ class PolishConfig:
     drop_evaluations: int = 1500
     screen_ms: float = 100.0
     shortcuts: int = 8
+    tighten_ms: float = 60.0
 
 
 @dataclass(frozen=True)
