@@ -37,6 +37,11 @@ overshoots its target port and loops back to it is a local minimum no descent le
 best arrival (2710 mm) polished to 1704 mm, its shortcut (1294 mm as cut) to 1236 mm, BIT*'s
 length (1232 mm).
 
+`tighten_route` takes a judged route on from there: the table's zones are bounds, up to a cell
+diagonal inside the true ones, so a polished route keeps 19-31 mm of wall clearance where the
+gap is 5 mm; against the table's estimated zones (its slack interpolated between cell centres)
+the descent comes within a few mm of the gap, and the gate judges the result again.
+
 `validity.check_route` (through ``evaluation.judged_route``) is the gate, and at tens of ms per
 route the dearest part, so only the end result is judged; when it fails, the route before the
 last removal, and so on back to the first polished shape and that shape pulled back halfway and a

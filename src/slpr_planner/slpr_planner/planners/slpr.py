@@ -12,7 +12,8 @@ With ``engine_model`` (a directory written by `slpr pretrain`, ``rl.engine_model
 trained per pipe unless it must be: ``rollouts`` samples of the engine policy, the most promising
 of their arrivals polished (``polish.rank_starts``; the ``polish_routes`` first, the shortest valid
 result kept; ``rl.engine_routing``), and beside them the shortest way round on a grid
-(``grid_path``, every slpr plan: the way round the proposal's starts may all miss);
+(``grid_path``, every slpr plan: the way round the proposal's starts may all miss), the
+shorter valid one then tightened (``polish.tighten_route``: past the table's bounds, judged again);
 only when none is valid, a search of WIDER_SEARCH times the rollouts on other samples, then a
 fine-tune of ``finetune_episodes`` from the engine policy, and when that finds nothing valid
 either, the pipe trained alone as without an engine model. With
