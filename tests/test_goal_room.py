@@ -137,8 +137,8 @@ def test_a_failed_early_move_is_followed_by_the_full_move_a_grown_one_by_the_slo
     own pipes are known to block the goal: the move with full plans comes next (axial's re-route
     planned in full) and routes it, and the goal's own slow chain never runs. grows: the early
     move's bound set to no growth, so the move round short-stub is refused for axial's growth;
-    the goal's own slow chain goes first for GROWN_CHAIN_S (another way may need no move), the
-    move after it."""
+    the goal's own slow chain goes first for GROWN_CHAIN_S (another way may need no move), then
+    the refused move is made as it was planned."""
     from slpr_planner import routing_service
     from slpr_planner.route import Route
 
@@ -171,8 +171,10 @@ def test_a_failed_early_move_is_followed_by_the_full_move_a_grown_one_by_the_slo
         assert stages[-1] == ("axial", "full")
         assert own_plans == [("short-stub", True, None)]  # its quick plan alone: no slow chain
     else:
-        assert stages == rip_up + rip_up
+        assert stages == rip_up  # the refused move is made as it was planned, not planned again
         # the slow chain, cut short (a move is known to work), then the move
         assert own_plans == [("short-stub", True, None), ("short-stub", False, routing_service.GROWN_CHAIN_S)]
+        assert service.routes["axial"] is next(s.route for s in steps if s.stage == "re-route" and s.route is not None)
+        assert pipe_id("axial") in service.environment.pipe_ids()
     assert service.routes["axial"].metrics.length > axial.metrics.length
     assert check_route(service.environment, scene.task("short-stub"), route.curve).valid

@@ -226,7 +226,8 @@ class RoutingService:
         at once with quick plans, kept only when they grow by at most EARLY_ROOM_MAX_ADDED in all:
         a moved pipe can come out much longer (pipe-11 of the default engine 1975 mm, not 1295, for
         a 548 mm pipe), and such a move waits for the slow chain, cut to GROWN_CHAIN_S, and is
-        made when that finds nothing. When the early move could not route the pipes (own pipes
+        made as it was planned when that finds nothing (`_adopt_move`; planned again in full if the
+        mirror changed meanwhile). When the early move could not route the pipes (own pipes
         block the task, and a quick plan failed), the move with full plans comes next, before the
         task's own slow chain (the wider search, the fine-tune, training it alone), which goes on
         only when that fails too: measured on the service benchmark, new-1's chain took 48 s and
@@ -237,14 +238,14 @@ class RoutingService:
         """
         method = method or self.method
         goal_started = time.perf_counter()
-        early = "not tried"  # the early move's outcome (`_make_room`)
+        early, grown = "not tried", None  # the early move's outcome and its refused move (`_make_room`)
         if self._moves_early(task, method):
             route = self._plan(task, method, quick=True, progress=progress, cancel_checker=cancel_checker,
                                budget_s=budget_s)
             if not route.success and not cancel_checker():
-                route, early = self._make_room(task, route, layout_progress, max_added=EARLY_ROOM_MAX_ADDED)
+                route, early, grown = self._make_room(task, route, layout_progress, max_added=EARLY_ROOM_MAX_ADDED)
             if early == "unroutable" and not cancel_checker():
-                route, _ = self._make_room(task, route, layout_progress, blocked=True)
+                route, _, _ = self._make_room(task, route, layout_progress, blocked=True)
             if route.success:
                 self.methods[task.id] = method
                 self._remember(task, route, keep_valid=True)
@@ -252,6 +253,7 @@ class RoutingService:
         chain_s = budget_s if early != "grown" else min(GROWN_CHAIN_S, budget_s or GROWN_CHAIN_S)
         fine_tune = not fresh_start and self._can_fine_tune(task.id, method)
         started = time.perf_counter()
+        version = self.mirror.version
         route = self._plan(task, method, episodes=(episodes or self.finetune_episodes) if fine_tune else episodes,
                            from_model=self.task_dir(task.id) if fine_tune else None, progress=progress,
                            training_progress=training_progress, cancel_checker=cancel_checker, budget_s=chain_s)
@@ -266,7 +268,10 @@ class RoutingService:
         out_of_time = budget_s is not None and time.perf_counter() - goal_started >= budget_s
         if not route.success and method == self.method and not cancel_checker() and not out_of_time \
                 and early != "unroutable":  # that one was moved in full already
-            route, _ = self._make_room(task, route, layout_progress, blocked=early == "grown")
+            if early == "grown" and self.mirror.version == version:
+                route = self._adopt_move(task, grown)
+            else:
+                route, _, _ = self._make_room(task, route, layout_progress, blocked=early == "grown")
         if route.success:
             self.methods[task.id] = method
             self._remember(task, route, keep_valid=True)
@@ -281,7 +286,7 @@ class RoutingService:
 
     def _make_room(self, task: TaskSpec, failed: Route,
                    progress: Callable[[LayoutProgress], None] | None, max_added: float | None = None,
-                   blocked: bool = False) -> tuple[Route, str]:
+                   blocked: bool = False) -> tuple[Route, str, LayoutResult | None]:
         """A goal's task (holding no valid route) whose failure names a rule broken against a pipe
         of this planner's other tasks (a second search is spent only where pipes are in the way;
         blocked: an earlier probe found them in the way): when they block it, rip them up and
@@ -291,21 +296,22 @@ class RoutingService:
         (`_moves_early`): quick plans only, and kept only when the moved pipes together come out at
         most this share longer than they were. -> (the route, what came of it: "not tried" (nothing
         blocks, or moves are off), "moved", "unroutable" (a plan of the move failed) or "grown"
-        (every plan valid, the move refused for the moved pipes' growth))."""
+        (every plan valid, the move refused for the moved pipes' growth), and the refused move
+        when grown (`_adopt_move` makes it later))."""
         held = {task_id: self.tasks[task_id] for task_id in self.routes if task_id != task.id}
         # The early move's probe is one quick plan, so it asks the probe itself whether pipes block
         # (a failure may name only the rule its best attempt broke: pipe-11's a bend radius); the
         # last resort's probe may be a full plan, spent only where the failure names a pipe.
         if not (self.move_pipes_for_goals and self.register_pipes) or task.id in self.routes \
                 or (max_added is None and not blocked and not _broken_against(failed, held)):
-            return failed, "not tried"
+            return failed, "not tried", None
         before = dict(self.routes)
         self.room_for.add(task.id)  # its pipe goes to the env_server with the moved ones (pipe_updates)
         result = make_room(self.environment, self._router(), task, failed, held=held, routes=self.routes,
                            order=self._first({*held, task.id}),
                            progress=self._tracked(progress), quick_only=max_added is not None)
         if result is None:
-            return failed, "not tried"
+            return failed, "not tried", None
         moved = [task_id for task_id in result.order if task_id != task.id]
         valid = routed = all(result.routes[task_id].success for task_id in [task.id, *moved])
         if valid and max_added is not None:
@@ -314,13 +320,26 @@ class RoutingService:
         if valid:
             for task_id in moved:
                 self._remember(self.tasks[task_id], result.routes[task_id], keep_valid=False)
-            return result.routes[task.id], "moved"
+            return result.routes[task.id], "moved", None
         for task_id in moved:  # put back what was there
             self._remember(self.tasks[task_id], before[task_id], keep_valid=False)
             self.hold_pipe(task_id)
         self.mirror.hold_pipe(task.id, None)
         self.store.forget(task.id)
-        return failed, "grown" if routed else "unroutable"
+        return (failed, "grown", result) if routed else (failed, "unroutable", None)
+
+    def _adopt_move(self, task: TaskSpec, move: LayoutResult) -> Route:
+        """Make the early move that was refused for the moved pipes' growth (`_make_room`), now that
+        the goal's slow chain found no way without it, as it was planned and judged: the mirror is
+        still the version it was planned on (the caller checks). Planning it again with full plans
+        gives the same routes, since every quick plan of it was valid (5 s for the service
+        benchmark's new-9). -> the goal's route."""
+        for task_id in move.order:
+            if task_id != task.id:
+                self._remember(self.tasks[task_id], move.routes[task_id], keep_valid=False)
+                self.hold_pipe(task_id)
+        self.room_for.add(task.id)
+        return move.routes[task.id]
 
     def _falls_back(self, route: Route, method: str) -> bool:
         """Whether to try the fallback method: the task's own found no valid route (not cancelled,
