@@ -5,12 +5,14 @@ six port points, knot vector of length n + degree + 1). A failed search has succ
 message saying why, and `curve`/`metrics` null when it produced no closed route.
 `metrics.min_bend_radius` is null for a route without any bend (a straight line).
 Extra metrics beyond the contract: `raw_length` (length before polishing, null if none),
-`table_verdict` (zero violation points), `exact_verdict` (every rule holds on the real geometry:
-`slpr_planner.validity`), `min_bend_radius_d` (the tightest bend in pipe diameters),
-`start_straight` / `target_straight` (mm of centreline on each port's axis), `closest_pipe` and
-`closest_pipe_clearance` (the nearest other routed pipe and the wall-to-wall gap, mm) and
-`failed_rules` (names of the rules the route breaks). `violations` lists each broken rule once:
-its name, where (arc length from the start port and the point, mm) and by how much (mm).
+`table_verdict` (zero violation points on the table's conservative zones: false for a route
+slpr tightened towards the true gap, `polish.tighten_route`; it guides, never judges),
+`exact_verdict` (every rule holds on the real geometry: `slpr_planner.validity`),
+`min_bend_radius_d` (the tightest bend in pipe diameters), `start_straight` / `target_straight`
+(mm of centreline on each port's axis), `closest_pipe` and `closest_pipe_clearance` (the nearest
+other routed pipe and the wall-to-wall gap, mm) and `failed_rules` (names of the rules the route
+breaks). `violations` lists each broken rule once: its name, where (arc length from the start
+port and the point, mm) and by how much (mm).
 `error_code` is the name of the failure's code (`slpr_planner.error_codes.ErrorCode`: NONE for a
 valid route, RULE_VIOLATED when `failed_rules` names what broke, ...); files written before it
 existed read as the code their other fields imply.
