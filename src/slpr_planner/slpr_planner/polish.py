@@ -620,7 +620,7 @@ def tighten_route(environment, task, route: Route, config: PolishConfig = Polish
     estimated zones (`PotentialTable.violations` with estimate), then judged: the tightened shape,
     else the one halfway to it; the route as given when neither is valid and shorter. The polish
     stops where the table's conservative zones begin, up to a cell diagonal plus the EC model's
-    error short of the true gap (19-22 mm of wall clearance where the obstacle gap is 5 mm, on the
+    error short of the true gap (19-31 mm of wall clearance where the obstacle gap is 5 mm, on the
     default engine); the sampling planners' fits (``nurbs_fit``) are judged on the real geometry
     and get closer."""
     if not (config.enabled and config.tighten_ms > 0 and route.success and route.curve is not None):
