@@ -4,7 +4,8 @@ Starts env_server and planner as separate processes on an isolated ROS domain, w
 planner has routed every task as one layout and the env_server holds each valid route's pipe,
 publishes each scenario of the scene as ObstacleUpdate messages (as a user would), waits until
 the layout has settled again on the new environment, and writes a results table (per task and
-environment version: length, violations, control points, bend radius, closest other pipe, the
+environment version: length, samples in the table's conservative zones (no verdict: a route
+tightened towards the true gap has some), control points, bend radius, closest other pipe, the
 rules a route breaks, time, success as judged by the planner's one validity check), with one line
 per version: how many routes are valid and the closest pair of pipes, measured here from the
 published centrelines against the scene's pipes gap.
@@ -275,7 +276,7 @@ def layout_summary(stage: str, version: int, routes: list[PipeRoute], gap_mm: fl
 
 
 def format_table(rows: list[RouteRow]) -> str:
-    head = "| stage | env version | task | success | length (mm) | violations | free control points | " \
+    head = "| stage | env version | task | success | length (mm) | table-zone samples | free control points | " \
            "min clearance (mm) | min bend radius / D | closest other pipe (mm) | failed rule | planning (s) | " \
            "published after (s) |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     body = "".join(
