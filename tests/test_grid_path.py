@@ -66,9 +66,11 @@ def test_no_grid_path_into_a_sealed_cage(small):
 
 def test_an_slpr_plan_keeps_the_grid_routes_when_shorter(small):
     """Trained for a handful of episodes, the policy's own routes are poor; the grid start
-    polished beside them gives the valid route, judged by the one check."""
+    polished beside them gives the valid route, judged by the one check. (Not tightened: the
+    tightening takes either to within 0.2 mm of the other, round the block at its true gap.)"""
     task = small.scene.task("around-block")
-    alone = run_planner(get_planner("slpr", episodes=64, grid_start=False, seed=3), task, small)
-    both = run_planner(get_planner("slpr", episodes=64, seed=3), task, small)
+    untightened = {"polish.tighten_ms": 0.0}
+    alone = run_planner(get_planner("slpr", episodes=64, grid_start=False, seed=3, overrides=untightened), task, small)
+    both = run_planner(get_planner("slpr", episodes=64, seed=3, overrides=untightened), task, small)
     assert both.success and check_route(small, task, both.curve).valid
     assert not alone.success or both.metrics.length < alone.metrics.length
