@@ -221,7 +221,6 @@ class PotentialTable:
         z, rho, theta = _cylindrical(points)
         s = self.cell_size
         n_z, n_rho, n_theta = self.shape
-        slack = np.minimum(self._ec_slack, ESTIMATE_CAP * s)
         position = [(z - self.z_min) / s - 0.5, (rho - self.rho_min) / s - 0.5, theta / self.theta_step - 0.5]
         low = [np.floor(v).astype(np.int64) for v in position]
         share = [v - l for v, l in zip(position, low)]
@@ -232,7 +231,7 @@ class PotentialTable:
             it = (low[2] + dt) % n_theta
             weight = ((share[0] if dz else 1.0 - share[0]) * (share[1] if dr else 1.0 - share[1])
                       * (share[2] if dt else 1.0 - share[2]))
-            estimate += weight * slack[(iz * n_rho + ir) * n_theta + it]
+            estimate += weight * np.minimum(self._ec_slack[(iz * n_rho + ir) * n_theta + it], ESTIMATE_CAP * s)
         return estimate
 
     def violations(self, points: np.ndarray, margin: float = 0.0, estimate: bool = False) -> np.ndarray:
