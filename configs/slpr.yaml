@@ -55,11 +55,12 @@ ppo:
   torch_threads: 1        # on 2 cores one thread per training run is as fast as two
 polish:                   # beyond the paper: shorten the chosen route, exact check as final gate
   enabled: true
-  budget_ms: 120.0        # wall time of the search (shortening, then dropping points); the exact
+  budget_ms: 100.0        # wall time of the search (shortening, then dropping points); the exact
                           # check of the result comes on top (benchmarks/bench_polish.py); 300 before
                           # the screening below, which gives the start it picks a head start, 250
                           # before the one-lookup table test and slpr's second start, the grid
-                          # path's, 150 before tighten_ms (every method's polish has this budget:
+                          # path's, 150 before tighten_ms, 120 before slpr's third start, the
+                          # straight line's (every method's polish has this budget:
                           # rl.config.PolishConfig)
   max_evaluations: 3000   # route shapes the shortening may evaluate (batched)
   violation_penalty_mm: 1000.0
@@ -71,7 +72,7 @@ polish:                   # beyond the paper: shorten the chosen route, exact ch
   drop_tolerance: 0.02    # relative length increase allowed per dropped point
   drop_tries: 3           # removals tried per round, cheapest first
   drop_evaluations: 1500  # route shapes per tried removal that is not short enough as is
-  screen_ms: 100.0        # several starts (an engine search's arrivals): successive halving on the
+  screen_ms: 60.0         # several starts (an engine search's arrivals): successive halving on the
                           # polish objective picks the one polished first (polish.rank_starts)
   shortcuts: 8            # runs of control points a start may have cut out first (a route that
                           # overshoots and loops back), the best by the objective if it breaks no more

@@ -70,7 +70,8 @@ def test_an_slpr_plan_keeps_the_grid_routes_when_shorter(small):
     tightening takes either to within 0.2 mm of the other, round the block at its true gap.)"""
     task = small.scene.task("around-block")
     untightened = {"polish.tighten_ms": 0.0}
-    alone = run_planner(get_planner("slpr", episodes=64, grid_start=False, seed=3, overrides=untightened), task, small)
-    both = run_planner(get_planner("slpr", episodes=64, seed=3, overrides=untightened), task, small)
+    alone = run_planner(get_planner("slpr", episodes=64, grid_start=False, line_start=False, seed=3,
+                                   overrides=untightened), task, small)
+    both = run_planner(get_planner("slpr", episodes=64, line_start=False, seed=3, overrides=untightened), task, small)
     assert both.success and check_route(small, task, both.curve).valid
     assert not alone.success or both.metrics.length < alone.metrics.length

@@ -36,6 +36,7 @@ from slpr_planner.route import Route
 from slpr_planner.validity import check_route
 
 LEAD_RADII = 1.5  # a lead control point this many bend radii beyond each port stub
+LINE_POINTS = 4  # inner points of the line start (2 made pipe-13 1136 mm, 4 1132 mm; new-19-0 945 / 906 mm)
 
 
 @dataclass
@@ -131,6 +132,19 @@ def lead_points(environment, task, inner: np.ndarray) -> tuple[np.ndarray, np.nd
             length /= 2
         leads.append(lead)
     return leads[0], np.asarray(inner, float).reshape(-1, 3), leads[1]
+
+
+def line_start(environment, task, inner: int = LINE_POINTS) -> np.ndarray:
+    """Free control points (k, 3) mm for the polish: the lead points beyond the port stubs
+    (`lead_points`) with `inner` points evenly on the straight line between them (between the stub
+    ends where a lead is dropped). The line may run through an obstacle: the polish pushes it out to
+    whichever side is shorter, a way round that the learned proposal and the grid path (which
+    keeps to certainly-free cells) may both miss."""
+    entry, exit_ = stub_entry(task, environment.manufacturing(task).port_straight_mm)
+    first, _, last = lead_points(environment, task, np.zeros((0, 3)))
+    p = first[0] if len(first) else entry
+    q = last[0] if len(last) else exit_
+    return np.vstack([first, p + (q - p) * (np.arange(1, inner + 1) / (inner + 1))[:, None], last])
 
 
 def fit_route(environment, task, polyline: np.ndarray, method: str) -> FitResult | None:

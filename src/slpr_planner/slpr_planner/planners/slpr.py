@@ -11,9 +11,11 @@ written with ``save_model``) plus a small ``episodes``; ``episodes=0`` applies t
 With ``engine_model`` (a directory written by `slpr pretrain`, ``rl.engine_model``) nothing is
 trained per pipe unless it must be: ``rollouts`` samples of the engine policy, the most promising
 of their arrivals polished (``polish.rank_starts``; the ``polish_routes`` first, the shortest valid
-result kept; ``rl.engine_routing``), and beside them the shortest way round on a grid
-(``grid_path``, every slpr plan: the way round the proposal's starts may all miss), the
-shorter valid one then tightened (``polish.tighten_route``: past the table's bounds, judged again);
+result kept; ``rl.engine_routing``), and beside them two geometric starts, each polished on its
+own (every slpr plan: the ways round the proposal's starts may all miss): the shortest way round
+on a grid (``grid_path``) and the straight line between the port stubs, which the polish pushes
+out of the obstacles it crosses (``nurbs_fit.line_start``; pipe-13 1159-1165 -> 1130 mm, BIT*
+1142-1147 mm), the shortest valid one then tightened (``polish.tighten_route``: past the table's bounds, judged again);
 only when none is valid, a search of WIDER_SEARCH times the rollouts on other samples, then a
 fine-tune of ``finetune_episodes`` from the engine policy, and when that finds nothing valid
 either, the pipe trained alone as without an engine model. With
@@ -55,7 +57,8 @@ class SlprPlanner:
     result kept), fallbacks
     (False: no fine-tune and no training alone when the rollouts find nothing valid),
     grid_start (also polish the grid path's start, ``grid_path``, and keep the shorter valid
-    route; False: the proposal's starts alone). With
+    route), line_start (also the straight line's between the port stubs, ``nurbs_fit.line_start``;
+    both False: the proposal's starts alone). With
     an engine model, from_model is not used (a re-route after a change searches the engine
     policy again; the routing service offers a task's saved model to every method that takes
     one), and episodes only bounds the last resort: training the pipe alone when the fine-tune
@@ -69,7 +72,7 @@ class SlprPlanner:
                  recording=None, polish: bool | None = None, training_progress=None,
                  engine_model: str | Path | None = None, rollouts: int = 256,
                  finetune_episodes: int = 1500, polish_routes: int = 1, fallbacks: bool = True,
-                 grid_start: bool = True) -> None:
+                 grid_start: bool = True, line_start: bool = True) -> None:
         from dataclasses import replace
 
         from slpr_planner.rl.config import AgentConfig, load_config
@@ -95,6 +98,7 @@ class SlprPlanner:
         self.polish_routes = int(polish_routes)
         self.fallbacks = bool(fallbacks)
         self.grid_start = bool(grid_start)
+        self.line_start = bool(line_start)
 
     def engine_policy(self, environment):
         """The engine policy of ``engine_model`` (loaded once per process, as a planner is made
@@ -218,8 +222,8 @@ class SlprPlanner:
                 polished = polish_route(environment, task, points, weights, self.config.polish,
                                         self.config.env).route
                 best = polished if polished.success else None
-            if self.grid_start and (best is None or best.metrics.length > _port_distance(task) + ON_LINE_MM):
-                best = self._grid_route(task, environment, best)
+            if best is None or best.metrics.length > _port_distance(task) + ON_LINE_MM:
+                best = self._geometric_routes(task, environment, best)
             if best is not None:
                 best = tighten_route(environment, task, best, self.config.polish, self.config.env)
             route = best or route or first
@@ -228,18 +232,23 @@ class SlprPlanner:
                                     f"(polishing is off)")
         return route
 
-    def _grid_route(self, task, environment, best: Route | None) -> Route | None:
-        """best, or the grid path's start polished (``grid_path``) when that is valid and shorter:
-        the way round that the proposal's starts may all miss."""
+    def _geometric_routes(self, task, environment, best: Route | None) -> Route | None:
+        """best, or the shortest valid of the geometric starts polished on their own: the grid
+        path's (``grid_path``, with grid_start) and the straight line's between the port stubs
+        (``nurbs_fit.line_start``, with line_start), the ways round the proposal's starts may all
+        miss."""
         from slpr_planner.grid_path import grid_start
+        from slpr_planner.nurbs_fit import line_start
         from slpr_planner.polish import polish_route
 
-        free = grid_start(environment, task)
-        if free is None:
-            return best
-        polished = polish_route(environment, task, free, None, self.config.polish, self.config.env).route
-        if polished.success and (best is None or polished.metrics.length < best.metrics.length):
-            return polished
+        starts = ([grid_start(environment, task)] if self.grid_start else []) + \
+                 ([line_start(environment, task)] if self.line_start else [])
+        for free in starts:
+            if free is None:
+                continue  # the grid has no path
+            polished = polish_route(environment, task, free, None, self.config.polish, self.config.env).route
+            if polished.success and (best is None or polished.metrics.length < best.metrics.length):
+                best = polished
         return best
 
     def _straight(self, task, environment) -> Route:

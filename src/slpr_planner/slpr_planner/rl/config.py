@@ -126,8 +126,9 @@ class PolishConfig:
       (it has a head start then), so that an engine policy's answer stays within about a second;
       150 ms since the table test of a sample is one lookup (`PotentialTable.violations` with a
       margin: about twice the evaluations a millisecond) and slpr polishes a second start, the
-      grid path's (``grid_path``); 120 ms since slpr tightens its route after (tighten_ms).
-      Every method's polish has this budget.
+      grid path's (``grid_path``); 120 ms since slpr tightens its route after (tighten_ms); 100 ms
+      since slpr polishes a third start, the straight line's between the port stubs
+      (``nurbs_fit.line_start``; see screen_ms). Every method's polish has this budget.
     max_evaluations: route shapes the shortening may evaluate (the optimizer evaluates them in
       batches: a line search is a dozen, a compass step eight per free point).
     violation_penalty_mm: length penalty per table violation sample (mm), far above any gain.
@@ -147,7 +148,11 @@ class PolishConfig:
       in one run each (screen_ms / budget_ms): 100 / 150 19,057 mm in all, median 0.64 s;
       150 / 150 18,981 mm, 0.71 s; 200 / 200 18,923 mm, 0.85 s; without the grid start 200 / 200
       19,237 mm, 0.58 s. The longer screenings mostly found new-27-0's 1030 mm way (1081-1106 mm
-      at 100-150 ms); 100 / 150 keeps the service's median goal under a second.
+      at 100-150 ms); 100 / 150 keeps the service's median goal under a second. With the line
+      start polished too (22 tasks, seeds 0 and 1, the same hour; with tighten_ms 60): 100 / 120
+      18,721 and 18,690 mm, median 0.82 s; 60 / 100 18,693 and 18,716 mm, median 0.72 s, where
+      100 / 120 without the line start made 18,684 and 19,108 mm, median 0.68 s (new-19-4 1305 mm
+      on seed 1; the line start: 978 mm), and 17 and 16 routes shorter than BIT* against 18 and 18.
     shortcuts: runs of free control points a start may have cut out before it is screened
       (``polish._shortcuts``: those that shorten the control polygon most; the best by the
       objective is screened beside the start when it lowers the objective by 5% and breaks the
@@ -163,7 +168,7 @@ class PolishConfig:
     """
 
     enabled: bool = True
-    budget_ms: float = 120.0
+    budget_ms: float = 100.0
     max_evaluations: int = 3000
     violation_penalty_mm: float = 1000.0
     bend_penalty: float = 200.0
@@ -172,7 +177,7 @@ class PolishConfig:
     drop_tolerance: float = 0.02
     drop_tries: int = 3
     drop_evaluations: int = 1500
-    screen_ms: float = 100.0
+    screen_ms: float = 60.0
     shortcuts: int = 8
     tighten_ms: float = 60.0
 
