@@ -55,7 +55,7 @@ ppo:
   torch_threads: 1        # on 2 cores one thread per training run is as fast as two
 polish:                   # beyond the paper: shorten the chosen route, exact check as final gate
   enabled: true
-  budget_ms: 100.0        # wall time of the search (shortening, then dropping points); the exact
+  budget_ms: 80.0         # wall time of the search (shortening, then dropping points); the exact
                           # check of the result comes on top (benchmarks/bench_polish.py); 300 before
                           # the screening below, which gives the start it picks a head start, 250
                           # before the one-lookup table test and slpr's second start, the grid

@@ -126,7 +126,7 @@ class PolishConfig:
       (it has a head start then), so that an engine policy's answer stays within about a second;
       150 ms since the table test of a sample is one lookup (`PotentialTable.violations` with a
       margin: about twice the evaluations a millisecond) and slpr polishes a second start, the
-      grid path's (``grid_path``); 120 ms since slpr tightens its route after (tighten_ms); 100 ms
+      grid path's (``grid_path``); 120 ms since slpr tightens its route after (tighten_ms); 80 ms
       since slpr polishes a third start, the straight line's between the port stubs
       (``nurbs_fit.line_start``; see screen_ms). Every method's polish has this budget.
     max_evaluations: route shapes the shortening may evaluate (the optimizer evaluates them in
@@ -153,6 +153,8 @@ class PolishConfig:
       18,721 and 18,690 mm, median 0.82 s; 60 / 100 18,693 and 18,716 mm, median 0.72 s, where
       100 / 120 without the line start made 18,684 and 19,108 mm, median 0.68 s (new-19-4 1305 mm
       on seed 1; the line start: 978 mm), and 17 and 16 routes shorter than BIT* against 18 and 18.
+      In a slower hour: 100 / 120 without it 18,870 and 19,216 mm, median 0.79 / 0.80 s; 60 / 80
+      with it 18,787 and 18,818 mm, 0.82 / 0.81 s; 40 / 70 18,824 and 18,886 mm, 0.76 / 0.77 s.
     shortcuts: runs of free control points a start may have cut out before it is screened
       (``polish._shortcuts``: those that shorten the control polygon most; the best by the
       objective is screened beside the start when it lowers the objective by 5% and breaks the
@@ -168,7 +170,7 @@ class PolishConfig:
     """
 
     enabled: bool = True
-    budget_ms: float = 100.0
+    budget_ms: float = 80.0
     max_evaluations: int = 3000
     violation_penalty_mm: float = 1000.0
     bend_penalty: float = 200.0
