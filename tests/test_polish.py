@@ -72,6 +72,18 @@ def test_a_polished_route_is_valid_and_no_longer_than_a_valid_start(environment,
     assert result.improved and len(result.free_points) < 6  # shorter, and fewer bends
 
 
+def test_a_polish_that_must_beat_a_route_judges_only_what_could(environment, task):
+    """shorter_than: the same polish; judged when shorter, an unjudged failure when nothing is."""
+    points = detour(6, 100.0, np.random.default_rng(0))
+    counted = PolishConfig(budget_ms=60_000.0, max_evaluations=400)
+    alone = polish_route(environment, task, points, config=counted).route
+    assert alone.success
+    beaten = polish_route(environment, task, points, config=counted, shorter_than=alone.metrics.length + 1.0).route
+    assert beaten.success and abs(beaten.metrics.length - alone.metrics.length) < 1.0
+    unbeaten = polish_route(environment, task, points, config=counted, shorter_than=alone.metrics.length / 2).route
+    assert not unbeaten.success and unbeaten.metrics is None and "not judged" in unbeaten.message
+
+
 def test_the_gate_rejects_a_search_result_that_breaks_the_rules(environment, task, monkeypatch):
     # a search that ends in the block every time: the exact check turns it down, and what comes
     # back is valid (the start, or the search pulled back towards it far enough to clear the block)

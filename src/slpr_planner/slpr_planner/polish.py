@@ -587,12 +587,16 @@ def _shortcuts(polisher: _Polisher, shapes: list[np.ndarray]) -> list[np.ndarray
 
 def polish_route(environment, task, free_points: np.ndarray, free_weights: np.ndarray | None = None,
                  config: PolishConfig = PolishConfig(), env_config: EnvConfig = EnvConfig(),
-                 method: str = "slpr", raw_length_mm: float | None = None) -> PolishResult:
+                 method: str = "slpr", raw_length_mm: float | None = None,
+                 shorter_than: float | None = None) -> PolishResult:
     """Shorten a route (free points (k, 3) mm, weights (k,), default 1) under the rules, making
     it valid where it broke only the bend rule, then drop free control points while it stays
     short (``config.drop_points``); the result is judged by the exact check and never worse
     than the route given: valid first, then shorter. raw_length_mm: the length of the route a
-    screened start (`rank_starts`) came from, reported as the raw length (default: this one's)."""
+    screened start (`rank_starts`) came from, reported as the raw length (default: this one's).
+    shorter_than (mm): a route to beat; shapes (the start too) that are not shorter are not
+    judged, as they could not replace it (a judgement is 20-40 ms; slpr's geometric starts
+    polished beside a valid route), and with none left the result is an unjudged failure."""
     clock = _Clock(config.budget_ms)
     free_points = np.asarray(free_points, float).reshape(-1, 3)
     free_weights = np.ones(len(free_points)) if free_weights is None else np.asarray(free_weights, float)
@@ -611,6 +615,8 @@ def polish_route(environment, task, free_points: np.ndarray, free_weights: np.nd
         if value < start_value else []
     if config.drop_points:
         shapes += _drop_points(polisher, clock, x)
+    if shorter_than is not None:
+        return _gate_shorter(polisher, clock, shapes[::-1], free_points, free_weights, raw_length, shorter_than)
     return _gate(polisher, clock, shapes[::-1], free_points, free_weights, raw_length)
 
 
@@ -715,6 +721,24 @@ def _gate(polisher: _Polisher, clock: _Clock, shapes: list[tuple[int, np.ndarray
             best = PolishResult(raw, free_points, free_weights, raw_length, False, 0)
     best.evaluations = clock.evaluations
     return best
+
+
+def _gate_shorter(polisher: _Polisher, clock: _Clock, shapes: list[tuple[int, np.ndarray]],
+                  free_points: np.ndarray, free_weights: np.ndarray, raw_length: float,
+                  than: float) -> PolishResult:
+    """`_gate` on the shapes (and the start) whose curves are shorter than `than` (mm) alone; an
+    unjudged failure when none is."""
+    def length(k: int, x: np.ndarray) -> float:
+        return polisher.curve(*polisher.batch(k).unpack(x)).length()
+
+    shorter = [(k, x) for k, x in shapes if length(k, x) < than]
+    if shorter or polisher.curve(free_points, free_weights).length() < than:
+        return _gate(polisher, clock, shorter, free_points, free_weights, raw_length)
+    task = polisher.task
+    route = Route(task=task.id, method=polisher.method, scene=polisher.environment.scene.name,
+                  diameter=task.diameter, success=False,
+                  message=f"no polished shape shorter than {than:.1f} mm (not judged)")
+    return PolishResult(route, free_points, free_weights, raw_length, False, clock.evaluations)
 
 
 def _better(a: Route, b: Route) -> bool:

@@ -246,7 +246,8 @@ class SlprPlanner:
         for free in starts:
             if free is None:
                 continue  # the grid has no path
-            polished = polish_route(environment, task, free, None, self.config.polish, self.config.env).route
+            polished = polish_route(environment, task, free, None, self.config.polish, self.config.env,
+                                    shorter_than=None if best is None else best.metrics.length).route
             if polished.success and (best is None or polished.metrics.length < best.metrics.length):
                 best = polished
         return best
