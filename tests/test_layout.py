@@ -9,11 +9,11 @@ import yaml
 from scipy.spatial import cKDTree
 
 from slpr_env_server.environment import EngineEnvironment
-from slpr_env_server.pipes import own_ids, pipe_id, straights_id
+from slpr_env_server.pipes import LEAD_IN_RADII, own_ids, pipe_id, straights_id
 from slpr_env_server.scene import ObstacleSpec, load_scene
 from slpr_planner.cli import main
 from slpr_planner.layout import (Conflict, LayoutError, PipePair, PlannerRouter, default_order,
-                                 make_room, recheck_layout, route_layout, routing_order, straight_tasks)
+                                 make_room, pipe_gap, recheck_layout, route_layout, routing_order, straight_tasks)
 from slpr_planner.ports import route_curve, straight_tube
 from slpr_planner.validity import check_route
 
@@ -126,6 +126,29 @@ def test_reserved_port_straights_send_the_first_pipe_around_a_later_tasks_straig
     assert result.routes["short-stub"].metrics.length == pytest.approx(140.0, abs=0.5)
     assert wall_gap(result.routes["axial"], result.routes["short-stub"]) >= PIPE_GAP_MM
     assert sorted(environment.reserved_tasks()) == ["axial", "short-stub"]
+
+
+def test_a_reservation_holds_the_lead_in_beyond_the_straight(scene):
+    """The room a route needs to turn off its straight is reserved too: a pipe across crossing's
+    start axis past the straight's end but within LEAD_IN_RADII bend radii of it clashes; one
+    just beyond does not."""
+    environment = EngineEnvironment.from_scene(scene)
+    crossing, = tasks_of(scene, "crossing")
+    rules = environment.manufacturing(crossing)
+    environment.reserve_port_straights([crossing])
+    reserved, = environment.reserved_straights()
+    port, direction = np.array(crossing.start.point), np.array(crossing.start.direction, float)
+    reach = rules.port_straight_mm + LEAD_IN_RADII * rules.min_bend_radius_mm
+    np.testing.assert_allclose(reserved.centerline[1], port + reach * direction)
+
+    def clearance_at(along_mm: float) -> float:
+        """Wall clearance of a 19 mm pipe crossing the axis (along z) along_mm from the port."""
+        across = port + along_mm * direction + np.outer(np.linspace(-50.0, 50.0, 101), [0.0, 0.0, 1.0])
+        return float(reserved.distance(across).min()) - 19.0 / 2
+
+    gap = pipe_gap(environment)
+    assert clearance_at(rules.port_straight_mm + 40.0) < gap  # in the lead-in: 21 mm clear of the straight alone
+    assert clearance_at(reach + 19.0 + gap + 1.0) > gap
 
 
 def test_a_route_across_another_tasks_reserved_straights_breaks_the_pipes_rule(scene):

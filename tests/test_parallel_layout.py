@@ -145,7 +145,8 @@ def test_pipes_moved_in_one_burst_are_registered_against_where_the_others_end_up
     registered together, even when its second update comes 0.25 s after the first (a batch waits
     until none has arrived for coalesce_s, here 0.4 s); a pipe that still clashes after its batch
     is refused."""
-    line = np.column_stack([np.full(11, 390.0), np.zeros(11), np.linspace(100.0, 200.0, 11)])
+    # clear of the reserved port straights and lead-ins (axial's start ends at z = 125 mm)
+    line = np.column_stack([np.full(11, 390.0), np.zeros(11), np.linspace(160.0, 260.0, 11)])
     at = lambda y: line + np.array([0.0, y, 0.0])
     update = lambda op, key, y: ObstacleUpdate(operation=op, obstacle=pipe_to_msg(key, at(y), 19.0))
     with ros_node("user") as (node, executor):

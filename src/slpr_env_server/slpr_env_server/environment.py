@@ -14,7 +14,8 @@ from slpr_env_server.components import ExternalComponent
 from slpr_env_server.errors import SceneError
 from slpr_env_server.manufacturing import ManufacturingRules, manufacturing_rules
 from slpr_env_server.obstacles import DEFAULT_MAX_DEPTH, DEFAULT_SAMPLE_SPACING, Obstacle
-from slpr_env_server.pipes import PIPE_KINDS, STRAIGHTS_PREFIX, PortStraights, RoutedPipe, straights_id
+from slpr_env_server.pipes import (LEAD_IN_RADII, PIPE_KINDS, STRAIGHTS_PREFIX, PortStraights, RoutedPipe,
+                                   straights_id)
 from slpr_env_server.potential_table import DEFAULT_RAY_RANGE, ComponentField, PotentialTable
 from slpr_env_server.rules import RuleSet
 from slpr_env_server.scene import ObstacleSpec, Scene
@@ -53,7 +54,7 @@ class EngineEnvironment:
         for spec in scene.obstacles:
             self._components[spec.id] = self._obstacle(spec, scene.obstacle_mesh(spec.id))
         for task in scene.tasks if reserve_port_straights else []:
-            straights = PortStraights(task, self.manufacturing(task).port_straight_mm)
+            straights = self._port_straights(task)
             self._components[straights.id] = straights
 
     @classmethod
@@ -229,9 +230,14 @@ class EngineEnvironment:
         for task in tasks:
             key = straights_id(task.id)
             if key not in self._components:
-                self._set(PortStraights(task, self.manufacturing(task).port_straight_mm))
+                self._set(self._port_straights(task))
                 added.append(key)
         return added
+
+    def _port_straights(self, task) -> PortStraights:
+        """task's reserved port straights with their lead-ins (`pipes.LEAD_IN_RADII` bend radii)."""
+        rules = self.manufacturing(task)
+        return PortStraights(task, rules.port_straight_mm, LEAD_IN_RADII * rules.min_bend_radius_mm)
 
     def release_port_straights(self, task_ids: Iterable[str]) -> None:
         """Drop the reservations of these tasks (those without one are skipped)."""

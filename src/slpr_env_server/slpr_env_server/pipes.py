@@ -26,6 +26,12 @@ PIPE_KINDS = ("pipe", "straights")  # the EC kinds the `pipes` rules keep their 
 # tightest 2 D bend), while planners judge the curve itself: a registration may measure this much
 # closer than the route was judged and still be the same valid route.
 REGISTRATION_TOLERANCE_MM = 0.1
+# A layout reserves each port's straight and this many bend radii more along its axis: the room a
+# route needs to turn off the straight (the planners' lead control point sits there,
+# ``nurbs_fit.LEAD_RADII``). With the straight alone, pipe-1 of the default engine was laid across
+# pipe-5's target approach, 77 mm from the port (21.7 mm into the gap), and pipe-5 waited for a
+# probe and a rip-up in most layouts and service runs.
+LEAD_IN_RADII = 1.5
 
 
 def pipe_id(task_id: str) -> str:
@@ -93,18 +99,20 @@ class RoutedPipe(ExternalComponent):
 
 
 class PortStraights(RoutedPipe):
-    """The two port straights of a layout task (each ``straight_mm`` along its port's direction):
-    every route of the task runs along them, so no other pipe of the layout may come within the
-    pipes gap of them, routed or not yet. A layout reserves them from its start (a pipe laid across
-    one would be ripped up later); ``centerline`` is the two segments' four end points."""
+    """The two port straights of a layout task (each ``straight_mm`` along its port's direction)
+    and their lead-ins (``lead_in_mm`` more along it): every route of the task runs along the
+    straights and turns off them there, so no other pipe of the layout may come within the pipes
+    gap of them, routed or not yet. A layout reserves them from its start (a pipe laid across one
+    would be ripped up later); ``centerline`` is the two segments' four end points."""
 
     kind = "straights"
 
-    def __init__(self, task, straight_mm: float):
+    def __init__(self, task, straight_mm: float, lead_in_mm: float = 0.0):
         ends = []
+        reach = float(straight_mm) + float(lead_in_mm)
         for port in (task.start, task.target):
             point, direction = np.asarray(port.point, float), np.asarray(port.direction, float)
-            ends.append(np.vstack([point, point + float(straight_mm) * direction / np.linalg.norm(direction)]))
+            ends.append(np.vstack([point, point + reach * direction / np.linalg.norm(direction)]))
         self.id = straights_id(task.id)
         self.diameter = float(task.diameter)
         self.centerline = np.vstack(ends)
