@@ -14,11 +14,11 @@ of their arrivals polished (``polish.rank_starts``; the ``polish_routes`` first,
 result kept; ``rl.engine_routing``), and beside them two geometric starts, each polished on its
 own (every slpr plan: the ways round the proposal's starts may all miss): the shortest way round
 on a grid (``grid_path``) and the straight line between the port stubs, which the polish pushes
-out of the obstacles it crosses (``nurbs_fit.line_start``; pipe-13 1159-1165 -> 1130 mm, BIT*
-1142-1147 mm), the shortest valid one then tightened (``polish.tighten_route``: past the table's bounds, judged again);
-only when none is valid, a search of WIDER_SEARCH times the rollouts on other samples, then a
-fine-tune of ``finetune_episodes`` from the engine policy, and when that finds nothing valid
-either, the pipe trained alone as without an engine model. With
+out of the obstacles it crosses (``nurbs_fit.line_start``; pipe-13 1159-1165 -> 1130-1134 mm,
+BIT* 1142-1166 mm), the shortest valid one then tightened (``polish.tighten_route``: past the
+table's bounds, judged again); only when none is valid, a search of WIDER_SEARCH times the
+rollouts on other samples, then a fine-tune of ``finetune_episodes`` from the engine policy, and
+when that finds nothing valid either, the pipe trained alone as without an engine model. With
 ``fallbacks=False`` the search and its polish are all (a layout's quick try: a task that other
 pipes block is found by its probe and ripped up in about a second, not after the slow fallbacks).
 The port stubs joined with no free control point (the `straight` tube) are judged first: valid and
