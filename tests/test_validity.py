@@ -125,3 +125,43 @@ def test_meshes_far_from_a_route_change_no_figure_of_its_verdict(default_scene_p
         far = {key for key, value in exact.items() if key != "layout boundary" and value > gaps["obstacles"] + 0.5}
         near = {key for key, value in exact.items() if key != "layout boundary" and value < gaps["obstacles"] - 0.5}
         assert near <= broken and not broken & far
+
+
+def test_pipes_far_from_a_route_change_no_figure_of_its_verdict(default_scene_path):
+    """check_route measures only the pipes and reservations that can matter; its closest pipe and
+    the pipes it says are too close must equal the brute-force distance to every one of them: the
+    default engine with every task's port straights reserved and every task's stubs-joined tube
+    registered as a pipe (26 of them)."""
+    from scipy.spatial import cKDTree
+
+    from slpr_env_server.pipes import pipe_id, pipes_gap, straights_id, task_of_pipe
+    from slpr_env_server.scene import load_scene
+
+    environment = EngineEnvironment.from_scene(load_scene(default_scene_path), reserve_port_straights=True)
+    gap = pipes_gap(environment.scene.rules)
+    for task in environment.scene.tasks:
+        environment.add_pipe(pipe_id(task.id), route_curve(task).sample_by_arc_length(5.0), task.diameter)
+    diameters = {p.id: p.diameter for p in [*environment.pipes(), *environment.reserved_straights()]}
+    tubes = {pipe_id(t.id): route_curve(t).sample_by_arc_length(0.5) for t in environment.scene.tasks}
+    for reserved in environment.reserved_straights():  # two segments: start port, target port
+        tubes[reserved.id] = np.vstack([a + (b - a) * np.linspace(0.0, 1.0, 400)[:, None]
+                                        for a, b in (reserved.centerline[0:2], reserved.centerline[2:4])])
+    trees = {key: cKDTree(points) for key, points in tubes.items()}
+    checked = 0
+    for task in environment.scene.tasks:
+        curve = route_curve(task)
+        with environment.lifted([pipe_id(task.id)]):
+            verdict = check_route(environment, task, curve)
+        points = curve.evaluate(curve.arc_length_parameters(np.linspace(0.0, curve.length(), 2000)))
+        exact = {key: float(tree.query(points)[0].min()) - 0.5 * (task.diameter + diameters[key])
+                 for key, tree in trees.items() if key not in (pipe_id(task.id), straights_id(task.id))}
+        routed = {key: value for key, value in exact.items() if task_of_pipe(key) is not None}
+        closest = min(routed, key=routed.get)
+        assert pipe_id(verdict.closest_pipe) == closest, task.id
+        assert verdict.closest_pipe_clearance == pytest.approx(routed[closest], abs=0.6)
+        broken = {v.detail for v in verdict.violations if v.rule == "pipe-spacing"}
+        far = {key for key, value in exact.items() if value > gap + 0.6}
+        near = {key for key, value in exact.items() if value < gap - 0.6}
+        assert near <= broken and not broken & far, task.id
+        checked += len(far)
+    assert checked > 100  # most of the 25 others are far from each route: the pruning is exercised

@@ -213,16 +213,28 @@ def _pipe_clearances(environment, task, samples: _Samples) -> dict[str, np.ndarr
     task's own, by EC id: exact wherever it is below the pipes gap or is the smallest, inf
     elsewhere. Every COARSE_EVERY-th sample first bounds the smallest from above, and the search
     for the others stops beyond that bound (each of 12 pipes cost 20 ms a judgement at 1 mm
-    samples; the verdict is the same)."""
+    samples; the verdict is the same). A pipe whose centreline's bounding box is farther from
+    every sample than the pipes gap (and, for a routed pipe, than the closest routed pipe measured)
+    gets that lower bound instead: it breaks no rule and is not the closest (25 pipes and
+    reservations of the default layout were 64% of a judgement)."""
     own = own_ids(task.id)
     gap = pipes_gap(environment.scene.rules)
-    out = {}
-    for pipe in [*environment.pipes(), *environment.reserved_straights()]:
-        if pipe.id not in own:
-            bound = float(pipe.distance(samples.points[::COARSE_EVERY]).min())
-            cutoff = max(bound, gap + samples.radius) + 1.0
-            out[pipe.id] = pipe.distance(samples.points, cutoff=cutoff) - samples.radius
-    return out
+    others = [pipe for pipe in [*environment.pipes(), *environment.reserved_straights()] if pipe.id not in own]
+    low = {pipe.id: _box_distance(samples.points, np.array([pipe.centerline.min(axis=0),
+                                                            pipe.centerline.max(axis=0)]))
+           - pipe.diameter / 2 - samples.radius for pipe in others}
+    out, closest = {}, np.inf  # closest: the least clearance to a routed pipe measured so far
+    for pipe in sorted(others, key=lambda p: low[p.id]):
+        routed = task_of_pipe(pipe.id) is not None
+        if low[pipe.id] > max(gap, closest if routed else gap) + GAP_TOLERANCE_MM:
+            out[pipe.id] = np.full(len(samples.points), low[pipe.id])
+            continue
+        bound = float(pipe.distance(samples.points[::COARSE_EVERY]).min())
+        cutoff = max(bound, gap + samples.radius) + 1.0
+        out[pipe.id] = pipe.distance(samples.points, cutoff=cutoff) - samples.radius
+        if routed:
+            closest = min(closest, float(out[pipe.id].min()))
+    return {pipe.id: out[pipe.id] for pipe in others}  # in the environment's order, as the violations are
 
 
 def _port_violation(task, curve: NurbsCurve) -> RuleViolation | None:
