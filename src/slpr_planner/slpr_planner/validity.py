@@ -210,8 +210,8 @@ def _box_distance(points: np.ndarray, box: np.ndarray) -> float:
 
 def _pipe_clearances(environment, task, samples: _Samples) -> dict[str, np.ndarray]:
     """Wall-to-wall clearance (N,) mm to every routed pipe and reserved port straight but the
-    task's own, by EC id: exact wherever it is below the pipes gap or is the smallest, inf
-    elsewhere. Every COARSE_EVERY-th sample first bounds the smallest from above, and the search
+    task's own, by EC id: exact wherever it is below the pipes gap or is the smallest, inf (or a
+    lower bound, below) elsewhere. Every COARSE_EVERY-th sample first bounds the smallest from above, and the search
     for the others stops beyond that bound (each of 12 pipes cost 20 ms a judgement at 1 mm
     samples; the verdict is the same). A pipe whose centreline's bounding box is farther from
     every sample than the pipes gap (and, for a routed pipe, than the closest routed pipe measured)
@@ -226,7 +226,7 @@ def _pipe_clearances(environment, task, samples: _Samples) -> dict[str, np.ndarr
     out, closest = {}, np.inf  # closest: the least clearance to a routed pipe measured so far
     for pipe in sorted(others, key=lambda p: low[p.id]):
         routed = task_of_pipe(pipe.id) is not None
-        if low[pipe.id] > max(gap, closest if routed else gap) + GAP_TOLERANCE_MM:
+        if low[pipe.id] > (max(gap, closest) if routed else gap) + GAP_TOLERANCE_MM:
             out[pipe.id] = np.full(len(samples.points), low[pipe.id])
             continue
         bound = float(pipe.distance(samples.points[::COARSE_EVERY]).min())
