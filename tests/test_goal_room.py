@@ -44,7 +44,7 @@ def test_a_goal_blocked_by_an_own_pipe_moves_it_and_every_route_stays_valid():
     moved = service.routes["axial"]
     assert moved is not axial and moved.success and moved.metrics.length > 740.5  # around it now
     assert [(s.task, s.stage) for s in steps if s.route is not None] == [
-        ("short-stub", "probe"), ("short-stub", "rip-up"), ("axial", "re-route")]
+        ("short-stub", "probe"), ("axial", "re-route")]  # the probe's straight line is taken
     service.hold_pipe("short-stub")
     environment = service.environment
     assert sorted(environment.pipe_ids()) == [pipe_id("axial"), pipe_id("short-stub")]
@@ -121,7 +121,7 @@ def test_with_an_engine_model_a_blocked_goal_moves_the_pipe_by_the_search_alone(
                           progress=lambda message, fraction: messages.append(message))
     assert route.success and route.metrics.length == pytest.approx(140.0, abs=0.5), route.message
     assert [(s.task, s.stage) for s in steps if s.route is not None] == [
-        ("short-stub", "probe"), ("short-stub", "rip-up"), ("axial", "re-route")]
+        ("short-stub", "probe"), ("axial", "re-route")]  # the probe's straight line is taken
     assert not [m for m in messages if "fine-tun" in m or "training" in m]  # the slow chain never ran
     moved = service.routes["axial"]
     assert 740.5 < moved.metrics.length <= (1.0 + EARLY_ROOM_MAX_ADDED) * axial.metrics.length
@@ -164,10 +164,10 @@ def test_a_failed_early_move_is_followed_by_the_full_move_a_grown_one_by_the_slo
     route = service.route(scene.task("short-stub"), layout_progress=steps.append, progress=report)
     assert route.success and route.metrics.length == pytest.approx(140.0, abs=0.5), route.message
     stages = [(s.task, s.stage) for s in steps if s.route is not None]
-    rip_up = [("short-stub", "probe"), ("short-stub", "rip-up"), ("axial", "re-route")]
+    rip_up = [("short-stub", "probe"), ("axial", "re-route")]  # the probe's straight line is taken
     if early_move == "fails":
         # the early move (axial's quick plans, its probe among them, fail), then the full move
-        assert stages[:3] == rip_up and stages.count(("short-stub", "rip-up")) == 2
+        assert stages[:2] == rip_up and stages.count(("short-stub", "probe")) == 2
         assert stages[-1] == ("axial", "full")
         assert own_plans == [("short-stub", True, None)]  # its quick plan alone: no slow chain
     else:

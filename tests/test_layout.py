@@ -175,15 +175,15 @@ def test_a_route_across_another_tasks_reserved_straights_breaks_the_pipes_rule(s
 
 def test_a_blocking_pipe_is_ripped_up_and_routed_around_the_blocked_one(scene):
     """The conflict here is a port straight (axial's line across short-stub's), which a layout's
-    reservation avoids (above): without it, the rip-up moves axial."""
+    reservation avoids (above): without it, the rip-up moves axial. short-stub takes its probe
+    route (planned with axial lifted) instead of being planned again."""
     tasks = tasks_of(scene, "axial", "short-stub")
     steps = []
     result = route_layout(EngineEnvironment.from_scene(scene), PlannerRouter("bent"),
                           tasks=tasks, progress=steps.append, reserve_straights=False)
     assert result.success and result.rounds == 1 and not result.conflicts
     assert [(s.task, s.stage) for s in steps if s.route is not None] == [
-        ("axial", "layout"), ("short-stub", "layout"), ("short-stub", "probe"),
-        ("short-stub", "rip-up"), ("axial", "re-route")]
+        ("axial", "layout"), ("short-stub", "layout"), ("short-stub", "probe"), ("axial", "re-route")]
     assert all(s.total == 2 for s in steps)
     assert result.routes["short-stub"].metrics.length == pytest.approx(140.0, abs=0.5)
     assert wall_gap(result.routes["axial"], result.routes["short-stub"]) >= PIPE_GAP_MM
@@ -214,8 +214,8 @@ def test_pipes_in_a_quick_trys_way_are_ripped_up_before_any_full_plan(scene):
                           reserve_straights=False)  # the conflict is a port straight, as above
     assert result.success and result.rounds == 1
     assert [(s.task, s.stage) for s in steps if s.route is not None] == [
-        ("axial", "layout"), ("short-stub", "layout"), ("short-stub", "probe"),
-        ("short-stub", "rip-up"),  # its straight line, once axial was lifted
+        ("axial", "layout"), ("short-stub", "layout"),
+        ("short-stub", "probe"),  # its straight line with axial lifted, taken as it holds once axial is
         ("axial", "re-route"), ("axial", "probe"), ("axial", "full")]  # axial goes around it in full
     assert result.routes["short-stub"].metrics.length == pytest.approx(140.0, abs=0.5)
     assert result.routes["axial"].metrics.length > 740.5
@@ -346,3 +346,27 @@ def test_making_room_with_quick_plans_only_never_plans_in_full(scene):
                            routes=placed.routes, quick_only=quick_only)
         outcomes[quick_only] = (result.routes["short-stub"].success, result.routes["axial"].success)
     assert outcomes == {True: (True, False), False: (True, True)}
+
+
+def test_a_blocker_that_still_holds_round_the_new_route_keeps_it(scene):
+    """Both held pipes are within blocker reach of short-stub's probe (axial 10 mm off its axis,
+    beside 30 mm): both are lifted, short-stub takes its probe's straight line, and only axial,
+    which that line cuts, is planned again. beside keeps its route, judged again (11 mm clear)."""
+    axial, stub = tasks_of(scene, "axial", "short-stub")
+    beside = stub.model_copy(update={"id": "beside",
+                                     "start": stub.start.model_copy(update={"point": (390.0, 40.0, 250.0)}),
+                                     "target": stub.target.model_copy(update={"point": (390.0, 40.0, 500.0)})})
+    environment = EngineEnvironment.from_scene(scene)
+    placed = route_layout(environment, PlannerRouter("bent"), tasks=[axial, beside])
+    assert placed.success
+    before = environment.pipe(pipe_id("beside")).centerline.copy()
+    failed = PlannerRouter("straight")(stub, environment)
+    steps = []
+    result = make_room(environment, StraightThenBent(), stub, failed, held={"axial": axial, "beside": beside},
+                       routes=placed.routes, progress=steps.append)
+    assert [(s.task, s.stage) for s in steps if s.route is not None] == [
+        ("short-stub", "probe"), ("axial", "re-route"), ("axial", "probe"), ("axial", "full")]
+    assert result.order == ["axial", "short-stub"] and result.success
+    assert result.routes["short-stub"].metrics.length == pytest.approx(140.0, abs=0.5)
+    np.testing.assert_array_equal(environment.pipe(pipe_id("beside")).centerline, before)
+    assert wall_gap(placed.routes["beside"], result.routes["short-stub"]) == pytest.approx(11.0, abs=0.5)

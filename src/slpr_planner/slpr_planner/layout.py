@@ -458,7 +458,11 @@ class _Layout:
 
     def rip_up(self, failed: list[str], max_rounds: int) -> int:
         """Rip up and re-route for the failed tasks, at most max_rounds rounds; the rounds that
-        ripped up a pipe."""
+        ripped up a pipe. A failed task takes its probe route first when that holds (it was planned
+        with every pipe lifted, so a plan with only the blockers lifted is no shorter), and a blocker
+        keeps its route when that still holds around the task's new one: a judgement (tens of ms)
+        instead of a plan (about 1 s). Measured on the service benchmark: new-9's move re-planned
+        new-0 and new-4 to the same length, new-8's re-planned four pipes that way."""
         rounds = 0
         pending = failed
         while pending and rounds < max_rounds:
@@ -473,10 +477,12 @@ class _Layout:
                 ripped = True
                 for blocker in blockers:
                     self.register(blocker, None)
-                if not self.route(task_id, "rip-up") and not self._adopt_probe(task_id):
+                    self.judged.pop(blocker, None)  # judged before the task takes its room
+                if not self._adopt_probe(task_id) and not self.route(task_id, "rip-up"):
                     still.add(task_id)
-                for blocker in blockers:  # around the task that took their room
-                    if not self.route(blocker, "re-route") and not self.route_in_full(blocker):
+                for blocker in blockers:  # around the task that took their room, unless it left them theirs
+                    if not self.recheck(blocker) and not self.route(blocker, "re-route") \
+                            and not self.route_in_full(blocker):
                         still.add(blocker)
             if not ripped:
                 break
@@ -525,14 +531,18 @@ class _Layout:
 
     # ----- helpers ----------------------------------------------------------------------------
     def _adopt_probe(self, task_id: str) -> bool:
-        """With its blockers ripped up, a task whose new plan failed takes its probe route when that
-        holds now (the blockers were exactly the pipes the probe clashed with; a stochastic planner
-        may miss the way it found once)."""
+        """With its blockers ripped up (or its quick plan failed while nothing blocks it), a task
+        takes its probe route when that holds now (the blockers were exactly the pipes the probe
+        came near; a stochastic planner may miss the way it found once): nothing is left to plan
+        in full for it (`quick_only`)."""
         probe = self.probes.get(task_id)
         if probe is None or not probe.success:
             return False
         self.routes[task_id] = probe
-        return self.recheck(task_id)
+        if not self.recheck(task_id):
+            return False
+        self.quick_only.discard(task_id)
+        return True
 
     def _settle(self, task_id: str, route: Route) -> bool:
         """Make route task_id's outcome: its pipe registered when valid, else dropped."""
