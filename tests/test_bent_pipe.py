@@ -224,3 +224,4 @@ def test_an_occupied_port_is_reported_before_searching(tmp_path):
     environment = EngineEnvironment.from_scene(load_scene(path))
     route = run_planner(get_planner("bent"), environment.scene.task("over-the-wall"), environment)
     assert not route.success and route.message.startswith("StartOccupied: the start port")
+    assert route.violations and all(v.describe() in route.message for v in route.violations)  # on the route too

@@ -31,9 +31,14 @@ class ErrorCode(IntEnum):
 
 
 class RoutingError(Exception):
-    """Base of the failures a planner reports; str() is the message for the user."""
+    """Base of the failures a planner reports; str() is the message for the user, `violations`
+    the rules broken (validity.RuleViolation) when a check found them, for the failed route."""
 
     code = ErrorCode.NO_VALID_ROUTE
+
+    def __init__(self, message: str = "", violations: list | None = None) -> None:
+        super().__init__(message)
+        self.violations = list(violations or [])
 
 
 class StartOccupied(RoutingError):

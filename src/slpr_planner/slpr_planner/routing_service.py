@@ -18,7 +18,6 @@ route is only ever kept as a success after that judgement passed on the current 
 
 from __future__ import annotations
 
-import re
 import time
 from collections.abc import Callable, Collection
 from dataclasses import dataclass
@@ -49,7 +48,6 @@ EARLY_ROOM_MAX_ADDED = 0.15  # an early move for a goal is kept when the moved p
 # time, then the same move), before the move is made
 GROWN_CHAIN_S = 3.0
 KEPT_STAGES = ("layout", "rip-up", "re-route", "recheck", "full")  # layout steps whose valid route becomes the task's
-_BROKEN_AGAINST = re.compile(r"\((pipe:[^)\s]+)\)")  # "pipe-spacing (pipe:pipe-3) broken by ..."
 
 
 @dataclass
@@ -592,8 +590,7 @@ class RoutingService:
 
 
 def _broken_against(route: Route, task_ids: Collection[str]) -> bool:
-    """Whether a failed route breaks a rule against the pipe of one of task_ids (its violations;
-    a port straight refused at once says so only in its message)."""
+    """Whether a failed route breaks a rule against the pipe of one of task_ids (its violations,
+    an occupied port straight's among them)."""
     keys = {pipe_id(task_id) for task_id in task_ids}
-    named = {violation.detail for violation in route.violations} | set(_BROKEN_AGAINST.findall(route.message))
-    return not keys.isdisjoint(named)
+    return not keys.isdisjoint(violation.detail for violation in route.violations)

@@ -84,14 +84,14 @@ def check_ports(task, environment) -> None:
     for end, error in (("start", StartOccupied), ("target", GoalOccupied)):
         if broken[end]:
             raise error(f"the {end} port straight of {task.id} breaks "
-                        + "; ".join(v.describe() for v in broken[end]))
+                        + "; ".join(v.describe() for v in broken[end]), violations=broken[end])
 
 
 def run_planner(planner: Planner, task, environment, *, scenario: str | None = None,
                 cancel_checker: CancelChecker = lambda: False,
                 progress: Progress | None = None, budget_s: float | None = None) -> Route:
     """Check the ports, run the planner, and return a Route: RoutingErrors become success false,
-    their code and message; a cancel requested while the method ran fails the route as CANCELLED
+    their code, message and violations (an occupied port's name the pipes in its way); a cancel requested while the method ran fails the route as CANCELLED
     even when the method returned one (a cancelled goal never yields a success).
 
     budget_s: a wall-clock deadline for any method (on top of a method's own `budget_s` option):
@@ -119,7 +119,8 @@ def run_planner(planner: Planner, task, environment, *, scenario: str | None = N
             error = PlannerTimedOut(f"the {budget_s:g} s budget for {task.id} ran out ({exc})")
         route = Route(task=task.id, method=planner.name, scene=environment.scene.name,
                       diameter=task.diameter, success=False,
-                      message=f"{type(error).__name__}: {error}", error_code=error.code.name)
+                      message=f"{type(error).__name__}: {error}", error_code=error.code.name,
+                      violations=error.violations)
     elapsed = time.perf_counter() - started
     route.scenario = scenario
     if route.metrics is not None and route.metrics.time_s == 0.0:
