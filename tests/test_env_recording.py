@@ -2,6 +2,7 @@
 
 from pathlib import Path
 
+import numpy as np
 import rerun as rr
 from rerun.chunk import RrdReader
 
@@ -96,3 +97,30 @@ def test_planner_recording_explains_itself(tmp_path):
     marks = {str(c.entity_path) for c in chunks if str(c.entity_path).endswith("/violations") and not c.is_empty
              and any(n.endswith("Points3D:positions") for n in c.to_record_batch().schema.names)}
     assert "/routes/around-block/straight/violations" in marks
+
+
+def test_the_reserved_port_straights_are_drawn_and_a_release_clears_them(tmp_path):
+    """engine/reserved holds one tube per reserved port (straight and lead-in), labelled with its
+    task, at each environment version; after a release the next version holds none of them."""
+    from slpr_env_server.recording import log_environment_version
+
+    environment = EngineEnvironment.from_scene(load_scene(SMALL), reserve_port_straights=True)
+    tasks = environment.reserved_tasks()
+    assert tasks
+    path = tmp_path / "reserved.rrd"
+    rec = rr.RecordingStream("slpr-test")
+    rec.save(path)
+    log_scene(rec, environment, training=False)
+    environment.release_port_straights(tasks)
+    log_environment_version(rec, environment, [], version=1)
+    rec.flush()
+    rec.disconnect()
+
+    chunks = [chunk for chunk in RrdReader(path).stream() if str(chunk.entity_path) == "/engine/reserved"]
+    labels = _values(chunks, "LineStrips3D:labels")
+    assert sorted(labels) == sorted(task for task in tasks for _ in range(2))  # both ports of each, once
+    strips = _values(chunks, "LineStrips3D:strips")
+    assert len(strips) == 2 * len(tasks)
+    first = environment.scene.task(tasks[0])
+    np.testing.assert_allclose(strips[0][0], first.start.point, atol=1e-3)  # from the port along its axis
+    assert any(name.startswith("Clear") for chunk in chunks for name in chunk.to_record_batch().schema.names)

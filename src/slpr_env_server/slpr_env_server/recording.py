@@ -2,7 +2,7 @@
 
 Entity paths: ``engine/casing``, ``engine/nacelle``, ``engine/obstacles/<id>``,
 ``engine/octree/<id>`` (optional), ``engine/ports/<task>``, ``engine/labels/<task>``,
-``engine/potential``, ``legend``. What never changes within a recording (casing, nacelle, ports,
+``engine/reserved`` (the reserved port straights and lead-ins), ``engine/potential``, ``legend``. What never changes within a recording (casing, nacelle, ports,
 labels, legend) is static, so it shows on every timeline; obstacles and registered pipes change
 with the environment and are logged at the ``env_version`` sequence timeline, the one the
 recording opens on. ``log_scene`` also sends the default blueprint (``blueprint``), so a recording
@@ -20,7 +20,7 @@ import rerun.blueprint as rrb
 
 from slpr_env_server.environment import EngineEnvironment
 from slpr_env_server.layout_space import LayoutSpace
-from slpr_env_server.pipes import task_of_pipe
+from slpr_env_server.pipes import STRAIGHTS_PREFIX, task_of_pipe
 from slpr_env_server.potential_table import PotentialTable
 from slpr_env_server.scene import TaskSpec
 
@@ -34,6 +34,7 @@ NACELLE_COLOR = (120, 160, 200, 90)
 OBSTACLE_COLOR = (165, 150, 135, 255)
 ATTRACTIVE_COLOR = (120, 175, 125, 255)
 PIPE_COLOR = (90, 90, 220, 255)
+RESERVED_COLOR = (200, 200, 200, 80)  # faint: room held for a task's ports, not a part
 VIOLATION_COLOR = (235, 20, 20, 255)
 # Distinct on the dark background, neither red nor green (mostly Kelly's colours); pipe i of a scene gets colour i.
 PIPE_PALETTE = (
@@ -171,6 +172,7 @@ def log_scene(
     rec.set_time("env_version", sequence=environment.version)
     for obstacle_id in environment.obstacle_ids():
         log_obstacle(rec, environment, obstacle_id, octree=octree)
+    log_reservations(rec, environment)
     for task in tasks:
         log_ports(rec, task, pipe_color(task_ids, task.id))
     log_legend(rec, f"Pipes of {environment.scene.name}",
@@ -191,7 +193,9 @@ def log_environment_version(
     rec: rr.RecordingStream, environment: EngineEnvironment, changed_ids, version: int | None = None
 ) -> None:
     """Log the ECs a change touched at ``version`` (default the environment's own): the new
-    geometry of each obstacle or registered pipe that still exists, a clear for each removed one."""
+    geometry of each obstacle or registered pipe that still exists, a clear for each removed one,
+    and the reservations as they are now (a mirror gets them with a state, not as a change)."""
+    log_reservations(rec, environment, version)
     obstacles, pipes = set(environment.obstacle_ids()), set(environment.pipe_ids())
     for component_id in changed_ids:
         if component_id in obstacles:
@@ -200,6 +204,22 @@ def log_environment_version(
             log_pipe(rec, environment, component_id, version=version)
         else:
             log_removed_obstacle(rec, environment, component_id, version=version)
+
+
+def log_reservations(rec: rr.RecordingStream, environment: EngineEnvironment, version: int | None = None) -> None:
+    """Every reserved port straight with its lead-in (`EngineEnvironment.reserve_port_straights`) as
+    one faint tube per port at ``engine/reserved``, labelled with its task: the room that other
+    pipes keep the gap from. Logged whole at each version, so a released one disappears (none
+    reserved: a clear)."""
+    rec.set_time("env_version", sequence=environment.version if version is None else version)
+    reserved = environment.reserved_straights()
+    if not reserved:
+        rec.log("engine/reserved", rr.Clear(recursive=False))
+        return
+    strips = [ends for straights in reserved for ends in (straights.centerline[:2], straights.centerline[2:])]
+    rec.log("engine/reserved", rr.LineStrips3D(
+        strips, radii=[s.diameter / 2 for s in reserved for _ in range(2)], colors=[RESERVED_COLOR],
+        labels=[s.id[len(STRAIGHTS_PREFIX):] for s in reserved for _ in range(2)], show_labels=False))
 
 
 def log_pipe(rec: rr.RecordingStream, environment: EngineEnvironment, pipe_id: str, version: int | None = None) -> None:
