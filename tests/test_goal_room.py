@@ -152,7 +152,8 @@ def test_a_failed_early_move_is_followed_by_the_full_move_a_grown_one_by_the_slo
 
     def recorded(task, method, **options):  # the goal's own plans get its progress; a layout's do not
         if options.get("progress") is report:
-            own_plans.append((task.id, options.get("quick", False), options.get("budget_s")))
+            own_plans.append((task.id, options.get("quick", False), options.get("budget_s"),
+                              options.get("searched", False)))
         if early_move == "fails" and task.id == "axial" and options.get("quick"):
             return Route(task="axial", method=method, scene=scene.name, diameter=task.diameter, success=False,
                          message="NoValidRouteFound: nothing quick", error_code="NO_VALID_ROUTE")
@@ -169,12 +170,44 @@ def test_a_failed_early_move_is_followed_by_the_full_move_a_grown_one_by_the_slo
         # the early move (axial's quick plans, its probe among them, fail), then the full move
         assert stages[:2] == rip_up and stages.count(("short-stub", "probe")) == 2
         assert stages[-1] == ("axial", "full")
-        assert own_plans == [("short-stub", True, None)]  # its quick plan alone: no slow chain
+        assert own_plans == [("short-stub", True, None, False)]  # its quick plan alone: no slow chain
     else:
         assert stages == rip_up  # the refused move is made as it was planned, not planned again
         # the slow chain, cut short (a move is known to work), then the move
-        assert own_plans == [("short-stub", True, None), ("short-stub", False, routing_service.GROWN_CHAIN_S)]
+        # ... which does not repeat the quick plan's search (searched: it found nothing on this environment)
+        assert own_plans == [("short-stub", True, None, False),
+                             ("short-stub", False, routing_service.GROWN_CHAIN_S, True)]
         assert service.routes["axial"] is next(s.route for s in steps if s.stage == "re-route" and s.route is not None)
         assert pipe_id("axial") in service.environment.pipe_ids()
     assert service.routes["axial"].metrics.length > axial.metrics.length
     assert check_route(service.environment, scene.task("short-stub"), route.curve).valid
+
+
+def test_a_plan_told_its_search_found_nothing_starts_at_the_wider_search(layout_model, monkeypatch):
+    """searched=True (what the service passes when the goal's quick plan, the same search, failed
+    on this environment): the plan's first search is the wider one (WIDER_SEARCH times the
+    rollouts), not the quick plan's again."""
+    from slpr_planner.layout import PlannerRouter, route_layout
+    from slpr_planner.planners import get_planner, run_planner
+    from slpr_planner.planners.slpr import WIDER_SEARCH
+    from slpr_planner.rl.engine_routing import EnginePolicy
+
+    scene = load_scene(SCENES / "test-layout.yaml")
+    environment = EngineEnvironment.from_scene(scene)
+    assert route_layout(environment, PlannerRouter("bent"), tasks=[scene.task("axial")]).success
+    searches = []
+    search = EnginePolicy.search_route
+
+    def counted(self, environment, task, rollouts, *args, **kwargs):
+        searches.append(rollouts)
+        return search(self, environment, task, rollouts, *args, **kwargs)
+
+    monkeypatch.setattr(EnginePolicy, "search_route", counted)
+    firsts = {}
+    for searched in (False, True):
+        searches.clear()
+        planner = get_planner("slpr", engine_model=str(layout_model), searched=searched, rollouts=64,
+                              finetune_episodes=20, episodes=20)
+        run_planner(planner, scene.task("crossing"), environment)  # round axial's pipe
+        firsts[searched] = searches[0]
+    assert firsts == {False: 64, True: WIDER_SEARCH * 64}

@@ -45,7 +45,8 @@ from slpr_planner.route_store import RouteStore
 EARLY_ROOM_MAX_ADDED = 0.15  # an early move for a goal is kept when the moved pipes grow by at most this share
 # an early move refused for that growth alone is known to work: the goal's own slow chain then gets
 # this long to find a way that moves nothing (it never had on the service benchmark: 24-28 s each
-# time, then the same move), before the move is made
+# time, then the same move), before the move is made; the chain starts at the wider search, since
+# its first search is the quick plan's, which found nothing (`searched`)
 GROWN_CHAIN_S = 3.0
 KEPT_STAGES = ("layout", "rip-up", "re-route", "recheck", "full")  # layout steps whose valid route becomes the task's
 
@@ -184,15 +185,16 @@ class RoutingService:
     def _plan(self, task: TaskSpec, method: str, *, episodes: int | None = None, from_model: Path | None = None,
               save_model: bool = True, progress: Callable | None = None, training_progress: Callable | None = None,
               cancel_checker: Callable[[], bool] = lambda: False, budget_s: float | None = None,
-              quick: bool = False) -> Route:
+              quick: bool = False, searched: bool = False) -> Route:
         """One plan of `task` with its own pipe lifted (every other pipe is an obstacle); not remembered.
 
         The method gets its configured settings plus each of this service's that it takes (seed,
         episodes, recording, training feedback, the model to start from and where to save it, no
-        fallbacks when quick): no method is special-cased."""
+        fallbacks when quick, and when searched that its quick plan found nothing on this very
+        environment): no method is special-cased."""
         task_dir = self.task_dir(task.id)
         offered = {"seed": self.seed, "recording": self.recording, "training_progress": training_progress,
-                   "fallbacks": False if quick else None,
+                   "fallbacks": False if quick else None, "searched": True if searched else None,
                    "episodes": episodes if episodes is not None else self.episodes,
                    "from_model": None if from_model is None else str(from_model),
                    "save_model": str(task_dir) if task_dir is not None and save_model else None}
@@ -237,10 +239,12 @@ class RoutingService:
         method = method or self.method
         goal_started = time.perf_counter()
         early, grown = "not tried", None  # the early move's outcome and its refused move (`_make_room`)
+        searched_at = None  # the mirror version on which the quick plan found nothing valid
         if self._moves_early(task, method):
             route = self._plan(task, method, quick=True, progress=progress, cancel_checker=cancel_checker,
                                budget_s=budget_s)
             if not route.success and not cancel_checker():
+                searched_at = self.mirror.version if route.code != ErrorCode.TIMED_OUT else None
                 route, early, grown = self._make_room(task, route, layout_progress, max_added=EARLY_ROOM_MAX_ADDED)
             if early == "unroutable" and not cancel_checker():
                 route, _, _ = self._make_room(task, route, layout_progress, blocked=True)
@@ -254,7 +258,8 @@ class RoutingService:
         version = self.mirror.version
         route = self._plan(task, method, episodes=(episodes or self.finetune_episodes) if fine_tune else episodes,
                            from_model=self.task_dir(task.id) if fine_tune else None, progress=progress,
-                           training_progress=training_progress, cancel_checker=cancel_checker, budget_s=chain_s)
+                           training_progress=training_progress, cancel_checker=cancel_checker, budget_s=chain_s,
+                           searched=searched_at == version)
         if fine_tune and not route.success and route.code not in (ErrorCode.CANCELLED, ErrorCode.TIMED_OUT):
             left = None if chain_s is None else chain_s - (time.perf_counter() - started)
             route = self._plan(task, method, episodes=episodes, progress=progress, training_progress=training_progress,

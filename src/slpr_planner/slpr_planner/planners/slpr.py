@@ -58,7 +58,9 @@ class SlprPlanner:
     (False: no fine-tune and no training alone when the rollouts find nothing valid),
     grid_start (also polish the grid path's start, ``grid_path``, and keep the shorter valid
     route), line_start (also the straight line's between the port stubs, ``nurbs_fit.line_start``;
-    both False: the proposal's starts alone). With
+    both False: the proposal's starts alone), searched (True: this search, as a quick plan with
+    the same seed, already found nothing valid on this environment: start at the fallbacks, since
+    repeating it would find the same). With
     an engine model, from_model is not used (a re-route after a change searches the engine
     policy again; the routing service offers a task's saved model to every method that takes
     one), and episodes only bounds the last resort: training the pipe alone when the fine-tune
@@ -72,7 +74,7 @@ class SlprPlanner:
                  recording=None, polish: bool | None = None, training_progress=None,
                  engine_model: str | Path | None = None, rollouts: int = 256,
                  finetune_episodes: int = 1500, polish_routes: int = 1, fallbacks: bool = True,
-                 grid_start: bool = True, line_start: bool = True) -> None:
+                 grid_start: bool = True, line_start: bool = True, searched: bool = False) -> None:
         from dataclasses import replace
 
         from slpr_planner.rl.config import AgentConfig, load_config
@@ -99,6 +101,7 @@ class SlprPlanner:
         self.fallbacks = bool(fallbacks)
         self.grid_start = bool(grid_start)
         self.line_start = bool(line_start)
+        self.searched = bool(searched)
 
     def engine_policy(self, environment):
         """The engine policy of ``engine_model`` (loaded once per process, as a planner is made
@@ -137,11 +140,13 @@ class SlprPlanner:
             if straight.success and straight.metrics.length <= _port_distance(task) + ON_LINE_MM:
                 straight.metrics.time_s = time.perf_counter() - started
                 return straight  # the ports face each other on a free line: no route is shorter
-            # a valid straight tube is already a route to beat: no more batches for too few clean arrivals
-            result = engine.search_route(environment, task, self.rollouts, self.seed,
-                                         check=not self.config.polish.enabled,
-                                         **({"min_clean": 0} if straight.success else {}))
-            route = self._finish(result, task, environment, cancel_checker, required=False)
+            result = route = None
+            if not self.searched:
+                # a valid straight tube is already a route to beat: no more batches for too few clean arrivals
+                result = engine.search_route(environment, task, self.rollouts, self.seed,
+                                             check=not self.config.polish.enabled,
+                                             **({"min_clean": 0} if straight.success else {}))
+                route = self._finish(result, task, environment, cancel_checker, required=False)
             if straight.success and (route is None or not route.success
                                      or straight.metrics.length < route.metrics.length):
                 route = straight
@@ -170,7 +175,7 @@ class SlprPlanner:
                                      report, cancel_checker)
                 route = self._finish(result, task, environment, cancel_checker)
         self.last_result = result
-        if self.save_model is not None and route.success and result.checkpoint is not None:
+        if self.save_model is not None and route.success and result is not None and result.checkpoint is not None:
             # Only a model that produced a valid route replaces what is there: a failed or
             # cancelled fine-tune must not overwrite the model the next fine-tune starts from.
             # A search with the engine model trained nothing for the task: nothing to save.
