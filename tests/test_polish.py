@@ -101,6 +101,26 @@ def test_the_gate_rejects_a_search_result_that_breaks_the_rules(environment, tas
     assert judge(environment, task, result.free_points, result.free_weights).success
 
 
+def test_shapes_that_break_the_bend_rule_are_screened_and_only_the_result_is_judged(environment, task,
+                                                                                     monkeypatch):
+    """A zigzag start that the descent cannot change: every shape the gate sees (three, and the
+    start) is turned down by its shape (`validity.shape_violations`) without a judgement, and only
+    the failure returned is judged in full, with every rule it breaks."""
+    def stuck(batch, clock, x0, deadline, max_evaluations):
+        return x0, -np.inf
+
+    judged = []
+    monkeypatch.setattr(polish, "_descend", stuck)
+    monkeypatch.setattr(polish, "judged_route", lambda *a, **k: judged.append(a[2]) or judged_route(*a, **k))
+    start = detour(5, 100.0, np.random.default_rng(3))
+    start[1::2, 0] -= 120.0  # a zigzag itself
+    result = polish_route(environment, task, start, config=PolishConfig(budget_ms=200.0, drop_points=False))
+    assert not result.route.success and "bend-radius" in result.route.metrics.failed_rules
+    assert len(judged) == 1 and judged[0] is result.route.curve
+    full = judged_route(environment, task, result.route.curve, "slpr")
+    assert result.route.violations == full.violations and result.route.message == full.message
+
+
 @pytest.mark.parametrize("seed", [0, 1])
 def test_tightening_takes_a_polished_route_from_the_tables_bound_to_the_true_gap(environment, task, seed):
     """The polish stops where the table's conservative zone round the block begins (20-30 mm of

@@ -8,7 +8,7 @@ import yaml
 from slpr_planner.evaluation import judged_route
 from slpr_planner.nurbs import NurbsCurve, clamped_uniform_knots
 from slpr_planner.ports import route_curve
-from slpr_planner.validity import check_route
+from slpr_planner.validity import check_route, shape_violations
 
 SCENE = """
 name: rules
@@ -86,6 +86,27 @@ def test_short_port_straights_fail_the_port_straight_rule(environment):
     assert "port-straight" in verdict.failed_rules
     assert verdict.start_straight < 38.0 and verdict.target_straight < 38.0
     assert check_route(environment, task, route_curve(task, [[-470.0, 0, 300]])).start_straight >= 38.0
+
+
+def test_the_shape_rules_alone_are_check_routes_own(environment):
+    """shape_violations (the polish gate's screen) finds exactly the ports, bend and straight
+    violations check_route finds, and nothing for a shape that only a clearance breaks."""
+    free, beside = environment.scene.task("free"), environment.scene.task("beside-box")
+    start, end = np.array([-480.0, 0, 100]), np.array([-480.0, 0, 500])
+    short = np.array([start, start + [0, 0, 19], start + [0, 0, 38], [-470.0, 0, 300],
+                      end - [0, 0, 38], end - [0, 0, 19], end])
+    cases = [(free, route_curve(free, [[-480.0, 100.0, 200.0], [-480.0, -100.0, 300.0]])),  # kinked
+             (free, NurbsCurve(3, clamped_uniform_knots(len(short)), short, np.ones(len(short)))),  # short straights
+             (beside, route_curve(beside)),  # the box's gap alone
+             (free, route_curve(free, [[-440.0, 0.0, 300.0]]))]  # valid
+    found = []
+    for task, curve in cases:
+        shape = shape_violations(environment, task, curve)
+        full = [v for v in check_route(environment, task, curve).violations
+                if v.rule in ("ports", "bend-radius", "port-straight")]
+        assert shape == full
+        found.append(sorted({v.rule for v in shape}))
+    assert found == [["bend-radius"], ["port-straight"], [], []]
 
 
 def test_two_crossing_pipes_fail_the_pipes_rule_and_name_the_other_pipe(environment):

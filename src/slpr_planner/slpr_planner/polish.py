@@ -49,7 +49,11 @@ quarter of the way towards the start; then the start itself. A valid route beats
 then the shorter wins, so a route that broke only the bend rule comes out valid when any judged
 shape is. ``budget_ms`` bounds the search (shortening, then dropping); the gate comes on top:
 one exact check when the end result is valid, at most ``_LATE_CHECKS`` plus the start's after
-the budget when it is not.
+the budget when it is not. Each shape's own rules (ports, bend radius, port straights:
+`validity.shape_violations`, a few ms) are checked before its judgement, and a shape that breaks
+one is turned down unjudged; the failure a gate returns is judged in full. In a failed quick plan
+on the default engine 70 of 96 judgements had broken the bend rule alone (new-1 of the service
+benchmark: 1.8-2.0 s -> 1.35-1.7 s a plan).
 """
 from __future__ import annotations
 
@@ -63,6 +67,7 @@ from slpr_planner.ports import PORT_POINTS, STUB_POINTS, port_control_points, ro
 from slpr_planner.rl.batched_env import segment_basis
 from slpr_planner.rl.config import EnvConfig, PolishConfig
 from slpr_planner.route import Route
+from slpr_planner.validity import shape_violations
 
 _SAMPLES_PER_SEGMENT = 32
 _POSITION_UNIT_MM = 100.0  # optimizer variables are positions / 100 mm and log weights
@@ -484,8 +489,21 @@ class _Polisher:
     def curve(self, points: np.ndarray, weights: np.ndarray):
         return route_curve(self.task, points, weights, straight_mm=self.straight_mm)
 
-    def judge(self, points: np.ndarray, weights: np.ndarray, raw_length: float | None) -> Route:
-        return judged_route(self.environment, self.task, self.curve(points, weights), self.method,
+    def judge(self, points: np.ndarray, weights: np.ndarray, raw_length: float | None, *,
+              screen: bool = False) -> Route:
+        """The route judged (`judged_route`). screen: its shape is checked first
+        (`validity.shape_violations`, a few ms), and a shape that breaks a rule comes back as an
+        unjudged failure (metrics None) that `_gate` judges in full only if it returns it: most
+        shapes a gate rejects break the bend rule alone (70 of 96 judgements of a failed plan on
+        the default engine, 88 of 96 of pipe-11's plans), and a judgement costs 20-40 ms."""
+        curve = self.curve(points, weights)
+        if screen:
+            broken = shape_violations(self.environment, self.task, curve)
+            if broken:
+                return Route(task=self.task.id, method=self.method, scene=self.environment.scene.name,
+                             diameter=self.task.diameter, success=False,
+                             message="; ".join(v.describe() for v in broken), curve=curve, violations=broken)
+        return judged_route(self.environment, self.task, curve, self.method,
                             free_control_points=len(points), raw_length=raw_length)
 
 
@@ -642,7 +660,7 @@ def tighten_route(environment, task, route: Route, config: PolishConfig = Polish
     x, _ = _descend(batch, clock, x0, clock.at(1.0), config.max_evaluations)
     for shape in (x, 0.5 * (x0 + x)) if np.any(x != x0) else ():
         points, weights = batch.unpack(shape)
-        tightened = polisher.judge(points, weights, route.metrics.raw_length)
+        tightened = polisher.judge(points, weights, route.metrics.raw_length, screen=True)
         if tightened.success and tightened.metrics.length < route.metrics.length:
             return tightened
     return route
@@ -710,15 +728,17 @@ def _gate(polisher: _Polisher, clock: _Clock, shapes: list[tuple[int, np.ndarray
                 break
             late += 1
         points, weights = polisher.batch(k).unpack(x)
-        route = polisher.judge(points, weights, raw_length)
+        route = polisher.judge(points, weights, raw_length, screen=True)
         if best is None or _better(route, best.route):
             best = PolishResult(route, points, weights, raw_length, True, 0)
         if route.success and route.metrics.length < raw_length:
             break
     if best is None or not (best.route.success and best.route.metrics.length < raw_length):
-        raw = polisher.judge(free_points, free_weights, raw_length)
+        raw = polisher.judge(free_points, free_weights, raw_length, screen=True)
         if best is None or not _better(best.route, raw):
             best = PolishResult(raw, free_points, free_weights, raw_length, False, 0)
+    if best.route.metrics is None:  # a failure its shape alone decided: what is returned is judged in full
+        best.route = polisher.judge(best.free_points, best.free_weights, raw_length)
     best.evaluations = clock.evaluations
     return best
 
@@ -742,7 +762,11 @@ def _gate_shorter(polisher: _Polisher, clock: _Clock, shapes: list[tuple[int, np
 
 
 def _better(a: Route, b: Route) -> bool:
-    """a is better than b: valid first, then shorter."""
+    """a is better than b: valid first, then shorter (a screened failure has no metrics yet)."""
     if a.success != b.success:
         return a.success
-    return a.metrics.length < b.metrics.length
+    return _length(a) < _length(b)
+
+
+def _length(route: Route) -> float:
+    return route.metrics.length if route.metrics is not None else route.curve.length()

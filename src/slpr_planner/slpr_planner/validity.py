@@ -15,6 +15,8 @@ Measured on the real geometry, not the table:
 
 The centreline is sampled every `EXACT_STEP_MM` of arc length; each broken rule is reported once
 per surface it is broken against, at its worst sample, with the shortfall in mm.
+`shape_violations` is check_route's own measure of the rules a shape breaks by itself (ports,
+bend radius, port straights): a screen that can only turn a route down, never pass it.
 """
 from __future__ import annotations
 
@@ -76,39 +78,32 @@ class _Samples:
                              float(-margin[worst]), detail)
 
 
+@dataclass
+class _Shape:
+    """What a centreline's shape alone decides (`_shape`): the "ports" rule, the smallest bend
+    radius and the port straights, with the violations among them."""
+
+    port: RuleViolation | None
+    min_radius: float
+    bend: RuleViolation | None
+    straights: list[float]
+    straight_violations: list[RuleViolation]
+
+    @property
+    def violations(self) -> list[RuleViolation]:
+        return [v for v in [self.port, self.bend] if v is not None] + self.straight_violations
+
+
 def check_route(environment, task, curve: NurbsCurve) -> Verdict:
     """Judge a centreline for task on environment against every rule of its scene."""
-    rules = environment.manufacturing(task)
-    total = curve.length()
-    count = max(int(np.ceil(total / EXACT_STEP_MM - 1e-9)), 1)
-    s = np.linspace(0.0, total, count + 1)
-    u = curve.arc_length_parameters(s)
-    samples = _Samples(curve.evaluate(u), s, task.diameter / 2)
-    violations = [v for v in [_port_violation(task, curve)] if v is not None]
-
+    samples, u = _exact_samples(task, curve)
+    shape = _shape(environment, task, curve, samples, u)
     surfaces = _surface_clearances(environment, samples)
     pipes = _pipe_clearances(environment, task, samples)
+    violations = [v for v in [shape.port] if v is not None]
     violations += _gap_violations(environment, samples, surfaces, pipes)
-
-    kappa = curve.curvature(u)
-    worst = int(np.argmax(kappa))
-    min_radius = float(np.inf) if kappa[worst] < 1e-12 else float(1.0 / kappa[worst])
-    if min_radius < rules.min_bend_radius_mm * (1.0 - 1e-9):
-        violations.append(RuleViolation(
-            rules.bend_radius_rule, float(s[worst]), tuple(samples.points[worst].tolist()),
-            rules.min_bend_radius_mm - min_radius,
-            f"bend radius {min_radius:.1f} mm < {rules.min_bend_radius_mm:.1f} mm"))
-
-    straights = []
-    for end in ("start", "target"):
-        straight, where = _port_straight(curve, task, end, total, rules.port_straight_mm)
-        straights.append(straight)
-        if straight < rules.port_straight_mm - 1e-6:
-            violations.append(RuleViolation(
-                rules.port_straight_rule, float(where), tuple(curve.evaluate(
-                    curve.arc_length_parameters(np.array([where])))[0].tolist()),
-                rules.port_straight_mm - straight,
-                f"{end} straight {straight:.1f} mm < {rules.port_straight_mm:.1f} mm"))
+    violations += [v for v in [shape.bend] if v is not None] + shape.straight_violations
+    min_radius, straights = shape.min_radius, shape.straights
 
     boundary = {k: v for k, v in surfaces.items() if k == "layout boundary" or k.startswith("obstacle ")}
     nearest = min(boundary, key=lambda k: boundary[k].min())
@@ -120,6 +115,48 @@ def check_route(environment, task, curve: NurbsCurve) -> Verdict:
     return Verdict(violations, float(boundary[nearest].min()), nearest, min_radius, straights[0],
                    straights[1], closest_pipe, closest_clearance,
                    list(dict.fromkeys(v.rule for v in violations)))
+
+
+def shape_violations(environment, task, curve: NurbsCurve) -> list[RuleViolation]:
+    """The rules a centreline breaks by its shape alone: the ports, the bend radius and the port
+    straights, exactly as `check_route` measures them, without the clearances (a few ms where a
+    whole judgement takes 20-40). A shape that breaks one is invalid whatever the geometry
+    around it; an empty list says nothing about validity (the polish gate screens with it)."""
+    samples, u = _exact_samples(task, curve)
+    return _shape(environment, task, curve, samples, u).violations
+
+
+def _exact_samples(task, curve: NurbsCurve) -> tuple[_Samples, np.ndarray]:
+    """The centreline every EXACT_STEP_MM of arc length, and the curve parameters there."""
+    total = curve.length()
+    count = max(int(np.ceil(total / EXACT_STEP_MM - 1e-9)), 1)
+    s = np.linspace(0.0, total, count + 1)
+    u = curve.arc_length_parameters(s)
+    return _Samples(curve.evaluate(u), s, task.diameter / 2), u
+
+
+def _shape(environment, task, curve: NurbsCurve, samples: _Samples, u: np.ndarray) -> _Shape:
+    rules = environment.manufacturing(task)
+    kappa = curve.curvature(u)
+    worst = int(np.argmax(kappa))
+    min_radius = float(np.inf) if kappa[worst] < 1e-12 else float(1.0 / kappa[worst])
+    bend = None
+    if min_radius < rules.min_bend_radius_mm * (1.0 - 1e-9):
+        bend = RuleViolation(rules.bend_radius_rule, float(samples.s[worst]), tuple(samples.points[worst].tolist()),
+                             rules.min_bend_radius_mm - min_radius,
+                             f"bend radius {min_radius:.1f} mm < {rules.min_bend_radius_mm:.1f} mm")
+    total = float(samples.s[-1])
+    straights, straight_violations = [], []
+    for end in ("start", "target"):
+        straight, where = _port_straight(curve, task, end, total, rules.port_straight_mm)
+        straights.append(straight)
+        if straight < rules.port_straight_mm - 1e-6:
+            straight_violations.append(RuleViolation(
+                rules.port_straight_rule, float(where), tuple(curve.evaluate(
+                    curve.arc_length_parameters(np.array([where])))[0].tolist()),
+                rules.port_straight_mm - straight,
+                f"{end} straight {straight:.1f} mm < {rules.port_straight_mm:.1f} mm"))
+    return _Shape(_port_violation(task, curve), min_radius, bend, straights, straight_violations)
 
 
 def port_straight_violations(environment, task) -> dict[str, list[RuleViolation]]:
