@@ -45,9 +45,10 @@ from slpr_planner.route_store import RouteStore
 EARLY_ROOM_MAX_ADDED = 0.15  # an early move for a goal is kept when the moved pipes grow by at most this share
 # an early move refused for that growth alone is known to work: the goal's own slow chain then gets
 # this long to find a way that moves nothing (it never had on the service benchmark: 24-28 s each
-# time, then the same move), before the move is made; the chain starts at the wider search, since
-# its first search is the quick plan's, which found nothing (`searched`)
-GROWN_CHAIN_S = 3.0
+# time, then the same move), before the move is made. The chain starts at the wider search, since
+# its first search is the quick plan's, which found nothing (`searched`): 1.55 s for new-9 of the
+# service benchmark; the fine-tune after it takes about 11 s, so a longer cut buys nothing
+GROWN_CHAIN_S = 2.0
 KEPT_STAGES = ("layout", "rip-up", "re-route", "recheck", "full")  # layout steps whose valid route becomes the task's
 
 
