@@ -84,6 +84,21 @@ def test_a_polish_that_must_beat_a_route_judges_only_what_could(environment, tas
     assert not unbeaten.success and unbeaten.metrics is None and "not judged" in unbeaten.message
 
 
+def test_a_polish_that_must_beat_a_route_judges_no_failure_in_full(environment, task, monkeypatch):
+    """shorter_than, with a zigzag start the descent cannot change (its three shapes and the start
+    itself shorter than the route to beat, all breaking the bend rule): turned down by their shape,
+    and the failure is not judged in full either, since it can only lose."""
+    judged = []
+    monkeypatch.setattr(polish, "_descend", lambda batch, clock, x0, deadline, max_evaluations: (x0, -np.inf))
+    monkeypatch.setattr(polish, "judged_route", lambda *a, **k: judged.append(a[2]) or judged_route(*a, **k))
+    start = detour(5, 100.0, np.random.default_rng(3))
+    start[1::2, 0] -= 120.0
+    config = PolishConfig(budget_ms=200.0, drop_points=False)
+    result = polish_route(environment, task, start, config=config, shorter_than=10_000.0).route
+    assert not result.success and result.metrics is None and "bend-radius" in result.message
+    assert judged == []
+
+
 def test_the_gate_rejects_a_search_result_that_breaks_the_rules(environment, task, monkeypatch):
     # a search that ends in the block every time: the exact check turns it down, and what comes
     # back is valid (the start, or the search pulled back towards it far enough to clear the block)
@@ -104,7 +119,7 @@ def test_the_gate_rejects_a_search_result_that_breaks_the_rules(environment, tas
 def test_shapes_that_break_the_bend_rule_are_screened_and_only_the_result_is_judged(environment, task,
                                                                                      monkeypatch):
     """A zigzag start that the descent cannot change: every shape the gate sees (three, and the
-    start) is turned down by its shape (`validity.shape_violations`) without a judgement, and only
+    start) is turned down by its shape (`validity.check_shape`) without a judgement, and only
     the failure returned is judged in full, with every rule it breaks."""
     def stuck(batch, clock, x0, deadline, max_evaluations):
         return x0, -np.inf

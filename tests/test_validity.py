@@ -8,7 +8,7 @@ import yaml
 from slpr_planner.evaluation import judged_route
 from slpr_planner.nurbs import NurbsCurve, clamped_uniform_knots
 from slpr_planner.ports import route_curve
-from slpr_planner.validity import check_route, shape_violations
+from slpr_planner.validity import check_route, check_shape
 
 SCENE = """
 name: rules
@@ -89,7 +89,7 @@ def test_short_port_straights_fail_the_port_straight_rule(environment):
 
 
 def test_the_shape_rules_alone_are_check_routes_own(environment):
-    """shape_violations (the polish gate's screen) finds exactly the ports, bend and straight
+    """check_shape (the polish gate's screen) finds exactly the ports, bend and straight
     violations check_route finds, and nothing for a shape that only a clearance breaks."""
     free, beside = environment.scene.task("free"), environment.scene.task("beside-box")
     start, end = np.array([-480.0, 0, 100]), np.array([-480.0, 0, 500])
@@ -101,7 +101,7 @@ def test_the_shape_rules_alone_are_check_routes_own(environment):
              (free, route_curve(free, [[-440.0, 0.0, 300.0]]))]  # valid
     found = []
     for task, curve in cases:
-        shape = shape_violations(environment, task, curve)
+        shape = check_shape(environment, task, curve).violations
         full = [v for v in check_route(environment, task, curve).violations
                 if v.rule in ("ports", "bend-radius", "port-straight")]
         assert shape == full

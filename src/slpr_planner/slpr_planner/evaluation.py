@@ -14,17 +14,17 @@ import numpy as np
 from slpr_planner.nurbs import NurbsCurve
 from slpr_planner.ports import PORT_POINTS
 from slpr_planner.route import Route, RouteMetrics
-from slpr_planner.validity import Verdict, check_route
+from slpr_planner.validity import Shape, Verdict, check_route
 
 SAMPLE_STEP_MM = 5.0
 
 
-def _assess(environment, task, curve, free_control_points, time_s, raw_length
+def _assess(environment, task, curve, free_control_points, time_s, raw_length, shape: Shape | None = None
             ) -> tuple[RouteMetrics, Verdict]:
     table = environment.table(task.diameter)
     potentials, violated = table.sample(curve.sample_by_arc_length(SAMPLE_STEP_MM))
     violations = int(np.count_nonzero(violated))
-    verdict = check_route(environment, task, curve)
+    verdict = check_route(environment, task, curve, shape)
     free = max(len(curve.control_points) - PORT_POINTS, 0) if free_control_points is None \
         else free_control_points
     radius = verdict.min_bend_radius
@@ -49,10 +49,11 @@ def evaluate_route(environment, task, curve: NurbsCurve, *, free_control_points:
 
 def judged_route(environment, task, curve: NurbsCurve, method: str, *,
                  scenario: str | None = None, free_control_points: int | None = None,
-                 time_s: float = 0.0, raw_length: float | None = None) -> Route:
+                 time_s: float = 0.0, raw_length: float | None = None, shape: Shape | None = None) -> Route:
     """The route JSON record for a centreline: metrics, success (valid by `check_route`) and,
-    when not, every broken rule with where and by how much."""
-    metrics, verdict = _assess(environment, task, curve, free_control_points, time_s, raw_length)
+    when not, every broken rule with where and by how much (shape: `validity.check_shape` of this
+    curve, when the caller measured it already)."""
+    metrics, verdict = _assess(environment, task, curve, free_control_points, time_s, raw_length, shape)
     return Route(task=task.id, method=method, scene=environment.scene.name, scenario=scenario,
                  diameter=task.diameter, success=verdict.valid, message=verdict.describe(),
                  curve=curve, metrics=metrics, violations=verdict.violations)

@@ -50,7 +50,7 @@ then the shorter wins, so a route that broke only the bend rule comes out valid 
 shape is. ``budget_ms`` bounds the search (shortening, then dropping); the gate comes on top:
 one exact check when the end result is valid, at most ``_LATE_CHECKS`` plus the start's after
 the budget when it is not. Each shape's own rules (ports, bend radius, port straights:
-`validity.shape_violations`, a few ms) are checked before its judgement, and a shape that breaks
+`validity.check_shape`, a few ms, which the judgement then reuses) are checked before its judgement, and a shape that breaks
 one is turned down unjudged; the failure a gate returns is judged in full. In a failed quick plan
 on the default engine 70 of 96 judgements had broken the bend rule alone (new-1 of the service
 benchmark: 1.8-2.0 s -> 1.35-1.7 s a plan).
@@ -67,7 +67,7 @@ from slpr_planner.ports import PORT_POINTS, STUB_POINTS, port_control_points, ro
 from slpr_planner.rl.batched_env import segment_basis
 from slpr_planner.rl.config import EnvConfig, PolishConfig
 from slpr_planner.route import Route
-from slpr_planner.validity import shape_violations
+from slpr_planner.validity import check_shape
 
 _SAMPLES_PER_SEGMENT = 32
 _POSITION_UNIT_MM = 100.0  # optimizer variables are positions / 100 mm and log weights
@@ -492,19 +492,18 @@ class _Polisher:
     def judge(self, points: np.ndarray, weights: np.ndarray, raw_length: float | None, *,
               screen: bool = False) -> Route:
         """The route judged (`judged_route`). screen: its shape is checked first
-        (`validity.shape_violations`, a few ms), and a shape that breaks a rule comes back as an
-        unjudged failure (metrics None) that `_gate` judges in full only if it returns it: most
-        shapes a gate rejects break the bend rule alone (70 of 96 judgements of a failed plan on
-        the default engine, 88 of 96 of pipe-11's plans), and a judgement costs 20-40 ms."""
+        (`validity.check_shape`, a few ms, which the judgement then reuses), and a shape that
+        breaks a rule comes back as an unjudged failure (metrics None) that `_gate` judges in full
+        only if it returns it: most shapes a failing gate rejects break the bend rule alone (70 of
+        96 judgements of a failed plan on the default engine), and a judgement costs 20-40 ms."""
         curve = self.curve(points, weights)
-        if screen:
-            broken = shape_violations(self.environment, self.task, curve)
-            if broken:
-                return Route(task=self.task.id, method=self.method, scene=self.environment.scene.name,
-                             diameter=self.task.diameter, success=False,
-                             message="; ".join(v.describe() for v in broken), curve=curve, violations=broken)
+        shape = check_shape(self.environment, self.task, curve) if screen else None
+        if shape is not None and shape.violations:
+            return Route(task=self.task.id, method=self.method, scene=self.environment.scene.name,
+                         diameter=self.task.diameter, success=False, curve=curve, violations=shape.violations,
+                         message="; ".join(v.describe() for v in shape.violations))
         return judged_route(self.environment, self.task, curve, self.method,
-                            free_control_points=len(points), raw_length=raw_length)
+                            free_control_points=len(points), raw_length=raw_length, shape=shape)
 
 
 @dataclass
@@ -614,7 +613,8 @@ def polish_route(environment, task, free_points: np.ndarray, free_weights: np.nd
     screened start (`rank_starts`) came from, reported as the raw length (default: this one's).
     shorter_than (mm): a route to beat; shapes (the start too) that are not shorter are not
     judged, as they could not replace it (a judgement is 20-40 ms; slpr's geometric starts
-    polished beside a valid route), and with none left the result is an unjudged failure."""
+    polished beside a valid route), and with none left the result is an unjudged failure; a failure
+    there is not judged in full either (only compared, it can only lose)."""
     clock = _Clock(config.budget_ms)
     free_points = np.asarray(free_points, float).reshape(-1, 3)
     free_weights = np.ones(len(free_points)) if free_weights is None else np.asarray(free_weights, float)
@@ -716,10 +716,13 @@ def _short_enough(trial: Evaluation, i: int, current: Evaluation, tolerance: flo
 
 
 def _gate(polisher: _Polisher, clock: _Clock, shapes: list[tuple[int, np.ndarray]],
-          free_points: np.ndarray, free_weights: np.ndarray, raw_length: float) -> PolishResult:
+          free_points: np.ndarray, free_weights: np.ndarray, raw_length: float, *,
+          start: bool = True, full: bool = True) -> PolishResult | None:
     """Judge the shapes, best first, until one is valid and shorter than the start: while the
     budget lasts, and ``_LATE_CHECKS`` of them after it; then the start itself unless a judged
-    shape is valid and shorter; the better by `_better` of everything judged."""
+    shape is valid and shorter; the better by `_better` of everything judged. start False: the
+    start is not judged; full False: a failure its shape alone decided comes back as it is
+    (`_gate_shorter`: a failure there is only compared, never returned); None when nothing was."""
     best: PolishResult | None = None  # nothing to judge: the start stands
     late = 0
     for k, x in shapes:
@@ -733,11 +736,13 @@ def _gate(polisher: _Polisher, clock: _Clock, shapes: list[tuple[int, np.ndarray
             best = PolishResult(route, points, weights, raw_length, True, 0)
         if route.success and route.metrics.length < raw_length:
             break
-    if best is None or not (best.route.success and best.route.metrics.length < raw_length):
+    if start and (best is None or not (best.route.success and best.route.metrics.length < raw_length)):
         raw = polisher.judge(free_points, free_weights, raw_length, screen=True)
         if best is None or not _better(best.route, raw):
             best = PolishResult(raw, free_points, free_weights, raw_length, False, 0)
-    if best.route.metrics is None:  # a failure its shape alone decided: what is returned is judged in full
+    if best is None:
+        return None
+    if full and best.route.metrics is None:  # a failure its shape alone decided: what is returned is judged in full
         best.route = polisher.judge(best.free_points, best.free_weights, raw_length)
     best.evaluations = clock.evaluations
     return best
@@ -747,13 +752,15 @@ def _gate_shorter(polisher: _Polisher, clock: _Clock, shapes: list[tuple[int, np
                   free_points: np.ndarray, free_weights: np.ndarray, raw_length: float,
                   than: float) -> PolishResult:
     """`_gate` on the shapes (and the start) whose curves are shorter than `than` (mm) alone; an
-    unjudged failure when none is."""
+    unjudged failure when none is, and a failure is not judged in full (it can only lose)."""
     def length(k: int, x: np.ndarray) -> float:
         return polisher.curve(*polisher.batch(k).unpack(x)).length()
 
     shorter = [(k, x) for k, x in shapes if length(k, x) < than]
-    if shorter or polisher.curve(free_points, free_weights).length() < than:
-        return _gate(polisher, clock, shorter, free_points, free_weights, raw_length)
+    start = polisher.curve(free_points, free_weights).length() < than
+    result = _gate(polisher, clock, shorter, free_points, free_weights, raw_length, start=start, full=False)
+    if result is not None:
+        return result
     task = polisher.task
     route = Route(task=task.id, method=polisher.method, scene=polisher.environment.scene.name,
                   diameter=task.diameter, success=False,

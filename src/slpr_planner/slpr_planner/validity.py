@@ -15,8 +15,8 @@ Measured on the real geometry, not the table:
 
 The centreline is sampled every `EXACT_STEP_MM` of arc length; each broken rule is reported once
 per surface it is broken against, at its worst sample, with the shortfall in mm.
-`shape_violations` is check_route's own measure of the rules a shape breaks by itself (ports,
-bend radius, port straights): a screen that can only turn a route down, never pass it.
+`check_shape` is check_route's own measure of the rules a shape breaks by itself (ports, bend
+radius, port straights): a screen that can only turn a route down, never pass it.
 """
 from __future__ import annotations
 
@@ -79,10 +79,13 @@ class _Samples:
 
 
 @dataclass
-class _Shape:
-    """What a centreline's shape alone decides (`_shape`): the "ports" rule, the smallest bend
-    radius and the port straights, with the violations among them."""
+class Shape:
+    """What `check_route` measures of a centreline before any clearance (`check_shape`): its
+    exact samples, the "ports" rule, the smallest bend radius and the port straights, with the
+    violations among them. A judgement given it (`check_route(..., shape=)`) does not measure
+    them again."""
 
+    samples: _Samples
     port: RuleViolation | None
     min_radius: float
     bend: RuleViolation | None
@@ -94,10 +97,11 @@ class _Shape:
         return [v for v in [self.port, self.bend] if v is not None] + self.straight_violations
 
 
-def check_route(environment, task, curve: NurbsCurve) -> Verdict:
-    """Judge a centreline for task on environment against every rule of its scene."""
-    samples, u = _exact_samples(task, curve)
-    shape = _shape(environment, task, curve, samples, u)
+def check_route(environment, task, curve: NurbsCurve, shape: Shape | None = None) -> Verdict:
+    """Judge a centreline for task on environment against every rule of its scene (shape: what
+    `check_shape` measured of this very curve)."""
+    shape = check_shape(environment, task, curve) if shape is None else shape
+    samples = shape.samples
     surfaces = _surface_clearances(environment, samples)
     pipes = _pipe_clearances(environment, task, samples)
     violations = [v for v in [shape.port] if v is not None]
@@ -117,35 +121,26 @@ def check_route(environment, task, curve: NurbsCurve) -> Verdict:
                    list(dict.fromkeys(v.rule for v in violations)))
 
 
-def shape_violations(environment, task, curve: NurbsCurve) -> list[RuleViolation]:
-    """The rules a centreline breaks by its shape alone: the ports, the bend radius and the port
-    straights, exactly as `check_route` measures them, without the clearances (a few ms where a
-    whole judgement takes 20-40). A shape that breaks one is invalid whatever the geometry
-    around it; an empty list says nothing about validity (the polish gate screens with it)."""
-    samples, u = _exact_samples(task, curve)
-    return _shape(environment, task, curve, samples, u).violations
-
-
-def _exact_samples(task, curve: NurbsCurve) -> tuple[_Samples, np.ndarray]:
-    """The centreline every EXACT_STEP_MM of arc length, and the curve parameters there."""
+def check_shape(environment, task, curve: NurbsCurve) -> Shape:
+    """The rules a centreline breaks by its shape alone (the ports, the bend radius and the port
+    straights), measured exactly as `check_route` measures them, without the clearances: a few ms
+    where a whole judgement takes 20-40. A shape that breaks one is invalid whatever the geometry
+    around it; none broken says nothing about validity (the polish gate screens with it, then
+    hands it to `check_route`)."""
     total = curve.length()
     count = max(int(np.ceil(total / EXACT_STEP_MM - 1e-9)), 1)
     s = np.linspace(0.0, total, count + 1)
     u = curve.arc_length_parameters(s)
-    return _Samples(curve.evaluate(u), s, task.diameter / 2), u
-
-
-def _shape(environment, task, curve: NurbsCurve, samples: _Samples, u: np.ndarray) -> _Shape:
+    samples = _Samples(curve.evaluate(u), s, task.diameter / 2)
     rules = environment.manufacturing(task)
     kappa = curve.curvature(u)
     worst = int(np.argmax(kappa))
     min_radius = float(np.inf) if kappa[worst] < 1e-12 else float(1.0 / kappa[worst])
     bend = None
     if min_radius < rules.min_bend_radius_mm * (1.0 - 1e-9):
-        bend = RuleViolation(rules.bend_radius_rule, float(samples.s[worst]), tuple(samples.points[worst].tolist()),
+        bend = RuleViolation(rules.bend_radius_rule, float(s[worst]), tuple(samples.points[worst].tolist()),
                              rules.min_bend_radius_mm - min_radius,
                              f"bend radius {min_radius:.1f} mm < {rules.min_bend_radius_mm:.1f} mm")
-    total = float(samples.s[-1])
     straights, straight_violations = [], []
     for end in ("start", "target"):
         straight, where = _port_straight(curve, task, end, total, rules.port_straight_mm)
@@ -156,7 +151,7 @@ def _shape(environment, task, curve: NurbsCurve, samples: _Samples, u: np.ndarra
                     curve.arc_length_parameters(np.array([where])))[0].tolist()),
                 rules.port_straight_mm - straight,
                 f"{end} straight {straight:.1f} mm < {rules.port_straight_mm:.1f} mm"))
-    return _Shape(_port_violation(task, curve), min_radius, bend, straights, straight_violations)
+    return Shape(samples, _port_violation(task, curve), min_radius, bend, straights, straight_violations)
 
 
 def port_straight_violations(environment, task) -> dict[str, list[RuleViolation]]:
