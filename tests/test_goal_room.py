@@ -137,7 +137,7 @@ def test_a_failed_early_move_is_followed_by_the_full_move_a_grown_one_by_the_slo
     own pipes are known to block the goal: the move with full plans comes next (axial's re-route
     planned in full) and routes it, and the goal's own slow chain never runs. grows: the early
     move's bound set to no growth, so the move round short-stub is refused for axial's growth;
-    the goal's own slow chain goes first for GROWN_CHAIN_S (another way may need no move), then
+    the goal's wider search goes first for GROWN_CHAIN_S (another way may need no move), then
     the refused move is made as it was planned."""
     from slpr_planner import routing_service
     from slpr_planner.route import Route
@@ -173,10 +173,10 @@ def test_a_failed_early_move_is_followed_by_the_full_move_a_grown_one_by_the_slo
         assert own_plans == [("short-stub", True, None, False)]  # its quick plan alone: no slow chain
     else:
         assert stages == rip_up  # the refused move is made as it was planned, not planned again
-        # the slow chain, cut short (a move is known to work), then the move
-        # ... which does not repeat the quick plan's search (searched: it found nothing on this environment)
+        # the wider search alone, for GROWN_CHAIN_S (a move is known to work), then the move: a quick
+        # plan that does not repeat the quick plan's search (searched: it found nothing here)
         assert own_plans == [("short-stub", True, None, False),
-                             ("short-stub", False, routing_service.GROWN_CHAIN_S, True)]
+                             ("short-stub", True, routing_service.GROWN_CHAIN_S, True)]
         assert service.routes["axial"] is next(s.route for s in steps if s.stage == "re-route" and s.route is not None)
         assert pipe_id("axial") in service.environment.pipe_ids()
     assert service.routes["axial"].metrics.length > axial.metrics.length
@@ -211,3 +211,15 @@ def test_a_plan_told_its_search_found_nothing_starts_at_the_wider_search(layout_
         run_planner(planner, scene.task("crossing"), environment)  # round axial's pipe
         firsts[searched] = searches[0]
     assert firsts == {False: 64, True: WIDER_SEARCH * 64}
+    # searched and fallbacks off (a move refused for growth waits for this alone): the wider
+    # search, and no fine-tune whatever it finds (over-block's straight line runs through the block)
+    axial = scene.task("axial")
+    over = axial.model_copy(update={"id": "over-block",
+                                    "start": axial.start.model_copy(update={"point": (0.0, 390.0, 150.0)}),
+                                    "target": axial.target.model_copy(update={"point": (0.0, 390.0, 450.0)})})
+    tunes = []
+    monkeypatch.setattr(EnginePolicy, "finetune_route", lambda *args, **kwargs: tunes.append(1))
+    searches.clear()
+    run_planner(get_planner("slpr", engine_model=str(layout_model), searched=True, fallbacks=False, rollouts=64),
+                over, environment)
+    assert searches == [WIDER_SEARCH * 64] and tunes == []

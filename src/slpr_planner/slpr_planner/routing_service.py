@@ -45,9 +45,9 @@ from slpr_planner.route_store import RouteStore
 EARLY_ROOM_MAX_ADDED = 0.15  # an early move for a goal is kept when the moved pipes grow by at most this share
 # an early move refused for that growth alone is known to work: the goal's own slow chain then gets
 # this long to find a way that moves nothing (it never had on the service benchmark: 24-28 s each
-# time, then the same move), before the move is made. The chain starts at the wider search, since
-# its first search is the quick plan's, which found nothing (`searched`): 1.55 s for new-9 of the
-# service benchmark; the fine-tune after it takes about 11 s, so a longer cut buys nothing
+# time, then the same move), before the move is made: the wider search alone, since the first
+# search is the quick plan's, which found nothing (`searched`; 1.55 s for new-9 of the service
+# benchmark), and the fine-tune after it (about 11 s) could not finish in such a cut
 GROWN_CHAIN_S = 2.0
 KEPT_STAGES = ("layout", "rip-up", "re-route", "recheck", "full")  # layout steps whose valid route becomes the task's
 
@@ -253,14 +253,17 @@ class RoutingService:
                 self.methods[task.id] = method
                 self._remember(task, route, keep_valid=True)
                 return route
-        chain_s = budget_s if early != "grown" else min(GROWN_CHAIN_S, budget_s or GROWN_CHAIN_S)
+        # a move refused for growth alone waits for the wider search only (a quick plan): a fine-tune
+        # cannot finish in GROWN_CHAIN_S, and starting one (torch, the agent) overran it by 1-2 s
+        grown_chain = early == "grown"
+        chain_s = budget_s if not grown_chain else min(GROWN_CHAIN_S, budget_s or GROWN_CHAIN_S)
         fine_tune = not fresh_start and self._can_fine_tune(task.id, method)
         started = time.perf_counter()
         version = self.mirror.version
         route = self._plan(task, method, episodes=(episodes or self.finetune_episodes) if fine_tune else episodes,
                            from_model=self.task_dir(task.id) if fine_tune else None, progress=progress,
                            training_progress=training_progress, cancel_checker=cancel_checker, budget_s=chain_s,
-                           searched=searched_at == version)
+                           searched=searched_at == version, quick=grown_chain)
         if fine_tune and not route.success and route.code not in (ErrorCode.CANCELLED, ErrorCode.TIMED_OUT):
             left = None if chain_s is None else chain_s - (time.perf_counter() - started)
             route = self._plan(task, method, episodes=episodes, progress=progress, training_progress=training_progress,

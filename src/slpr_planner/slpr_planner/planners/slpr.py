@@ -60,7 +60,7 @@ class SlprPlanner:
     route), line_start (also the straight line's between the port stubs, ``nurbs_fit.line_start``;
     both False: the proposal's starts alone), searched (True: this search, as a quick plan with
     the same seed, already found nothing valid on this environment: start at the fallbacks, since
-    repeating it would find the same). With
+    repeating it would find the same; with fallbacks False, the wider search is then all). With
     an engine model, from_model is not used (a re-route after a change searches the engine
     policy again; the routing service offers a task's saved model to every method that takes
     one), and episodes only bounds the last resort: training the pipe alone when the fine-tune
@@ -150,16 +150,19 @@ class SlprPlanner:
             if straight.success and (route is None or not route.success
                                      or straight.metrics.length < route.metrics.length):
                 route = straight
-            if route is None and not self.fallbacks:
+            if route is None and not (self.fallbacks or self.searched):
                 raise NoValidRouteFound(f"none of {self.rollouts} rollouts of the engine policy reached the "
                                         f"target (fallbacks off)")
-            if self.fallbacks and (route is None or not route.success):
+            if (self.fallbacks or self.searched) and (route is None or not route.success):
                 # first fallback: a wider search on other samples (about a second), then the fine-tune
                 if progress is not None:
                     progress(f"no valid route among the first rollouts: {WIDER_SEARCH * self.rollouts} more", 0.0)
                 result = engine.search_route(environment, task, WIDER_SEARCH * self.rollouts, self.seed + 1,
                                              check=not self.config.polish.enabled, min_clean=0)
                 route = self._finish(result, task, environment, cancel_checker, required=False) or route
+            if route is None and not self.fallbacks:
+                raise NoValidRouteFound(f"none of {WIDER_SEARCH * self.rollouts} more rollouts of the engine "
+                                        f"policy reached the target (fallbacks off)")
             if self.fallbacks and (route is None or not route.success):
                 if progress is not None:
                     progress(f"no valid route among the rollouts: fine-tuning the "
