@@ -2,9 +2,10 @@
 
 Entity paths: ``engine/casing``, ``engine/nacelle``, ``engine/obstacles/<id>``,
 ``engine/octree/<id>`` (optional), ``engine/ports/<task>``, ``engine/labels/<task>``,
-``engine/reserved`` (the reserved port straights and lead-ins), ``engine/potential``, ``legend``. What never changes within a recording (casing, nacelle, ports,
-labels, legend) is static, so it shows on every timeline; obstacles and registered pipes change
-with the environment and are logged at the ``env_version`` sequence timeline, the one the
+``engine/reserved`` (the reserved port straights and lead-ins), ``engine/potential``, ``legend``.
+What never changes within a recording (casing, nacelle, ports, labels, legend) is static, so it
+shows on every timeline; obstacles, registered pipes and reservations change with the
+environment and are logged at the ``env_version`` sequence timeline, the one the
 recording opens on. ``log_scene`` also sends the default blueprint (``blueprint``), so a recording
 opens on the 3D engine view. The planner's recording reuses these functions.
 """

@@ -50,10 +50,11 @@ then the shorter wins, so a route that broke only the bend rule comes out valid 
 shape is. ``budget_ms`` bounds the search (shortening, then dropping); the gate comes on top:
 one exact check when the end result is valid, at most ``_LATE_CHECKS`` plus the start's after
 the budget when it is not. Each shape's own rules (ports, bend radius, port straights:
-`validity.check_shape`, a few ms, which the judgement then reuses) are checked before its judgement, and a shape that breaks
-one is turned down unjudged; the failure a gate returns is judged in full. In a failed quick plan
-on the default engine 70 of 96 judgements had broken the bend rule alone (new-1 of the service
-benchmark: 1.8-2.0 s -> 1.35-1.7 s a plan).
+`validity.check_shape`, a few ms, which the judgement then reuses) are checked before its
+judgement, and a shape that breaks one is turned down unjudged; the failure a gate returns is
+judged in full. In a failed quick plan on the default engine 70 of 96 judgements had broken the
+bend rule alone (new-1 of the service benchmark, alternated: 1.79-1.98 -> 1.35-1.70 s a plan, and
+1.43-1.49 -> 1.35-1.52 s in a second comparison).
 """
 from __future__ import annotations
 

@@ -91,8 +91,9 @@ def run_planner(planner: Planner, task, environment, *, scenario: str | None = N
                 cancel_checker: CancelChecker = lambda: False,
                 progress: Progress | None = None, budget_s: float | None = None) -> Route:
     """Check the ports, run the planner, and return a Route: RoutingErrors become success false,
-    their code, message and violations (an occupied port's name the pipes in its way); a cancel requested while the method ran fails the route as CANCELLED
-    even when the method returned one (a cancelled goal never yields a success).
+    their code, message and violations (an occupied port's name what is in its way); a cancel
+    requested while the method ran fails the route as CANCELLED even when the method returned one
+    (a cancelled goal never yields a success).
 
     budget_s: a wall-clock deadline for any method (on top of a method's own `budget_s` option):
     the method sees it as a cancel, and its route fails as TIMED_OUT (a valid route it still
