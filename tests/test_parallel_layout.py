@@ -184,6 +184,33 @@ def test_pipes_moved_in_one_burst_are_registered_against_where_the_others_end_up
     assert not clash.accepted and clash.reason == EnvironmentEvent.PIPE_CLASH and "pipe:a" in clash.clashing_ids
 
 
+def test_an_update_that_closes_its_batch_is_applied_at_once():
+    """A planner's burst ends with `closes_batch`: the env_server applies it when that update
+    arrives, as one batch (the first update moves pipe a onto pipe b, which the second moves away),
+    instead of waiting until none has arrived for coalesce_s (here 60 s, so an open batch waits at
+    least a minute); an update that does not close its batch still waits for it."""
+    line = np.column_stack([np.full(11, 390.0), np.zeros(11), np.linspace(160.0, 260.0, 11)])
+    update = lambda op, key, y, closes=False: ObstacleUpdate(
+        operation=op, obstacle=pipe_to_msg(key, line + np.array([0.0, y, 0.0]), 19.0), closes_batch=closes)
+    with ros_node("user") as (node, executor):
+        graph = Graph(node, executor)
+        states, _ = listening(node)
+        with process(node_command("env_server", scene=SCENE, coalesce_s=60.0)) as env_server:
+            answer = lambda key, n: [e for e in graph.events if list(e.changed_ids) == [key]][n - 1:n]
+            assert graph.wait(lambda: states, 30.0, env_server)
+            graph.updates.publish(update(ObstacleUpdate.ADD, "pipe:a", 0.0))
+            graph.updates.publish(update(ObstacleUpdate.ADD, "pipe:b", 40.0, closes=True))
+            assert graph.wait(lambda: answer("pipe:a", 1) and answer("pipe:b", 1), 20.0, env_server)
+            graph.updates.publish(update(ObstacleUpdate.MODIFY, "pipe:a", 40.0))  # onto b, which moves next
+            graph.updates.publish(update(ObstacleUpdate.MODIFY, "pipe:b", 80.0, closes=True))
+            assert graph.wait(lambda: answer("pipe:a", 2) and answer("pipe:b", 2), 20.0, env_server)
+            graph.updates.publish(update(ObstacleUpdate.MODIFY, "pipe:a", 120.0))  # leaves its batch open
+            assert not graph.wait(lambda: answer("pipe:a", 3), 3.0, env_server)
+    assert all(answer(key, n)[0].accepted for key in ("pipe:a", "pipe:b") for n in (1, 2))
+    assert answer("pipe:b", 2)[0].version < answer("pipe:a", 2)[0].version  # one batch: a went in after b moved
+    assert [s.version for s in states][-1] == 4
+
+
 def test_the_tasks_of_a_planner_that_leaves_go_to_the_other(tmp_path):
     """A planner killed mid-layout: the env_server returns its tasks to the queue once it has been
     gone planner_timeout_s, and the planner left routes them; the layout ends complete and valid."""

@@ -1,7 +1,8 @@
 """env_server: owns the engine scene, keeps the potential tables current, publishes every change.
 
 A thin rclpy adapter over ``EngineEnvironment``. Obstacle updates are queued as they arrive and
-applied in one batch once none has arrived for `coalesce_s`, so a burst is coalesced: tables and
+applied in one batch once none has arrived for `coalesce_s`, or at once when an update closes it
+(`ObstacleUpdate.closes_batch`, a planner's last of a burst), so a burst is coalesced: tables and
 the obstacle set are published once per batch, always for a fully applied state. Every update,
 accepted or not, gets an EnvironmentEvent; a rejected one leaves the environment exactly as it was.
 The state carries the scene name, the table cell size and the tasks whose port straights it
@@ -174,15 +175,21 @@ class EnvServer(Node):
         if not self.pending:
             self.pending_since = self.last_arrival
         self.pending.append(update)
+        if update.closes_batch:
+            # the sender's burst is complete: waiting out coalesce_s and the timer's next tick cost
+            # each registered pipe 21-38 ms, on the critical path of a goal and of a layout's next task
+            self.apply_pending(closed=True)
 
-    def apply_pending(self) -> None:
+    def apply_pending(self, closed: bool = False) -> None:
         """Apply every queued update in arrival order, a pipe that clashes after the rest of the
         batch (`_apply_batch`), journal the accepted ones durably, then answer each with an event
-        and publish the final state once."""
+        and publish the final state once. closed: the last update closed the batch; else it waits
+        until none has arrived for coalesce_s."""
         if not self.pending:
             return
         now = time.monotonic()
-        if now - self.last_arrival < self.coalesce_s and now - self.pending_since < COALESCE_MAX * self.coalesce_s:
+        if not closed and now - self.last_arrival < self.coalesce_s \
+                and now - self.pending_since < COALESCE_MAX * self.coalesce_s:
             return  # a burst still arriving: a planner's moved pipes must land in one batch (`_apply_batch`)
         answers = self._apply_batch([self.pending.popleft() for _ in range(len(self.pending))])
         changed = [answer.obstacle_id for answer in answers if answer.accepted]

@@ -467,7 +467,8 @@ class PlannerNode(Node):
         self.get_logger().error(self.refusal)
 
     def _push_pipes(self) -> list[str]:
-        """Send the env_server every pipe the mirror holds differently, and wait until it holds them:
+        """Send the env_server every pipe the mirror holds differently, as one batch (the last update
+        closes it), and wait until it holds them:
         their acceptances, when they are its only changes since the mirror's version (`_confirmed`),
         else its state that holds them (applied), so the next plan runs on what it holds. Returns
         the tasks whose pipe it refused (a clash with a pipe registered meanwhile, or a task another
@@ -482,7 +483,8 @@ class PlannerNode(Node):
                 self.acceptances.pop(update.pipe_id, None)
         burst = [messages.pipe_update(update.operation, update.pipe_id, update.centerline, update.diameter,
                                       self.frame_id, source=self.name) for update in updates]
-        for msg in burst:  # back to back, so that the env_server takes them as one batch
+        burst[-1].closes_batch = True  # one batch, applied as soon as the last arrives
+        for msg in burst:  # back to back and in order (one reliable writer)
             self.updates_pub.publish(msg)
         if not self.synced_once:
             return []  # no env_server (yet): the mirror alone holds them
