@@ -86,6 +86,7 @@ class Answer:
     message: str = ""
     reason: int = EnvironmentEvent.NONE
     clashing_ids: list[str] = field(default_factory=list)
+    update: ObstacleUpdate | None = None  # the update answered (its source and stamp go into the event)
 
 
 class EnvServer(Node):
@@ -198,7 +199,8 @@ class EnvServer(Node):
         for answer in answers:
             event = EnvironmentEvent(version=answer.version, changed_ids=[messages.shown_id(answer.obstacle_id)],
                                      accepted=answer.accepted, message=answer.message, reason=answer.reason,
-                                     clashing_ids=answer.clashing_ids)
+                                     clashing_ids=answer.clashing_ids, source=answer.update.source,
+                                     update_stamp=answer.update.header.stamp)
             event.header.frame_id, event.header.stamp = self.frame_id, self.get_clock().now().to_msg()
             self.event_pub.publish(event)
         if changed:
@@ -224,7 +226,7 @@ class EnvServer(Node):
                 if answer is None:
                     deferred.append(update)
                 else:
-                    answer.version = self.environment.version
+                    answer.version, answer.update = self.environment.version, update
                     answers.append(answer)
             if not deferred or len(deferred) == len(waiting):
                 break
@@ -232,7 +234,7 @@ class EnvServer(Node):
         together = self._clean_together(deferred)
         for update in deferred:  # nothing more of the batch got in alone: together, or refused as they stand
             answer = self._apply(update, clash="checked" if together else "refuse")
-            answer.version = self.environment.version
+            answer.version, answer.update = self.environment.version, update
             answers.append(answer)
         return answers
 

@@ -17,3 +17,8 @@ uint8 NOT_OWNER=3
 uint8 reason
 # PIPE_CLASH: the registered pipes the refused one comes too close to.
 string[] clashing_ids
+# The update this event answers, by its source and header.stamp (ObstacleUpdate): a planner pairs an
+# accepted pipe update it heard (its own or another planner's) with its version here and applies it
+# to its mirror before the state that holds it arrives. Empty and zero for a scenario's event.
+string source
+builtin_interfaces/Time update_stamp

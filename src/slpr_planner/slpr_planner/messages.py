@@ -24,6 +24,11 @@ POTENTIAL_RTOL = 1e-5
 POTENTIAL_ATOL = 1e-6
 
 
+def stamp_ns(stamp) -> int:
+    """A builtin_interfaces/Time in nanoseconds."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
 def _xyz_mm(v) -> list[float]:
     return [v.x * MM_PER_M, v.y * MM_PER_M, v.z * MM_PER_M]
 

@@ -3,9 +3,10 @@
 The env_server owns the environment; the planner holds a copy of the state it last published
 (obstacles and registered pipes, tables built with the env_server's settings) and changes it only
 by applying those states (`sync`, through `changes.apply_change`, the one add/modify/remove
-dispatch) or by placing its own routed pipes ahead of the env_server (`hold_pipe`), which it then
-sends as updates (`pipe_updates`) and waits for. So the mirror is never more than one confirmed
-update ahead of what the env_server published.
+dispatch), by applying the pipe updates the env_server answered it accepted, version by version,
+before their state comes (`advance`), or by placing its own routed pipes ahead of the env_server
+(`hold_pipe`), which it then sends as updates (`pipe_updates`) and waits for. So the mirror is
+never more than its own sent updates ahead of what the env_server holds.
 """
 
 from __future__ import annotations
@@ -183,16 +184,30 @@ class EnvironmentMirror:
                     del self.server_pipes[key]
         return updates
 
-    def confirm(self, updates: list[PipeUpdate], version: int) -> None:
-        """The env_server accepted `updates` and nothing else since this mirror's version, ending at
-        `version` (their EnvironmentEvents say so before its state comes): the mirror, which holds
-        them already, is that state. The state, when it comes, changes nothing."""
-        for update in updates:
-            if update.operation == "REMOVE":
-                self.confirmed.pop(update.pipe_id, None)
+    def advance(self, version: int, change: Change, *, own: bool) -> EnvironmentChange:
+        """The env_server accepted the pipe `change` as `version`, the one after this mirror's (its
+        answer and the update say so before its state comes): make the mirror that state. Another
+        planner's pipe is applied here as the env_server applied it; this planner's own the mirror
+        holds already. The state, when it comes, changes nothing."""
+        if version != self.version + 1:
+            raise ValueError(f"version {version} does not follow the mirror's {self.version}")
+        env, result = self.environment, EnvironmentChange(version=version)
+        held = env.pipe(change.id) if change.id in env.pipe_ids() else None
+        if not own and not (held is None and change.pipe is None):
+            if held is None:
+                apply_change(env, Change("ADD", change.id, pipe=change.pipe))
+            elif change.pipe is None or not _same_pipe(held, *change.pipe):
+                result.previous_pipes[change.id] = (held.centerline, held.diameter)
+                apply_change(env, Change("REMOVE" if change.pipe is None else "MODIFY", change.id, pipe=change.pipe))
+            if result.previous_pipes or held is None:
+                result.changed_ids.append(change.id)
+        for pipes in [self.confirmed] if own else [self.confirmed, self.server_pipes]:
+            if change.pipe is None:
+                pipes.pop(change.id, None)
             else:
-                self.confirmed[update.pipe_id] = update.centerline
+                pipes[change.id] = change.pipe[0]
         self.version = version
+        return result
 
     def adopt_pipe(self, task_id: str) -> None:
         """task_id's pipe, registered by another planner, is this planner's from now on: count the

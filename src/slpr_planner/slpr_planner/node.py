@@ -7,15 +7,18 @@ planner gets the current one at once); when several arrive while the worker is b
 newest is applied. The env_server owns the environment: the mirror is built with the table
 settings its state carries, every table is compared with the one it published (a mismatch
 refuses planning), and each pipe the planner routes is sent to it as an ObstacleUpdate and
-waited for before the next pipe is planned: its acceptance (EnvironmentEvent) confirms it when the
-env_server changed nothing else meanwhile, else the state that holds it does.
+waited for before the next pipe is planned: its acceptance (EnvironmentEvent) confirms it once the
+mirror has followed the env_server up to it through the accepted updates it heard (its own and the
+other planners' pipes, `answers`: each event names the update it answers), else the state that
+holds it does.
 
 Several planners route one layout (`layout_queue`): each claims the start tasks one at a time from
 the env_server's layout queue (`/slpr/claim_task`) and routes them on its mirror of every planner's
 pipes (layout.route_claimed; a rip-up takes over the blocking pipes' tasks through the queue). The
 env_server registers each pipe atomically and refuses one that clashes with a pipe registered
 meanwhile (EnvironmentEvent.PIPE_CLASH): the planner then syncs to the state that holds the
-newcomer and routes the task again. A task another planner took over (`/slpr/layout_queue`) is
+newcomer and routes the task again. The other planners' pipes enter the mirror as soon as their
+acceptance and their update have been heard (`_catch_up`), before the state that holds them. A task another planner took over (`/slpr/layout_queue`) is
 dropped: never re-checked, registered or published again by this planner.
 
 Goals are checked on arrival (`goals.checked_goal`): one out of bounds is accepted and aborted at
@@ -46,12 +49,14 @@ from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.time import Time
 from slpr_msgs.action import RoutePipe
 from slpr_msgs.msg import EnvironmentEvent, LayoutQueue, ObstacleSet, ObstacleUpdate, PipeRoute, PotentialTable
 from slpr_msgs.srv import ClaimTask
 from visualization_msgs.msg import MarkerArray
 
 from slpr_env_server.environment import EngineEnvironment
+from slpr_env_server.messages import change_from_msg
 from slpr_env_server.errors import SceneError
 from slpr_env_server.node_main import run_node
 from slpr_env_server.node import (DEFAULT_SCENE, SERVICE_CLAIM, TOPIC_EVENTS, TOPIC_LAYOUT_QUEUE, TOPIC_OBSTACLES,
@@ -59,6 +64,7 @@ from slpr_env_server.node import (DEFAULT_SCENE, SERVICE_CLAIM, TOPIC_EVENTS, TO
 from slpr_env_server.pipes import pipe_id, task_of_pipe
 from slpr_env_server.scene import load_scene
 from slpr_planner import messages
+from slpr_planner.answers import UpdateAnswers
 from slpr_planner.error_codes import ErrorCode, PlannerConfigError
 from slpr_planner.goals import RouteGoal, checked_goal
 from slpr_planner.layout import LayoutError, LayoutProgress, routing_order
@@ -178,13 +184,16 @@ class PlannerNode(Node):
         self.name = self.get_fully_qualified_name()  # this planner in the layout queue and in its pipe updates
         self.refusals: dict[str, EnvironmentEvent] = {}  # pipe id -> the env_server's refusal of its last update
         self.acceptances: dict[str, EnvironmentEvent] = {}  # pipe id -> its acceptance (since it was last sent)
-        self.confirmed_stamp = 0  # ns: the env_server's stamp on the acceptances the mirror last confirmed
+        self.confirmed_stamp = 0  # ns: the env_server's stamp on the last answer the mirror followed (`_catch_up`)
+        self.answers = UpdateAnswers()  # the pipe updates heard, paired with the env_server's answers
+        self.sent_stamp = 0  # ns: the stamp of this planner's last update (each a new one: answers name it)
         self.holders: dict[str, str] = {}  # task id -> the planner the layout queue gives it to
         self.queue_heard = False  # whether the latched layout queue has arrived (it may hold no task)
         group = ReentrantCallbackGroup()
         self.create_subscription(ObstacleSet, TOPIC_OBSTACLES, self._on_state, latched(1), callback_group=group)
         self.create_subscription(PotentialTable, TOPIC_TABLE, self._on_table, latched(10), callback_group=group)
         self.create_subscription(EnvironmentEvent, TOPIC_EVENTS, self._on_event, 1000, callback_group=group)
+        self.create_subscription(ObstacleUpdate, TOPIC_UPDATES, self._on_update, 100, callback_group=group)
         self.create_subscription(LayoutQueue, TOPIC_LAYOUT_QUEUE, self._on_queue, latched(1), callback_group=group)
         self.claims = self.create_client(ClaimTask, SERVICE_CLAIM, callback_group=group)
         if serve_goals:
@@ -243,11 +252,18 @@ class PlannerNode(Node):
 
     def _on_event(self, msg: EnvironmentEvent) -> None:
         with self.state_lock:
+            self.answers.answered(msg)
             for key in msg.changed_ids:
                 if msg.accepted:
                     self.acceptances[key] = msg
                 elif msg.reason in REFUSALS:
                     self.refusals[key] = msg
+
+    def _on_update(self, msg: ObstacleUpdate) -> None:
+        """Another planner's update, heard as the env_server hears it (this planner's own are kept as sent)."""
+        if msg.source != self.name:
+            with self.state_lock:
+                self.answers.heard(msg)
 
     def _on_queue(self, msg: LayoutQueue) -> None:
         with self.state_lock:
@@ -407,14 +423,19 @@ class PlannerNode(Node):
 
     # ----- the environment state ----------------------------------------------------------
     def _apply_state(self) -> None:
-        """Make the mirror the newest state (with the env_server's table settings), check its tables,
-        and keep what changed for the next re-check."""
+        """Make the mirror the newest state, then follow the env_server past it (`_catch_up`)."""
+        self._apply_published_state()
+        self._catch_up()
+
+    def _apply_published_state(self) -> None:
+        """Make the mirror the newest published state (with the env_server's table settings), check
+        its tables, and keep what changed for the next re-check."""
         with self.state_lock:
             state, self.latest_state = self.latest_state, None
         if state is None:
             return  # an older queued sync already applied the newest state
-        if state.version < self.service.version and _ns(state.header.stamp) < self.confirmed_stamp:
-            return  # published before the acceptances the mirror already holds (`_confirmed`)
+        if state.version < self.service.version and messages.stamp_ns(state.header.stamp) < self.confirmed_stamp:
+            return  # published before the answers the mirror followed already (`_catch_up`)
         if state.scene and state.scene != self.scene.name:
             self._refuse(f"the env_server publishes scene {state.scene!r}, this planner loaded {self.scene.name!r}")
             return
@@ -425,6 +446,8 @@ class PlannerNode(Node):
         change = self.service.sync(messages.obstacles_from_msg(state), int(state.version),
                                    messages.pipes_from_msg(state), list(state.reserved_tasks))
         self.synced_once = True
+        with self.state_lock:
+            self.answers.forget(int(state.version))
         self.get_logger().info(f"environment version {state.version}: changed {change.changed_ids or 'nothing'}")
         if self.recording is not None:
             from slpr_env_server import recording
@@ -435,8 +458,36 @@ class PlannerNode(Node):
         self._check_tables(int(state.version))
         if self.tuner is not None:
             self.tuner.on_change(self.service.environment, self.service.version)  # a fine-tune when stale
-        if change:  # a state that changed nothing here (the echo of this planner's own pipe) asks for no re-check
+        self._note(change)
+
+    def _note(self, change: EnvironmentChange) -> None:
+        """Keep a change for the next re-check; one that changed nothing here (the echo of this
+        planner's own pipe) asks for none."""
+        if change:
             self.pending = change if self.pending is None else self.pending.merge(change)
+
+    def _catch_up(self) -> None:
+        """Follow the env_server version by version through the pipe updates it answered it accepted
+        (`answers`), before the states that hold them come: another planner's pipe is applied to the
+        mirror, this planner's own counted as the env_server's. Stops at a version whose change no
+        heard update tells (a user's obstacle): its state brings it."""
+        while True:
+            with self.state_lock:
+                accepted = self.answers.accepted(self.service.version + 1)
+            if accepted is None:
+                return
+            try:
+                change = change_from_msg(accepted.update)
+            except SceneError:
+                return
+            if change.obstacle is not None:
+                return  # planners send pipes only
+            own = accepted.update.source == self.name
+            self._note(self.service.advance(accepted.version, change, own=own))
+            self.confirmed_stamp = max(self.confirmed_stamp, accepted.answered_ns)
+            if not own:
+                self.get_logger().info(f"environment version {accepted.version}: {change.operation} {change.id} "
+                                       f"from {accepted.update.source} (ahead of its state)")
 
     def _check_tables(self, version: int) -> None:
         """Compare each table of the mirror with the one the env_server published for this version."""
@@ -469,8 +520,9 @@ class PlannerNode(Node):
     def _push_pipes(self) -> list[str]:
         """Send the env_server every pipe the mirror holds differently, as one batch (the last update
         closes it), and wait until it holds them:
-        their acceptances, when they are its only changes since the mirror's version (`_confirmed`),
-        else its state that holds them (applied), so the next plan runs on what it holds. Returns
+        their acceptances, once the mirror has followed the env_server to them through the updates
+        it answered (`_catch_up`), else its state that holds them (applied), so the next plan runs
+        on what it holds. Returns
         the tasks whose pipe it refused (a clash with a pipe registered meanwhile, or a task another
         planner holds), once the mirror holds the state it refused them on."""
         updates = self.service.pipe_updates()
@@ -484,7 +536,12 @@ class PlannerNode(Node):
         burst = [messages.pipe_update(update.operation, update.pipe_id, update.centerline, update.diameter,
                                       self.frame_id, source=self.name) for update in updates]
         burst[-1].closes_batch = True  # one batch, applied as soon as the last arrives
+        now = self.get_clock().now().nanoseconds
         for msg in burst:  # back to back and in order (one reliable writer)
+            self.sent_stamp = max(now, self.sent_stamp + 1)
+            msg.header.stamp = Time(nanoseconds=self.sent_stamp).to_msg()
+            with self.state_lock:
+                self.answers.heard(msg)
             self.updates_pub.publish(msg)
         if not self.synced_once:
             return []  # no env_server (yet): the mirror alone holds them
@@ -494,8 +551,10 @@ class PlannerNode(Node):
                 state = self.latest_state
                 refused = {u.pipe_id: self.refusals[u.pipe_id] for u in updates if u.pipe_id in self.refusals}
                 acceptances = [self.acceptances[u.pipe_id] for u in updates if u.pipe_id in self.acceptances]
-            if not refused and self._confirmed(updates, acceptances):
-                return []
+            if not refused and len(acceptances) == len(updates):
+                self._catch_up()  # the mirror holds them, and any other planner's pipes that came before
+                if self.service.version >= max(int(event.version) for event in acceptances):
+                    return []
             accepted = [u for u in updates if u.pipe_id not in refused]
             needed = max((int(event.version) for event in refused.values()), default=0)
             if state is not None and (id(state), len(refused)) != seen and state.version >= needed:
@@ -517,19 +576,6 @@ class PlannerNode(Node):
         self.get_logger().error(f"the env_server did not confirm {[u.pipe_id for u in updates]} within "
                                 f"{CONFIRM_WAIT_S:.0f} s")
         return []
-
-    def _confirmed(self, updates: list, acceptances: list[EnvironmentEvent]) -> bool:
-        """Whether the env_server accepted every update and made no other change since the mirror's
-        version (their versions follow it one by one): the mirror, which holds them, is then its
-        state, and the next plan need not wait for that state to arrive (100-250 ms a pipe, measured
-        on the default engine). The state, when it comes, is applied and its tables checked as any."""
-        version = self.service.version
-        if len(acceptances) < len(updates) or sorted(int(e.version) for e in acceptances) != list(
-                range(version + 1, version + len(updates) + 1)):
-            return False
-        self.service.confirm(updates, version + len(updates))
-        self.confirmed_stamp = max(_ns(e.header.stamp) for e in acceptances)
-        return True
 
     # ----- the layout queue ---------------------------------------------------------------
     def _claim(self, order: list[str], take: list[str] = ()) -> ClaimTask.Response | None:
@@ -659,11 +705,19 @@ class PlannerNode(Node):
         ran without a new state (a round that moved pipes is checked again on the state holding them)."""
         if self.pending is None:
             return
-        for _ in range(MAX_REACTIONS):
+        for reaction in range(MAX_REACTIONS):
             change, self.pending = self.pending, None
             if change is None or self.refusal:
                 break
-            decisions = self.service.decide(change)
+            # the last round is judged to the end whatever arrives; before it, a state that changes
+            # the mirror stops the judgement, which starts again on it (the first of two planners to
+            # finish a layout judged and published its routes twice: on its last state, then on the
+            # one holding the other's last pipe, 0.25 s of the layout's end)
+            last = reaction == MAX_REACTIONS - 1
+            decisions = self.service.decide(change, interrupt=None if last else self._state_changed)
+            if decisions is None:
+                self.pending = change.merge(self.pending) if self.pending is not None else change
+                continue
             for decision in decisions.values():
                 self.get_logger().info(f"{decision.task_id}: {decision.action} ({decision.reason})")
             try:
@@ -683,6 +737,14 @@ class PlannerNode(Node):
         self.publish(*[self.service.results[t] for t in self.service.layout_order() if t in self.service.results])
         if self.service.deferred:
             self.jobs.put("shorter")  # after the goals waiting now
+
+    def _state_changed(self) -> bool:
+        """Whether a newer state has arrived that changes the mirror (it is applied now)."""
+        with self.state_lock:
+            waiting = self.latest_state is not None
+        if waiting:
+            self._apply_state()
+        return self.pending is not None
 
     def _goal_waiting(self) -> bool:
         """Whether a goal waits in the job queue (optional re-plans then go after it)."""
@@ -746,11 +808,6 @@ class PlannerNode(Node):
         self.markers_due = False
         stamp = self.get_clock().now().to_msg()
         self.markers_pub.publish(messages.markers_msg(list(self.service.routes.values()), self.frame_id, stamp))
-
-
-def _ns(stamp) -> int:
-    """A builtin_interfaces/Time in nanoseconds."""
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
 def main(args: list[str] | None = None) -> None:

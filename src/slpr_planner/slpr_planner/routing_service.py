@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from slpr_env_server.changes import Change
 from slpr_env_server.environment import EngineEnvironment
 from slpr_env_server.pipes import pipe_id
 from slpr_env_server.scene import TaskSpec
@@ -399,9 +400,9 @@ class RoutingService:
             self._remember(self.tasks[task_id], result.routes[task_id], keep_valid=False)
         return result
 
-    def confirm(self, updates: list[PipeUpdate], version: int) -> None:
-        """The env_server accepted updates as the only changes up to version (EnvironmentMirror.confirm)."""
-        self.mirror.confirm(updates, version)
+    def advance(self, version: int, change: Change, *, own: bool) -> EnvironmentChange:
+        """The env_server accepted the pipe change as the next version (EnvironmentMirror.advance)."""
+        return self.mirror.advance(version, change, own=own)
 
     def release(self, task_id: str) -> None:
         """Forget a task another planner took over: its route, its outcome, its pipe (never sent again)."""
@@ -493,11 +494,16 @@ class RoutingService:
         judged.extras = route.extras
         return judged
 
-    def decide(self, change: EnvironmentChange) -> dict[str, RerouteDecision]:
+    def decide(self, change: EnvironmentChange, interrupt: Callable[[], bool] | None = None
+               ) -> dict[str, RerouteDecision] | None:
         """For each known task, in routing order: keep its route, or plan it again, and why
-        (reroute_policy). A still-valid route takes the figures of the new environment."""
+        (reroute_policy). A still-valid route takes the figures of the new environment. None when
+        `interrupt` says, before a task is judged, that the environment changed meanwhile: the
+        judgement would be of an environment that no longer is."""
         decisions = {}
         for task_id in self.layout_order():
+            if interrupt is not None and interrupt():
+                return None
             route, task = self.routes.get(task_id), self.tasks[task_id]
             rejudged = None if route is None else self._judge(task, route)
             decision = self.policy.decide(task_id, route, rejudged, change, task.diameter)
