@@ -709,10 +709,10 @@ class PlannerNode(Node):
             change, self.pending = self.pending, None
             if change is None or self.refusal:
                 break
-            # the last round is judged to the end whatever arrives; before it, a state that changes
-            # the mirror stops the judgement, which starts again on it (the first of two planners to
-            # finish a layout judged and published its routes twice: on its last state, then on the
-            # one holding the other's last pipe, 0.25 s of the layout's end)
+            # the last round is judged to the end whatever arrives; before it, a change of the mirror
+            # stops the judgement, which starts again on it (the first of two planners to finish a
+            # layout judged and published its routes twice: on its last state, then on the one
+            # holding the other's last pipe, 0.25 s of the layout's end)
             last = reaction == MAX_REACTIONS - 1
             decisions = self.service.decide(change, interrupt=None if last else self._state_changed)
             if decisions is None:
@@ -739,11 +739,9 @@ class PlannerNode(Node):
             self.jobs.put("shorter")  # after the goals waiting now
 
     def _state_changed(self) -> bool:
-        """Whether a newer state has arrived that changes the mirror (it is applied now)."""
-        with self.state_lock:
-            waiting = self.latest_state is not None
-        if waiting:
-            self._apply_state()
+        """Whether the env_server's environment changed here since the judgement began: a newer
+        state, or another planner's accepted pipe heard before its state (either is applied now)."""
+        self._apply_state()
         return self.pending is not None
 
     def _goal_waiting(self) -> bool:
