@@ -113,7 +113,8 @@ def test_an_accepted_pipe_is_confirmed_by_its_event_and_an_older_state_does_not_
 
 def test_another_planners_accepted_pipe_is_in_the_mirror_before_its_state(tmp_path):
     """Another planner's pipe accepted as version 6, this planner's as 7, and no state after 5: the
-    goal's route is judged with the other pipe in the mirror and confirmed at once as version 7."""
+    idle planner's mirror takes the other pipe at once, the goal's route is judged with it and
+    confirmed at once as version 7."""
     with env_server_side() as (server, graph, executor):
         task, other = server.scene.tasks[0], server.scene.tasks[1]
         with process(planner_command(tmp_path, method="bent")) as planner:
@@ -122,7 +123,8 @@ def test_another_planners_accepted_pipe_is_in_the_mirror_before_its_state(tmp_pa
             registration = server.other_planners_pipe(other)
             server.updates.publish(registration)
             server.accept(registration, 6)
-            spin_until(executor, lambda: False, 1.0)  # heard by the planner before the goal
+            followed = f"environment version 6: ADD {pipe_id(other.id)} from {OTHER} (ahead of its state)"
+            assert graph.wait(lambda: followed in planner.output(), 30.0, planner)  # at once, idle as it is
             handle = graph.send_goal_handle(RoutePipe.Goal(task=task_to_msg(task), method="bent"), [])
             result = handle.get_result_async()
             assert graph.wait(lambda: server.received, 60.0, planner), "the planner sent no pipe"
@@ -134,7 +136,7 @@ def test_another_planners_accepted_pipe_is_in_the_mirror_before_its_state(tmp_pa
             assert route.success and route.environment_version == 7, (route.message, route.environment_version)
             assert route.closest_pipe == other.id, route.closest_pipe  # judged with the other planner's pipe
             assert waited < 0.5 * CONFIRM_WAIT_S, waited
-            assert f"environment version 6: ADD {pipe_id(other.id)} from {OTHER}" in planner.output()
+            assert "environment version 6: changed" not in planner.output()  # no state of 6 was ever sent
 
 
 def test_answers_pair_updates_with_their_events_and_the_mirror_follows_them():

@@ -258,6 +258,8 @@ class PlannerNode(Node):
                     self.acceptances[key] = msg
                 elif msg.reason in REFUSALS:
                     self.refusals[key] = msg
+        if msg.accepted and msg.source and msg.source != self.name:
+            self.jobs.put("sync")  # the mirror can follow another planner's pipe before its state (`_catch_up`)
 
     def _on_update(self, msg: ObstacleUpdate) -> None:
         """Another planner's update, heard as the env_server hears it (this planner's own are kept as sent)."""
@@ -382,6 +384,7 @@ class PlannerNode(Node):
 
     def _route(self, job: RouteJob) -> None:
         self._await_first_state()
+        self._apply_state()  # the goal is planned on the newest environment known here
         goal = job.goal
         if self.refusal:
             job.result = self._failed(goal, f"refused: {self.refusal}", ErrorCode.ENVIRONMENT_NOT_READY)
@@ -470,8 +473,9 @@ class PlannerNode(Node):
         """Follow the env_server version by version through the pipe updates it answered it accepted
         (`answers`), before the states that hold them come: another planner's pipe is applied to the
         mirror, this planner's own counted as the env_server's. Stops at a version whose change no
-        heard update tells (a user's obstacle): its state brings it."""
-        while True:
+        heard update tells (a user's obstacle): its state brings it. Never before the first state,
+        which makes the mirror the env_server's."""
+        while self.synced_once:
             with self.state_lock:
                 accepted = self.answers.accepted(self.service.version + 1)
             if accepted is None:
