@@ -71,4 +71,8 @@ for entry in slpr_env_server:env_server slpr_planner:planner; do
   cp src/$pkg/package.xml "$VENV/share/$pkg/package.xml"
   ln -sf "$VENV/bin/$exe" "$VENV/lib/$pkg/$exe"
 done
+# Bytecode for the sources, which an editable install leaves uncompiled: where PYTHONDONTWRITEBYTECODE
+# is set (as here, and in many containers) every node process compiled them again at its start
+# (0.1-0.15 s of CPU each; a stale file after an edit is simply not used).
+"$PY" -m compileall -q src >/dev/null
 say "ready: $VENV/bin/slpr, env_server and planner are on .venv/bin"

@@ -551,14 +551,16 @@ class PlannerNode(Node):
             return []  # no env_server (yet): the mirror alone holds them
         deadline, seen = time.monotonic() + CONFIRM_WAIT_S, None
         while time.monotonic() < deadline and rclpy.ok(context=self.context):
+            # the other planners' pipes accepted before the burst enter the mirror while it waits for
+            # the burst's answers (their table updates took 30-110 ms a pipe after them, measured)
+            self._catch_up()
             with self.state_lock:
                 state = self.latest_state
                 refused = {u.pipe_id: self.refusals[u.pipe_id] for u in updates if u.pipe_id in self.refusals}
                 acceptances = [self.acceptances[u.pipe_id] for u in updates if u.pipe_id in self.acceptances]
-            if not refused and len(acceptances) == len(updates):
-                self._catch_up()  # the mirror holds them, and any other planner's pipes that came before
-                if self.service.version >= max(int(event.version) for event in acceptances):
-                    return []
+            if not refused and len(acceptances) == len(updates) \
+                    and self.service.version >= max(int(event.version) for event in acceptances):
+                return []  # the mirror has followed the env_server to them
             accepted = [u for u in updates if u.pipe_id not in refused]
             needed = max((int(event.version) for event in refused.values()), default=0)
             if state is not None and (id(state), len(refused)) != seen and state.version >= needed:
