@@ -6,7 +6,7 @@ updates on the topic the env_server reads, so with both it knows each version's 
 state that holds it arrives, and its mirror can follow the env_server version by version
 (`EnvironmentMirror.advance`). In a two-planner layout of the default engine that state came
 100-180 ms after each registration (building, sending and reading the 120 kB obstacle set and
-1.8 MB of tables), and a planner whose own pipe came after the other's had to wait for it.
+1.2 MB of tables), and a planner whose own pipe came after the other's had to wait for it.
 
 Only a planner's updates are paired (a source and a stamp name one update); a version whose change
 no update tells (a user's obstacle, a scenario) is left to the state.
