@@ -18,8 +18,9 @@ pipes (layout.route_claimed; a rip-up takes over the blocking pipes' tasks throu
 env_server registers each pipe atomically and refuses one that clashes with a pipe registered
 meanwhile (EnvironmentEvent.PIPE_CLASH): the planner then syncs to the state that holds the
 newcomer and routes the task again. The other planners' pipes enter the mirror as soon as their
-acceptance and their update have been heard (`_catch_up`), before the state that holds them. A task another planner took over (`/slpr/layout_queue`) is
-dropped: never re-checked, registered or published again by this planner.
+acceptance and their update have been heard (`_catch_up`), before the state that holds them. A
+task another planner took over (`/slpr/layout_queue`) is dropped: never re-checked, registered or
+published again by this planner.
 
 Goals are checked on arrival (`goals.checked_goal`): one out of bounds is accepted and aborted at
 once with its code, never queued. Only a successful goal changes the latched topics. A goal goes
@@ -56,8 +57,8 @@ from slpr_msgs.srv import ClaimTask
 from visualization_msgs.msg import MarkerArray
 
 from slpr_env_server.environment import EngineEnvironment
-from slpr_env_server.messages import change_from_msg
 from slpr_env_server.errors import SceneError
+from slpr_env_server.messages import change_from_msg
 from slpr_env_server.node_main import run_node
 from slpr_env_server.node import (DEFAULT_SCENE, SERVICE_CLAIM, TOPIC_EVENTS, TOPIC_LAYOUT_QUEUE, TOPIC_OBSTACLES,
                                   TOPIC_TABLE, TOPIC_UPDATES)
@@ -526,9 +527,9 @@ class PlannerNode(Node):
         closes it), and wait until it holds them:
         their acceptances, once the mirror has followed the env_server to them through the updates
         it answered (`_catch_up`), else its state that holds them (applied), so the next plan runs
-        on what it holds. Returns
-        the tasks whose pipe it refused (a clash with a pipe registered meanwhile, or a task another
-        planner holds), once the mirror holds the state it refused them on."""
+        on what it holds. Returns the tasks whose pipe it refused (a clash with a pipe registered
+        meanwhile, or a task another planner holds), once the mirror holds the state it refused
+        them on."""
         updates = self.service.pipe_updates()
         if not updates:
             return []
