@@ -258,7 +258,8 @@ def test_hostile_goals_and_updates(tmp_path):
             slowest = max(slowest, time.monotonic() - sent)
             assert not result.route.success and result.error_code in codes, (what, result.error_code, result.error_msg)
         # the burst below is volatile: it reaches only a subscription discovered by then
-        assert graph.wait(lambda: graph.updates.get_subscription_count() >= 1, 30.0, env_server, planner)
+        # matched by the env_server and by the planner (which hears the other planners' pipes)
+        assert graph.wait(lambda: graph.updates.get_subscription_count() >= 2, 30.0, env_server, planner)
         for update in updates:
             graph.updates.publish(update)
         assert graph.wait(lambda: len(graph.events) >= len(updates), 30.0, env_server, planner), \
@@ -284,7 +285,9 @@ def test_method_settings_are_ros_parameters(tmp_path):
         out = bad.output()
     assert bad.returncode == 2 and "bent" in out, out
     paper = Path(__file__).resolve().parents[1] / "configs" / "slpr-paper.yaml"  # no early stop: runs to the budget
-    settings = {"bent.bend_radius": 200.0, "bent.min_bend_radius": 200.0, "slpr.config": paper, "goal_budget_s": 5.0}
+    # the budget leaves a loaded 2-core machine time for torch's import and the first PPO update
+    # (5 s ran out before it in one fresh-clone run: no feedback)
+    settings = {"bent.bend_radius": 200.0, "bent.min_bend_radius": 200.0, "slpr.config": paper, "goal_budget_s": 8.0}
     with process(node_command("env_server", scene=SMALL_SCENE)) as env_server, \
             process(planner_command(tmp_path, **settings)) as planner, ros_node("user") as (node, executor):
         graph = Graph(node, executor)
@@ -295,4 +298,4 @@ def test_method_settings_are_ros_parameters(tmp_path):
         assert env_server.poll() is None and planner.poll() is None
     assert result.error_code == RoutePipe.Result.NO_VALID_ROUTE, result.error_msg  # no 200 mm die fits there
     assert endless.error_code == RoutePipe.Result.TIMED_OUT and feedback, endless.error_msg  # goal_budget_s
-    assert took < 15.0 and feedback[-1].episode < 1_000_000
+    assert took < 18.0 and feedback[-1].episode < 1_000_000

@@ -474,7 +474,8 @@ def test_planner_fine_tunes_a_stale_engine_model_after_an_obstacle_update(tmp_pa
     command = planner_command(tmp_path, **{"slpr.engine_model": model, "engine_finetune_s": "4.0"})
     with process(command) as planner, ros_node("user") as (node, executor):
         graph = Graph(node, executor)
-        assert graph.wait(lambda: graph.updates.get_subscription_count() > 0, 30.0, env_server, planner)
+        # matched by the env_server and by the planner (which hears the other planners' pipes)
+        assert graph.wait(lambda: graph.updates.get_subscription_count() >= 2, 30.0, env_server, planner)
         for update in scenario_updates(scene, "moved-block"):
             graph.updates.publish(update)
         assert graph.wait(lambda: sum(e.accepted for e in graph.user_events()) == 2, 30.0, env_server, planner)
