@@ -20,7 +20,7 @@ from slpr_msgs.msg import EnvironmentEvent, ObstacleUpdate
 
 from slpr_planner.messages import stamp_ns
 
-KEEP_UPDATES = 1000  # unanswered updates kept (a planner that joins late hears answers to none of its past)
+KEEP_UPDATES = 1000  # unanswered updates kept; older ones are dropped (an answer this planner never heard)
 
 
 @dataclass(frozen=True)
