@@ -45,6 +45,9 @@ def test_a_goal_blocked_by_an_own_pipe_moves_it_and_every_route_stays_valid():
     assert moved is not axial and moved.success and moved.metrics.length > 740.5  # around it now
     assert [(s.task, s.stage) for s in steps if s.route is not None] == [
         ("short-stub", "probe"), ("axial", "re-route")]  # the probe's straight line is taken
+    # the goal's planning time is every plan it made, axial's re-route included, not the probe's alone
+    plans = [s.route.metrics.time_s for s in steps if s.route is not None]
+    assert route.metrics.time_s >= sum(plans) > max(plans)
     service.hold_pipe("short-stub")
     environment = service.environment
     assert sorted(environment.pipe_ids()) == [pipe_id("axial"), pipe_id("short-stub")]

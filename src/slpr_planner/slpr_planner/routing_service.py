@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Collection
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -236,7 +236,8 @@ class RoutingService:
         failed, then the move took 5 s.
 
         progress(message, fraction) as for every planner; training_progress(TrainingProgress)
-        after each training update (methods that take it: the action feedback).
+        after each training update (methods that take it: the action feedback). The route's
+        `metrics.time_s` is the goal's whole planning time (`_goal_timed`).
         """
         method = method or self.method
         goal_started = time.perf_counter()
@@ -251,6 +252,7 @@ class RoutingService:
             if early == "unroutable" and not cancel_checker():
                 route, _, _ = self._make_room(task, route, layout_progress, blocked=True)
             if route.success:
+                route = _goal_timed(route, goal_started)
                 self.methods[task.id] = method
                 self._remember(task, route, keep_valid=True)
                 return route
@@ -280,6 +282,7 @@ class RoutingService:
                 route = self._adopt_move(task, grown)
             else:
                 route, _, _ = self._make_room(task, route, layout_progress, blocked=early == "grown")
+        route = _goal_timed(route, goal_started)
         if route.success:
             self.methods[task.id] = method
             self._remember(task, route, keep_valid=True)
@@ -609,3 +612,13 @@ def _broken_against(route: Route, task_ids: Collection[str]) -> bool:
     an occupied port straight's among them)."""
     keys = {pipe_id(task_id) for task_id in task_ids}
     return not keys.isdisjoint(violation.detail for violation in route.violations)
+
+
+def _goal_timed(route: Route, started: float) -> Route:
+    """The goal's route with `metrics.time_s` its whole planning time since `started`: every plan the
+    goal made (the quick plan, probes, the pipes moved to make room, the slow chain), not only the
+    one that found the route. A goal whose quick plan failed and whose probe route was adopted used
+    to report the probe's 1.0 s for 4.2 s of planning (new-6 of the service benchmark)."""
+    if route.metrics is None:
+        return route
+    return replace(route, metrics=replace(route.metrics, time_s=time.perf_counter() - started))
