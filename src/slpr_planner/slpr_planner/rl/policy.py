@@ -5,11 +5,15 @@ polish and the exact check; only training (pretraining, a fine-tune, per-pipe tr
 torch. Torch takes about 1.1 s of CPU to import, which every planner process paid at start-up
 and every one-shot `slpr route --engine-model` before its first step. The actor (``ppo.Actor``:
 a tanh MLP for the mean, a state-independent log std) is therefore kept beside the checkpoint as
-``policy.npz`` and evaluated here; the arithmetic is the same as torch's, in float64.
+``policy.npz`` and evaluated here; the arithmetic is the same as torch's, in float32 as torch's is
+(the outputs agree with torch's to about 1e-6). float32 matters here: the mean of each rollout step
+of 256 episodes took 4.7 ms in float64, 11% of a plan's time, most of it in tanh (4.5x slower in
+float64); in float32 it takes 1.3 ms.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -33,13 +37,21 @@ class GaussianPolicy:
                    tuple(_array(state[f"mean.{i}.bias"]) for i in layers), _array(state["log_std"]))
 
     def mean(self, obs: np.ndarray) -> np.ndarray:
-        """(N, state) -> (N, action) mean actions."""
-        x = np.asarray(obs, dtype=np.float64)
-        for i, (weight, bias) in enumerate(zip(self.weights, self.biases)):
-            x = x @ weight.T + bias
-            if i < len(self.weights) - 1:
-                x = np.tanh(x)
-        return x
+        """(N, state) -> (N, action) mean actions (float64; computed in float32)."""
+        x = np.asarray(obs, dtype=np.float32)
+        last = len(self._layers) - 1
+        for i, (weight, bias) in enumerate(self._layers):
+            x = x @ weight
+            x += bias
+            if i < last:
+                np.tanh(x, out=x)
+        return x.astype(np.float64)
+
+    @cached_property
+    def _layers(self) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
+        """Each layer's (in, out) weight and its bias in float32, contiguous for the products."""
+        return tuple((np.ascontiguousarray(w.T, dtype=np.float32), b.astype(np.float32))
+                     for w, b in zip(self.weights, self.biases))
 
     @property
     def std(self) -> np.ndarray:
