@@ -9,11 +9,11 @@ import yaml
 from scipy.spatial import cKDTree
 
 from slpr_env_server.environment import EngineEnvironment
-from slpr_env_server.pipes import LEAD_IN_RADII, own_ids, pipe_id, straights_id
+from slpr_env_server.pipes import LEAD_IN_RADII, PortStraights, own_ids, pipe_id, straights_id
 from slpr_env_server.scene import ObstacleSpec, load_scene
 from slpr_planner.cli import main
-from slpr_planner.layout import (Conflict, LayoutError, PipePair, PlannerRouter, default_order,
-                                 make_room, pipe_gap, recheck_layout, route_layout, routing_order, straight_tasks)
+from slpr_planner.layout import (CENTRELINE_STEP_MM, CLEARANCE_STEP_MM, Conflict, LayoutError, PipePair,
+                                 PlannerRouter, default_order, make_room, pipe_gap, recheck_layout, route_layout, routing_order, straight_tasks)
 from slpr_planner.ports import route_curve, straight_tube
 from slpr_planner.validity import check_route
 
@@ -348,6 +348,42 @@ def test_making_room_with_quick_plans_only_never_plans_in_full(scene):
     assert outcomes == {True: (True, False), False: (True, True)}
 
 
+def _goal(scene, task_id, start, start_direction, target, target_direction):
+    """A task that is not the scene's (as a goal's is), of short-stub's diameter."""
+    stub = scene.task("short-stub")
+    return stub.model_copy(update={
+        "id": task_id, "start": stub.start.model_copy(update={"point": start, "direction": start_direction}),
+        "target": stub.target.model_copy(update={"point": target, "direction": target_direction})})
+
+
+def test_making_room_keeps_the_port_straights_of_goals_that_are_not_the_scenes(scene):
+    """Goals' port straights are reserved nowhere (only the scene's are): without them held, the
+    probe of `late` (pipes lifted) took the straight line through `held`'s start straight, `held`
+    was ripped up and could not be routed again, and the rip-up swapped the two before it planned
+    `late` in full (six plans; new-8 and new-7 of the service benchmark swapped for minutes). Held
+    for the rip-up, the probe goes round them at once, `held` keeps its route, and the reservations
+    are the environment's own again after."""
+    held = _goal(scene, "held", (390.0, 10.0, 300.0), (0.0, 0.0, 1.0), (390.0, 10.0, 440.0), (0.0, 0.0, -1.0))
+    late = _goal(scene, "late", (390.0, -200.0, 320.0), (0.0, 1.0, 0.0), (390.0, 200.0, 320.0), (0.0, -1.0, 0.0))
+    environment = EngineEnvironment.from_scene(scene)
+    first = PlannerRouter("bent")(held, environment)
+    assert first.success and first.metrics.length == pytest.approx(140.0, abs=0.5)
+    environment.add_pipe(pipe_id("held"), first.curve.sample_by_arc_length(CENTRELINE_STEP_MM), held.diameter)
+    failed = PlannerRouter("straight")(late, environment)
+    assert not failed.success and "pipe:held" in failed.message
+    steps = []
+    result = make_room(environment, StraightThenBent(), late, failed, held={"held": held},
+                       routes={"held": first}, progress=steps.append)
+    assert [(s.task, s.stage) for s in steps if s.route is not None] == [("late", "probe"), ("late", "probe")]
+    assert result.success and "held" not in result.routes  # judged again, never planned
+    route = result.routes["late"]
+    straights = PortStraights(held, environment.manufacturing(held).port_straight_mm)
+    points = route.curve.sample_by_arc_length(CLEARANCE_STEP_MM)
+    assert straights.distance(points).min() - late.diameter / 2 >= PIPE_GAP_MM
+    assert wall_gap(first, route) >= PIPE_GAP_MM
+    assert environment.reserved_tasks() == []
+
+
 def test_a_blocker_that_still_holds_round_the_new_route_keeps_it(scene):
     """Both held pipes are within blocker reach of short-stub's probe (axial 10 mm off its axis,
     beside 30 mm): both are lifted, short-stub takes its probe's straight line, and only axial,
@@ -364,8 +400,10 @@ def test_a_blocker_that_still_holds_round_the_new_route_keeps_it(scene):
     steps = []
     result = make_room(environment, StraightThenBent(), stub, failed, held={"axial": axial, "beside": beside},
                        routes=placed.routes, progress=steps.append)
+    # axial's quick probe (the straight line, every pipe lifted) meets short-stub's port straight,
+    # which make_room holds for the rip-up: its probe is planned in full (bent) too
     assert [(s.task, s.stage) for s in steps if s.route is not None] == [
-        ("short-stub", "probe"), ("axial", "re-route"), ("axial", "probe"), ("axial", "full")]
+        ("short-stub", "probe"), ("axial", "re-route"), ("axial", "probe"), ("axial", "probe"), ("axial", "full")]
     assert result.order == ["axial", "short-stub"] and result.success
     assert result.routes["short-stub"].metrics.length == pytest.approx(140.0, abs=0.5)
     np.testing.assert_array_equal(environment.pipe(pipe_id("beside")).centerline, before)

@@ -220,24 +220,25 @@ class EngineEnvironment:
         self.pipe(pipe_id)
         self._remove(pipe_id)
 
-    def reserve_port_straights(self, tasks: Iterable) -> list[str]:
+    def reserve_port_straights(self, tasks: Iterable, lead_ins: bool = True) -> list[str]:
         """Reserve the port straights of tasks (TaskSpecs) not reserved yet, as ECs of the `pipes`
         rules (`PortStraights`, id straights:<task id>): every other pipe keeps the gap from them,
         routed or not, until they are released. Exact for a layout of these tasks: each task's
         route runs along its straights, so a pipe laid across one must move before the layout can
-        be complete. A task's own are lifted while it is planned (`pipes.own_ids`). -> ids added."""
+        be complete. A task's own are lifted while it is planned (`pipes.own_ids`). lead_ins
+        False: the straights alone, without the lead-ins a layout keeps clear. -> ids added."""
         added = []
         for task in tasks:
             key = straights_id(task.id)
             if key not in self._components:
-                self._set(self._port_straights(task))
+                self._set(self._port_straights(task, lead_ins))
                 added.append(key)
         return added
 
-    def _port_straights(self, task) -> PortStraights:
+    def _port_straights(self, task, lead_ins: bool = True) -> PortStraights:
         """task's reserved port straights with their lead-ins (`pipes.LEAD_IN_RADII` bend radii)."""
         rules = self.manufacturing(task)
-        return PortStraights(task, rules.port_straight_mm, LEAD_IN_RADII * rules.min_bend_radius_mm)
+        return PortStraights(task, rules.port_straight_mm, LEAD_IN_RADII * rules.min_bend_radius_mm if lead_ins else 0.0)
 
     def release_port_straights(self, task_ids: Iterable[str]) -> None:
         """Drop the reservations of these tasks (those without one are skipped)."""

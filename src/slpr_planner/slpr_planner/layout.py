@@ -348,10 +348,23 @@ def make_room(environment: EngineEnvironment, router: Router, task: TaskSpec, fa
     layout.in_full = not quick_only
     layout.routes = {task_id: route for task_id, route in routes.items() if task_id in layout.tasks}
     layout.routes[task.id] = failed
-    if not layout._blockers(task.id):
-        return None
-    rounds = layout.rip_up([task.id], max_rounds)
-    return layout.result(rounds, time.perf_counter() - started, planned_only=True)
+    # The port straights of tasks that are not the scene's (other goals) are reserved nowhere: only
+    # their pipes cover them, so the probe, with every pipe lifted, took them (new-8 of the service
+    # benchmark ran through new-7's target straight, and new-7 could never be routed again: the
+    # rip-up swapped the two for minutes and failed). Held for the rip-up, as a layout holds its
+    # tasks' (`route_layout`), and released after: the env_server's reservations are the scene's.
+    # Without their lead-ins: a goal's ports may face another's closer than the lead-ins need
+    # (new-8's start and new-7's target, 23 mm apart, whose routes both hold the gap), and with
+    # them the probe would find the goal's own straight taken.
+    unreserved = [t.id for t in mine if t.id not in set(environment.reserved_tasks())]
+    environment.reserve_port_straights(mine, lead_ins=False)
+    try:
+        if not layout._blockers(task.id):
+            return None
+        rounds = layout.rip_up([task.id], max_rounds)
+        return layout.result(rounds, time.perf_counter() - started, planned_only=True)
+    finally:
+        environment.release_port_straights(unreserved)
 
 
 def recheck_layout(environment: EngineEnvironment, router: Router, routes: dict[str, Route], *,
