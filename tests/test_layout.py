@@ -348,6 +348,24 @@ def test_making_room_with_quick_plans_only_never_plans_in_full(scene):
     assert outcomes == {True: (True, False), False: (True, True)}
 
 
+def test_making_room_never_rips_up_the_goal_for_a_pipe_it_moved(scene):
+    """crossing's straight line cuts axial's: axial is ripped up for it and its quick re-route (its
+    straight line, with every pipe lifted a valid probe) is blocked by crossing alone. The quick-only
+    move then fails at once; it used to rip crossing up for axial, swap them back and forth for
+    three rounds and fail the same (new-9 and new-7 of the service benchmark, 4 s)."""
+    axial, crossing = tasks_of(scene, "axial", "crossing")
+    environment = EngineEnvironment.from_scene(scene)
+    placed = route_layout(environment, PlannerRouter("straight"), tasks=[axial])
+    failed = PlannerRouter("straight")(crossing, environment)
+    assert not failed.success
+    steps = []
+    result = make_room(environment, StraightThenBent(), crossing, failed, held={"axial": axial},
+                       routes=placed.routes, quick_only=True, progress=steps.append)
+    assert [(s.task, s.stage) for s in steps if s.route is not None] == [
+        ("crossing", "probe"), ("axial", "re-route"), ("axial", "probe")]
+    assert result.rounds == 1 and result.routes["crossing"].success and not result.routes["axial"].success
+
+
 def _goal(scene, task_id, start, start_direction, target, target_direction):
     """A task that is not the scene's (as a goal's is), of short-stub's diameter."""
     stub = scene.task("short-stub")

@@ -52,7 +52,9 @@ another planner holds: `take` first hands those tasks over to this planner (the 
 decides), and a blocker it cannot take stays where it is.
 
 A goal (`make_room`): a task planned on its own that pipes block is ripped up the same way, its
-blockers being the pipes of the tasks the caller holds.
+blockers being the pipes of the tasks the caller holds. The goal itself is never ripped up for one
+of them, and the port straights of the held tasks that the scene does not reserve (other goals)
+are held for the rip-up.
 
 After a design change, `recheck_layout` judges every route again on the new environment, in order,
 and re-routes the invalid ones (rip-up as above). A pipe that moved may leave room for the pipes
@@ -346,6 +348,10 @@ def make_room(environment: EngineEnvironment, router: Router, task: TaskSpec, fa
     mine = [*held.values(), task]
     layout = _Layout(environment, router, mine, routing_order(mine, order), progress)
     layout.in_full = not quick_only
+    # the pipes move for the goal: ripping it up for one of them undoes the move (new-9 of the
+    # service benchmark and new-7, which took its room, swapped places once more, 4 s, before
+    # new-7 was planned in full round it)
+    layout.pinned = {task.id}
     layout.routes = {task_id: route for task_id, route in routes.items() if task_id in layout.tasks}
     layout.routes[task.id] = failed
     # The port straights of tasks that are not the scene's (other goals) are reserved nowhere: only
@@ -416,6 +422,7 @@ class _Layout:
         self.quick_only: set[str] = set()  # failed a quick try with pipes in the way; not planned in full since
         self.judged: dict[str, Route] = {}  # valid routes `recheck` need not judge again (recheck_layout's)
         self.in_full = True  # whether a task may be planned in full when its quick try fails
+        self.pinned: set[str] = set()  # tasks whose pipes no rip-up moves (make_room's goal)
         self.gap = pipe_gap(environment)
 
     # ----- steps ------------------------------------------------------------------------------
@@ -608,7 +615,9 @@ class _Layout:
             self.environment.modify_pipe(key, centreline, diameter)
 
     def _taken(self, blockers: list[str]) -> list[str]:
-        """The blockers this layout may move: its own, and those of `others` that `take` hands over."""
+        """The blockers this layout may move: its own but the pinned, and those of `others` that
+        `take` hands over."""
+        blockers = [b for b in blockers if b not in self.pinned]
         foreign = [b for b in blockers if b not in self.tasks]
         granted = set(self.take(foreign)) if foreign and self.take is not None else set()
         for task_id in foreign:
