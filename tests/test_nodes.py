@@ -380,7 +380,12 @@ def test_a_goal_that_an_own_pipe_blocks_moves_it_and_both_are_registered(tmp_pat
         assert graph.wait(lambda: bool(states) and states[-1].version >= stub.environment_version, 30.0,
                           env_server, planner)
         moved = graph.latest("axial")
+        published = graph.latest("short-stub")
         pipes = pipes_from_msg(states[-1])
+    # the action's result is the route published on /slpr/routes, not a second message built later
+    assert (published.header.stamp.sec, published.header.stamp.nanosec) == (stub.header.stamp.sec,
+                                                                            stub.header.stamp.nanosec)
+    assert published.planning_time == stub.planning_time and published.length == stub.length
     assert moved.success and moved.length > 0.7405, (moved.message, moved.length)  # around short-stub now
     assert moved.environment_version == stub.environment_version
     assert wall_gap_mm(moved, stub) >= 5.0 - 0.1

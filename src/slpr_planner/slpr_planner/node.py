@@ -109,6 +109,7 @@ class RouteJob:
     done: threading.Event
     result: Route | None = None
     version: int = 0  # the environment version the result was judged on
+    published: PipeRoute | None = None  # the result as published on /slpr/routes (the action's result reuses it)
 
 
 class PlannerNode(Node):
@@ -326,12 +327,14 @@ class PlannerNode(Node):
             goal_handle.succeed()
         else:
             goal_handle.abort()
-        return self._result(route, job.version)
+        return self._result(route, job.version, job.published)
 
-    def _result(self, route: Route, version: int) -> RoutePipe.Result:
-        stamp = self.get_clock().now().to_msg()
-        return RoutePipe.Result(route=messages.route_to_msg(route, version, self.frame_id, stamp),
-                                error_code=int(route.code), error_msg="" if route.success else route.message)
+    def _result(self, route: Route, version: int, published: PipeRoute | None = None) -> RoutePipe.Result:
+        """The action's result: the message published for the route when there is one (building it
+        again took 5-50 ms for a long pipe's path), else built here."""
+        msg = published if published is not None and published.environment_version == version else \
+            messages.route_to_msg(route, version, self.frame_id, self.get_clock().now().to_msg())
+        return RoutePipe.Result(route=msg, error_code=int(route.code), error_msg="" if route.success else route.message)
 
     # ----- worker side: plan --------------------------------------------------------------
     def _work(self) -> None:
@@ -423,7 +426,7 @@ class PlannerNode(Node):
             lengths = ", ".join(f"{r.task} {before[r.task].metrics.length:.0f} -> {r.metrics.length:.0f} mm"
                                 for r in moved)
             self.get_logger().info(f"goal for {goal.task.id}: moved {lengths} to make room")
-        self.publish(job.result, *moved)
+        job.published = self.publish(job.result, *moved)[0]
 
     # ----- the environment state ----------------------------------------------------------
     def _apply_state(self) -> None:
@@ -782,9 +785,9 @@ class PlannerNode(Node):
             self.get_logger().info(f"layout {step.index}/{step.total}: {step.task} ({step.stage}) found no valid "
                                    f"route yet: {step.route.message}")
 
-    def publish(self, *routes: Route) -> None:
+    def publish(self, *routes: Route) -> list[PipeRoute]:
         """Record the routes, then publish each (PipeRoute, its task's Path); all tubes as markers
-        come after the goal's result (`_publish_markers`)."""
+        come after the goal's result (`_publish_markers`). -> the PipeRoutes published."""
         if self.recording is not None:
             from slpr_planner.recording import log_route
 
@@ -793,8 +796,10 @@ class PlannerNode(Node):
                 log_route(self.recording, route, self.service.environment)
             self.recording.flush(timeout_sec=5.0)  # on disk before anyone hears of them
         stamp = self.get_clock().now().to_msg()
+        published = []
         for route in routes:
             msg = messages.route_to_msg(route, self.service.version, self.frame_id, stamp)
+            published.append(msg)
             self.routes_pub.publish(msg)
             topic = f"/slpr/paths/{messages.topic_name(route.task)}"
             if topic not in self.path_pubs:
@@ -806,6 +811,7 @@ class PlannerNode(Node):
         if not self.markers_due:
             self.markers_due = True
             self.jobs.put("markers")
+        return published
 
     def _publish_markers(self) -> None:
         """Every route's tube, once for the publications since the last (a job of its own: building
