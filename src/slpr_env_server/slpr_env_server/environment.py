@@ -236,9 +236,11 @@ class EngineEnvironment:
         return added
 
     def _port_straights(self, task, lead_ins: bool = True) -> PortStraights:
-        """task's reserved port straights with their lead-ins (`pipes.LEAD_IN_RADII` bend radii)."""
+        """task's reserved port straights with their lead-ins (`pipes.LEAD_IN_RADII` bend radii;
+        none when not lead_ins)."""
         rules = self.manufacturing(task)
-        return PortStraights(task, rules.port_straight_mm, LEAD_IN_RADII * rules.min_bend_radius_mm if lead_ins else 0.0)
+        lead_in_mm = LEAD_IN_RADII * rules.min_bend_radius_mm if lead_ins else 0.0
+        return PortStraights(task, rules.port_straight_mm, lead_in_mm)
 
     def release_port_straights(self, task_ids: Iterable[str]) -> None:
         """Drop the reservations of these tasks (those without one are skipped)."""

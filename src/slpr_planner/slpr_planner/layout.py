@@ -362,7 +362,8 @@ def make_room(environment: EngineEnvironment, router: Router, task: TaskSpec, fa
     # Without their lead-ins: a goal's ports may face another's closer than the lead-ins need
     # (new-8's start and new-7's target, 23 mm apart, whose routes both hold the gap), and with
     # them the probe would find the goal's own straight taken.
-    unreserved = [t.id for t in mine if t.id not in set(environment.reserved_tasks())]
+    reserved = set(environment.reserved_tasks())
+    unreserved = [t.id for t in mine if t.id not in reserved]
     environment.reserve_port_straights(mine, lead_ins=False)
     try:
         if not layout._blockers(task.id):

@@ -6,9 +6,9 @@ torch. Torch takes about 1.1 s of CPU to import, which every planner process pai
 and every one-shot `slpr route --engine-model` before its first step. The actor (``ppo.Actor``:
 a tanh MLP for the mean, a state-independent log std) is therefore kept beside the checkpoint as
 ``policy.npz`` and evaluated here; the arithmetic is the same as torch's, in float32 as torch's is
-(the outputs agree with torch's to about 1e-6). float32 matters here: the mean of each rollout step
-of 256 episodes took 4.7 ms in float64, 11% of a plan's time, most of it in tanh (4.5x slower in
-float64); in float32 it takes 1.3 ms.
+(the outputs agree with torch's within 1e-5). float32 matters here: the mean of a rollout step of
+256 episodes took 4.2-4.7 ms in float64, 11% of a plan's time, most of it in tanh (4.5x slower in
+float64); in float32 it takes 1.0 ms.
 """
 from __future__ import annotations
 
