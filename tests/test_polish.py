@@ -264,8 +264,11 @@ def test_a_valid_start_that_the_screening_breaks_still_gives_a_valid_route(repo,
     environment = EngineEnvironment.from_scene(load_scene(tmp_path / "strict.yaml"))
     task = environment.scene.task("around-block")
     wide = np.column_stack([np.full(5, 130.0), np.full(5, 360.0), np.linspace(100.0, 300.0, 5)])
-    start = polish_route(environment, task, wide, None,  # its evaluations bound it, not the clock
-                         PolishConfig(budget_ms=60_000.0, max_evaluations=3000, drop_points=False))
+    # its evaluations bound it, not the clock; a few hundred leave it a wide detour that the screening
+    # cuts short (polished for 3000 it came out 447 mm on one machine of ours, with no shortcut
+    # left to screen, and the screened start was the start itself)
+    start = polish_route(environment, task, wide, None,
+                         PolishConfig(budget_ms=60_000.0, max_evaluations=300, drop_points=False))
     assert start.route.success, start.route.message
     planner = SlprPlanner(overrides={"polish.bend_penalty": 0.0, "polish.screen_ms": 1000.0})
     config = planner.config
