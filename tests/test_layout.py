@@ -13,7 +13,8 @@ from slpr_env_server.pipes import LEAD_IN_RADII, PortStraights, own_ids, pipe_id
 from slpr_env_server.scene import ObstacleSpec, load_scene
 from slpr_planner.cli import main
 from slpr_planner.layout import (CENTRELINE_STEP_MM, CLEARANCE_STEP_MM, Conflict, LayoutError, PipePair,
-                                 PlannerRouter, default_order, make_room, pipe_gap, recheck_layout, route_layout, routing_order, straight_tasks)
+                                 PlannerRouter, default_order, make_room, pipe_gap, recheck_layout, route_layout,
+                                 routing_order, straight_tasks)
 from slpr_planner.ports import route_curve, straight_tube
 from slpr_planner.validity import check_route
 
