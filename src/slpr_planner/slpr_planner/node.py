@@ -273,6 +273,7 @@ class PlannerNode(Node):
         with self.state_lock:
             self.holders = dict(zip(msg.task_ids, msg.planners))
             self.queue_heard = True
+            self.service.cores_shared = any(planner != self.name for planner in self.holders.values())
         self.jobs.put("sync")  # the worker drops what was taken over before it plans again
 
     def _on_goal(self, goal) -> GoalResponse:

@@ -109,6 +109,9 @@ class RoutingService:
         self.methods: dict[str, str] = {}  # the method each task was last planned with
         self.deferred: list[RerouteDecision] = []  # optional "shorter" re-plans a goal went before (`carry_out`)
         self._stage = "layout"  # the layout step being planned (from its progress report)
+        # other planners take this layout's tasks (the node's layout queue): they have the other cores,
+        # so no method gets a forked helper process (slpr's parallel_starts)
+        self.cores_shared = False
 
     # ----- the environment mirror ---------------------------------------------------------
     @property
@@ -192,11 +195,13 @@ class RoutingService:
 
         The method gets its configured settings plus each of this service's that it takes (seed,
         episodes, recording, training feedback, the model to start from and where to save it, no
-        fallbacks when quick, and when searched that its quick plan found nothing on this very
-        environment): no method is special-cased."""
+        fallbacks when quick, when searched that its quick plan found nothing on this very
+        environment, and no helper process when other planners share the cores): no method is
+        special-cased."""
         task_dir = self.task_dir(task.id)
         offered = {"seed": self.seed, "recording": self.recording, "training_progress": training_progress,
                    "fallbacks": False if quick else None, "searched": True if searched else None,
+                   "parallel_starts": False if self.cores_shared else None,
                    "episodes": episodes if episodes is not None else self.episodes,
                    "from_model": None if from_model is None else str(from_model),
                    "save_model": str(task_dir) if task_dir is not None and save_model else None}

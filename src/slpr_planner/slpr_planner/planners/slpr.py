@@ -12,7 +12,8 @@ With ``engine_model`` (a directory written by `slpr pretrain`, ``rl.engine_model
 trained per pipe unless it must be: ``rollouts`` samples of the engine policy, the most promising
 of their arrivals polished (``polish.rank_starts``; the ``polish_routes`` first, the shortest valid
 result kept; ``rl.engine_routing``), and beside them two geometric starts, each polished on its
-own (every slpr plan: the ways round the proposal's starts may all miss): the shortest way round
+own (every slpr plan: the ways round the proposal's starts may all miss; in a forked child on
+the second core while the search runs, ``GeometricStarts``): the shortest way round
 on a grid (``grid_path``) and the straight line between the port stubs, which the polish pushes
 out of the obstacles it crosses (``nurbs_fit.line_start``; pipe-13 1159-1165 -> 1130-1134 mm,
 BIT* 1142-1166 mm), the shortest valid one then tightened (``polish.tighten_route``: past the
@@ -60,8 +61,10 @@ class SlprPlanner:
     route), line_start (also the straight line's between the port stubs, ``nurbs_fit.line_start``;
     both False: the proposal's starts alone), searched (True: this search, as a quick plan with
     the same seed, already found nothing valid on this environment: start at the fallbacks, since
-    repeating it would find the same; with fallbacks False, the wider search is then all). With
-    an engine model, from_model is not used (a re-route after a change searches the engine
+    repeating it would find the same; with fallbacks False, the wider search is then all),
+    parallel_starts (True: the geometric starts are polished in a forked child beside the search
+    or training, ``GeometricStarts``; False: after it, in this process, as planners that already
+    share the cores want). With an engine model, from_model is not used (a re-route after a change searches the engine
     policy again; the routing service offers a task's saved model to every method that takes
     one), and episodes only bounds the last resort: training the pipe alone when the fine-tune
     found nothing valid either."""
@@ -74,7 +77,8 @@ class SlprPlanner:
                  recording=None, polish: bool | None = None, training_progress=None,
                  engine_model: str | Path | None = None, rollouts: int = 256,
                  finetune_episodes: int = 1500, polish_routes: int = 1, fallbacks: bool = True,
-                 grid_start: bool = True, line_start: bool = True, searched: bool = False) -> None:
+                 grid_start: bool = True, line_start: bool = True, searched: bool = False,
+                 parallel_starts: bool = True) -> None:
         from dataclasses import replace
 
         from slpr_planner.rl.config import AgentConfig, load_config
@@ -102,6 +106,7 @@ class SlprPlanner:
         self.grid_start = bool(grid_start)
         self.line_start = bool(line_start)
         self.searched = bool(searched)
+        self.parallel_starts = bool(parallel_starts)
 
     def engine_policy(self, environment):
         """The engine policy of ``engine_model`` (loaded once per process, as a planner is made
@@ -131,52 +136,19 @@ class SlprPlanner:
                          f"best clean {clean}", p.episodes / max(p.total_episodes, 1))
 
         if self.engine_model is None:
-            result = train_route(environment, task, self.config, self.seed, total, self.from_model,
-                                 report, cancel_checker)
-            route = self._finish(result, task, environment, cancel_checker)
+            with self._geometric_starts(task, environment) as geometric:
+                result = train_route(environment, task, self.config, self.seed, total, self.from_model,
+                                     report, cancel_checker)
+                route = self._finish(result, task, environment, cancel_checker, geometric)
         else:
             engine = self.engine_policy(environment)
             straight = self._straight(task, environment)
             if straight.success and straight.metrics.length <= _port_distance(task) + ON_LINE_MM:
                 straight.metrics.time_s = time.perf_counter() - started
                 return straight  # the ports face each other on a free line: no route is shorter
-            result = route = None
-            if not self.searched:
-                # a valid straight tube is already a route to beat: no more batches for too few clean arrivals
-                result = engine.search_route(environment, task, self.rollouts, self.seed,
-                                             check=not self.config.polish.enabled,
-                                             **({"min_clean": 0} if straight.success else {}))
-                route = self._finish(result, task, environment, cancel_checker, required=False)
-            if straight.success and (route is None or not route.success
-                                     or straight.metrics.length < route.metrics.length):
-                route = straight
-            if route is None and not (self.fallbacks or self.searched):
-                raise NoValidRouteFound(f"none of {self.rollouts} rollouts of the engine policy reached the "
-                                        f"target (fallbacks off)")
-            if (self.fallbacks or self.searched) and (route is None or not route.success):
-                # first fallback: a wider search on other samples (about a second), then the fine-tune
-                if progress is not None:
-                    progress(f"no valid route among the first rollouts: {WIDER_SEARCH * self.rollouts} more", 0.0)
-                result = engine.search_route(environment, task, WIDER_SEARCH * self.rollouts, self.seed + 1,
-                                             check=not self.config.polish.enabled, min_clean=0)
-                route = self._finish(result, task, environment, cancel_checker, required=False) or route
-            if route is None and not self.fallbacks:
-                raise NoValidRouteFound(f"none of {WIDER_SEARCH * self.rollouts} more rollouts of the engine "
-                                        f"policy reached the target (fallbacks off)")
-            if self.fallbacks and (route is None or not route.success):
-                if progress is not None:
-                    progress(f"no valid route among the rollouts: fine-tuning the "
-                             f"engine policy for {self.finetune_episodes} episodes", 0.0)
-                result = engine.finetune_route(environment, task, self.finetune_episodes,
-                                               self.seed, report, cancel_checker)
-                route = self._finish(result, task, environment, cancel_checker, required=False)
-            if self.fallbacks and (route is None or not route.success):
-                if progress is not None:
-                    progress("the fine-tune found no valid route either: training this pipe "
-                             "alone", 0.0)
-                result = train_route(environment, task, self.config, self.seed, total, None,
-                                     report, cancel_checker)
-                route = self._finish(result, task, environment, cancel_checker)
+            with self._geometric_starts(task, environment) as geometric:
+                result, route = self._engine_plan(task, environment, engine, straight, geometric, total,
+                                                  report, progress, cancel_checker)
         self.last_result = result
         if self.save_model is not None and route.success and result is not None and result.checkpoint is not None:
             # Only a model that produced a valid route replaces what is there: a failed or
@@ -186,8 +158,53 @@ class SlprPlanner:
         route.metrics.time_s = time.perf_counter() - started
         return route
 
-    def _finish(self, result, task, environment, cancel_checker, required: bool = True
-                ) -> Route | None:
+    def _engine_plan(self, task, environment, engine, straight: Route, geometric: GeometricStarts, total: int,
+                     report, progress, cancel_checker):
+        """(result, route) of a plan with the engine model: the search, then its fallbacks while
+        nothing is valid (see the module doc)."""
+        from slpr_planner.rl.agent import train_route
+
+        result = route = None
+        if not self.searched:
+            # a valid straight tube is already a route to beat: no more batches for too few clean arrivals
+            result = engine.search_route(environment, task, self.rollouts, self.seed,
+                                         check=not self.config.polish.enabled,
+                                         **({"min_clean": 0} if straight.success else {}))
+            route = self._finish(result, task, environment, cancel_checker, geometric, required=False)
+        if straight.success and (route is None or not route.success
+                                 or straight.metrics.length < route.metrics.length):
+            route = straight
+        if route is None and not (self.fallbacks or self.searched):
+            raise NoValidRouteFound(f"none of {self.rollouts} rollouts of the engine policy reached the "
+                                    f"target (fallbacks off)")
+        if (self.fallbacks or self.searched) and (route is None or not route.success):
+            # first fallback: a wider search on other samples (about a second), then the fine-tune
+            if progress is not None:
+                progress(f"no valid route among the first rollouts: {WIDER_SEARCH * self.rollouts} more", 0.0)
+            result = engine.search_route(environment, task, WIDER_SEARCH * self.rollouts, self.seed + 1,
+                                         check=not self.config.polish.enabled, min_clean=0)
+            route = self._finish(result, task, environment, cancel_checker, geometric, required=False) or route
+        if route is None and not self.fallbacks:
+            raise NoValidRouteFound(f"none of {WIDER_SEARCH * self.rollouts} more rollouts of the engine "
+                                    f"policy reached the target (fallbacks off)")
+        if self.fallbacks and (route is None or not route.success):
+            if progress is not None:
+                progress(f"no valid route among the rollouts: fine-tuning the "
+                         f"engine policy for {self.finetune_episodes} episodes", 0.0)
+            result = engine.finetune_route(environment, task, self.finetune_episodes,
+                                           self.seed, report, cancel_checker)
+            route = self._finish(result, task, environment, cancel_checker, geometric, required=False)
+        if self.fallbacks and (route is None or not route.success):
+            if progress is not None:
+                progress("the fine-tune found no valid route either: training this pipe "
+                         "alone", 0.0)
+            result = train_route(environment, task, self.config, self.seed, total, None,
+                                 report, cancel_checker)
+            route = self._finish(result, task, environment, cancel_checker, geometric)
+        return result, route
+
+    def _finish(self, result, task, environment, cancel_checker, geometric: GeometricStarts,
+                required: bool = True) -> Route | None:
         """The route of a training (or search) result: its starts ranked (``polish.rank_starts``),
         the first that polishes valid (with polish_routes N: the shortest valid of the first N),
         else the first start polished as given (not screened), else its chosen route. Raises NoValidRouteFound when there is nothing to polish (None
@@ -231,7 +248,7 @@ class SlprPlanner:
                                         self.config.env).route
                 best = polished if polished.success else None
             if best is None or best.metrics.length > _port_distance(task) + ON_LINE_MM:
-                best = self._geometric_routes(task, environment, best)
+                best = geometric.best(best)
             if best is not None:
                 best = tighten_route(environment, task, best, self.config.polish, self.config.env)
             route = best or route or first
@@ -240,25 +257,12 @@ class SlprPlanner:
                                     f"(polishing is off)")
         return route
 
-    def _geometric_routes(self, task, environment, best: Route | None) -> Route | None:
-        """best, or the shortest valid of the geometric starts polished on their own: the grid
-        path's (``grid_path``, with grid_start) and the straight line's between the port stubs
-        (``nurbs_fit.line_start``, with line_start), the ways round the proposal's starts may all
-        miss."""
-        from slpr_planner.grid_path import grid_start
-        from slpr_planner.nurbs_fit import line_start
-        from slpr_planner.polish import polish_route
-
-        starts = ([grid_start(environment, task)] if self.grid_start else []) + \
-                 ([line_start(environment, task)] if self.line_start else [])
-        for free in starts:
-            if free is None:
-                continue  # the grid has no path
-            polished = polish_route(environment, task, free, None, self.config.polish, self.config.env,
-                                    shorter_than=None if best is None else best.metrics.length).route
-            if polished.success and (best is None or polished.metrics.length < best.metrics.length):
-                best = polished
-        return best
+    def _geometric_starts(self, task, environment) -> GeometricStarts:
+        """This plan's geometric starts (``GeometricStarts``): forked now with parallel_starts,
+        when the polish will use them."""
+        kinds = [kind for kind, on in (("grid", self.grid_start), ("line", self.line_start)) if on]
+        polished = self.config.polish.enabled and bool(kinds)
+        return GeometricStarts(task, environment, self.config, kinds, fork=self.parallel_starts and polished)
 
     def _straight(self, task, environment) -> Route:
         """The port stubs joined with no free control point (the `straight` method's tube), judged."""
@@ -279,6 +283,52 @@ class SlprPlanner:
         if chosen is not None:
             return [chosen, *others]
         return others + ([result.chosen_free] if result.chosen_free is not None else [])
+
+
+class GeometricStarts:
+    """The geometric starts of one plan, each polished on its own: the grid path's
+    (``grid_path``) and the straight line's between the port stubs (``nurbs_fit.line_start``),
+    the ways round the proposal's starts may all miss. With fork, they are polished in a forked
+    child (``forked``) from the plan's start on, beside its search and on the same state: the
+    second core (measured on the default engine's 22 new tasks, each alone, in one slow hour:
+    median planning time 1.20 s and 1.21 s in turn, 0.93 s and 0.86 s forked; all 22 valid).
+    Else, or when the child fails, they are polished here when a plan's polish asks, judging only
+    shapes shorter than its best (``polish_route``'s shorter_than)."""
+
+    def __init__(self, task, environment, config, kinds: list[str], fork: bool) -> None:
+        from slpr_planner.forked import ForkedCall
+        from slpr_planner.grid_path import grid_start
+        from slpr_planner.nurbs_fit import line_start
+        from slpr_planner.polish import polish_route
+
+        self.task, self.environment, self.config = task, environment, config
+        self.starts = [{"grid": grid_start, "line": line_start}[kind] for kind in kinds]
+        self.polish = polish_route  # imported here: a forked child imports nothing
+        self._forked = ForkedCall(self.polished, None) if fork else None
+        self._routes: list[Route] | None = None  # the forked child's, once received
+
+    def best(self, best: Route | None) -> Route | None:
+        """best, or the shortest valid of the polished geometric starts."""
+        if self._forked is not None:
+            self._routes, self._forked = self._forked.result(), None
+        for polished in self._routes if self._routes is not None else self.polished(best):
+            if polished.success and (best is None or polished.metrics.length < best.metrics.length):
+                best = polished
+        return best
+
+    def polished(self, best: Route | None) -> list[Route]:
+        """Each start polished (those shorter than best judged; best None: all)."""
+        frees = [start(self.environment, self.task) for start in self.starts]
+        return [self.polish(self.environment, self.task, free, None, self.config.polish, self.config.env,
+                            shorter_than=None if best is None else best.metrics.length).route
+                for free in frees if free is not None]  # None: the grid has no path
+
+    def __enter__(self) -> GeometricStarts:
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        if self._forked is not None:
+            self._forked.close()  # not asked for (a straight route, or cancelled): killed
 
 
 register_planner("slpr", SlprPlanner)
