@@ -189,8 +189,26 @@ def tube_marker(route: Route, marker_id: int, frame_id: str, stamp) -> Marker:
     return marker
 
 
-def markers_msg(routes: list[Route], frame_id: str, stamp) -> MarkerArray:
-    return MarkerArray(markers=[tube_marker(r, i, frame_id, stamp) for i, r in enumerate(routes)])
+class TubeMarkers:
+    """Every route's tube (`tube_marker`) as one MarkerArray, each tube built once per route: the
+    planner publishes them all after every goal, and building 23 tubes' points each time took
+    40-190 ms of the worker, which the next goal waited for (measured through the service)."""
+
+    def __init__(self) -> None:
+        self._built: dict[str, tuple[Route, Marker]] = {}  # task id -> the route its tube shows
+
+    def message(self, routes: list[Route], frame_id: str, stamp) -> MarkerArray:
+        markers = []
+        for marker_id, route in enumerate(routes):
+            built = self._built.get(route.task)
+            if built is None or built[0] is not route:
+                built = self._built[route.task] = (route, tube_marker(route, marker_id, frame_id, stamp))
+            marker = built[1]
+            marker.id, marker.header.frame_id, marker.header.stamp = marker_id, frame_id, stamp
+            markers.append(marker)
+        shown = {route.task for route in routes}
+        self._built = {task: built for task, built in self._built.items() if task in shown}
+        return MarkerArray(markers=markers)
 
 
 def topic_name(task_id: str) -> str:

@@ -182,6 +182,7 @@ class PlannerNode(Node):
         self.announced = ""  # the refusal last published as the start tasks' routes
         self.goals_in_flight = 0
         self.markers_due = False  # a "markers" job is queued (`_publish_markers`)
+        self.tubes = messages.TubeMarkers()
         self.refused: dict[int, tuple[object, ErrorCode, str]] = {}  # id(goal) -> (goal, code, why), until executed
         self.name = self.get_fully_qualified_name()  # this planner in the layout queue and in its pipe updates
         self.refusals: dict[str, EnvironmentEvent] = {}  # pipe id -> the env_server's refusal of its last update
@@ -816,10 +817,11 @@ class PlannerNode(Node):
 
     def _publish_markers(self) -> None:
         """Every route's tube, once for the publications since the last (a job of its own: building
-        and sending 23 tubes took 40-100 ms, which a goal's result no longer waits for)."""
+        and sending 23 tubes took 40-100 ms, which a goal's result no longer waits for; each tube
+        is built once per route, `TubeMarkers`, as the next goal waited for the rest)."""
         self.markers_due = False
         stamp = self.get_clock().now().to_msg()
-        self.markers_pub.publish(messages.markers_msg(list(self.service.routes.values()), self.frame_id, stamp))
+        self.markers_pub.publish(self.tubes.message(list(self.service.routes.values()), self.frame_id, stamp))
 
 
 def main(args: list[str] | None = None) -> None:
