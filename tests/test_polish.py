@@ -279,5 +279,6 @@ def test_a_valid_start_that_the_screening_breaks_still_gives_a_valid_route(repo,
     result = TrainResult(None, None, None, None, [Candidate(start.route.metrics.length, start.free_points,
                                                             start.free_weights, 0)],
                          TrainingCurve(), None, 0, 0, 0.0, 0.0)
-    route = planner._finish(result, task, environment, lambda: False, required=False)
+    with planner._geometric_starts(task, environment) as geometric:
+        route = planner._finish(result, task, environment, lambda: False, geometric, required=False)
     assert route is not None and route.success, route and route.message
