@@ -220,3 +220,23 @@ def test_a_search_with_too_few_clean_arrivals_runs_more_batches(small_model):
     assert every.steps > (SEARCH_MAX_BATCHES - 0.5) * one.steps
     assert 0 < len(every.candidates) <= policy.config.candidates
     assert len(every.curve) >= len(one.curve)  # the candidates come from all batches' arrivals
+
+
+def test_a_search_that_keeps_the_best_arrivals_drops_the_others_early_and_keeps_the_same(small_model):
+    """`keep`: the episodes that can no longer be among a task's keep best arrivals stop early;
+    the keep best are those of the full search, from the same random numbers."""
+    environment, model, directory = small_model
+    policy = load_policy(directory)
+    for task in environment.scene.tasks:
+        def search(keep):
+            return rollout_search(policy.model.policy, environment.table(task.diameter), environment.layout,
+                                  [RoutingTask.for_environment(environment, task)], 128, policy.config,
+                                  model.scales, np.random.default_rng(5), 0.3, 1.2, keep)
+
+        full, kept = search(None), search(4)
+        best, got = full.arrivals[0][:4], kept.arrivals[0][:4]  # lengths to float rounding (batch sizes differ)
+        assert [(a.violations, a.bendable) for a in got] == [(a.violations, a.bendable) for a in best], task.id
+        assert [a.length_mm for a in got] == pytest.approx([a.length_mm for a in best], abs=1e-3), task.id
+        assert kept.steps <= full.steps
+        if len(full.arrivals[0]) > 4:
+            assert kept.steps < full.steps, task.id

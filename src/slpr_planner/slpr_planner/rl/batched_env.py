@@ -274,7 +274,7 @@ class BatchedRoutingEnv:
             self.start[slots, 1] - self.start[slots, 0], axis=1)
 
     _SLOT_ARRAYS = ("start", "end", "goal", "approach", "min_bend_radius", "_turn_radius", "stub_length", "points",
-                    "weights", "count", "steps", "arc_mm", "returns", "violations", "sharpest", "_obs")
+                    "weights", "count", "steps", "arc_mm", "returns", "violations", "sharpest", "_obs", "curve_end")
 
     def keep(self, rows: np.ndarray) -> None:
         """Go on with episode slots `rows` only (in that order; the others are dropped): a search
@@ -307,6 +307,15 @@ class BatchedRoutingEnv:
     def current_point(self) -> np.ndarray:
         """P_a, the last control point of each episode, (N, 3) mm."""
         return self.points[self._rows, self.count - 1]
+
+    def shortest_arrival_mm(self) -> np.ndarray:
+        """(N,) mm: no arrival of each episode can be shorter than its arc so far plus the straight
+        line from where its curve ends now to the end port (the curve's last control point)."""
+        return self.arc_mm + np.linalg.norm(self.end[:, -1] - self.curve_end, axis=1)
+
+    def bent_too_sharply(self) -> np.ndarray:
+        """(N,) bool: the episode's curve already bends past the bend-radius rule (it stays unbendable)."""
+        return self.sharpest * self.min_bend_radius > 1.0
 
     def observe(self) -> np.ndarray:
         """The state (Eq. 15, extended: module docstring) of every episode, (N, STATE_SIZE)."""
@@ -372,6 +381,7 @@ class BatchedRoutingEnv:
         basis = np.concatenate([self._open_basis[np.minimum(j_open, 3)], close_basis])
         dense = self._evaluate(basis, owner, j)  # (M, K, 3)
         self.last_segments = (owner, j, dense)  # which segment each row is: tests compare with route_curve
+        self.curve_end = dense[:n_env, -1]  # where each episode's curve ends so far (its open segment's end)
         chord = np.linalg.norm(np.diff(dense, axis=1), axis=2)  # (M, K-1)
         cum = np.concatenate([np.zeros((owner.size, 1)), np.cumsum(chord, axis=1)], axis=1)
         seg_len = cum[:, -1]

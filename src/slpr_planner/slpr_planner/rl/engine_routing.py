@@ -1,7 +1,9 @@
 """Routing one task with an engine model: best-of-K rollouts, then a short fine-tune if needed.
 
 ``search_route`` runs K stochastic rollouts of the pretrained policy on the task at once
-(``rollout_search``; another K while fewer than SEARCH_MIN_CLEAN arrived clean), checks the table-clean arrivals shortest first with the exact check (the
+(``rollout_search``; another K while fewer than SEARCH_MIN_CLEAN arrived clean; only the
+``config.candidates`` best arrivals are kept, so the rollouts that can no longer be among them
+are dropped early), checks the table-clean arrivals shortest first with the exact check (the
 same `choose_route` as per-pipe training), and returns a `TrainResult`, so the planner polishes
 and judges it exactly as a trained route. When no rollout gives a valid route,
 ``finetune_route`` trains from the engine policy for a few hundred episodes with its action
@@ -62,7 +64,7 @@ class EnginePolicy:
         for _ in range(SEARCH_MAX_BATCHES):
             search = rollout_search(self.model.policy, environment.table(task.diameter), environment.layout,
                                     [routing_task], int(rollouts), self.config, self.model.scales, rng,
-                                    self.min_std, max(self.min_std, SEARCH_MAX_STD))
+                                    self.min_std, max(self.min_std, SEARCH_MAX_STD), keep=self.config.candidates)
             found += search.arrivals[0]
             steps += search.steps
             if sum(a.clean for a in found) >= min_clean:

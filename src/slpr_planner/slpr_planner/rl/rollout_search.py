@@ -18,6 +18,15 @@ sphere in the steps it has left (the longest step is bounded), is dropped from t
 (`BatchedRoutingEnv.keep`) instead of stepped on: the same arrivals, from the same random numbers,
 a quarter less time on the default engine's 13 tasks (6.3 s -> 4.7 s).
 
+With ``keep`` (the routing search: it keeps only that many best arrivals per task), an episode
+is dropped as soon as the best rank it could still arrive with (its table violations so far,
+whether it already bends too sharply, its arc so far plus the straight line from its curve's end
+to the end port: `BatchedRoutingEnv.shortest_arrival_mm`) comes after its task's keep-th best
+arrival so far. Violations and the sharpest bend only grow and the arc is a lower bound, so the
+kept arrivals are exactly those of the full search; only ``clean_rate`` then counts fewer.
+Measured on the default engine's 22 new tasks (256 rollouts, one batch, seed 0): the same 8 best
+arrivals on all 22, 41% less time (10.2 s -> 6.0 s in all), 150k -> 86k episode steps.
+
 The policy is the actor in numpy (`policy`), on one BLAS thread: OpenBLAS threads its matrix
 products of 256 rollouts, and two planners on 2 cores then spin four threads against each other
 (each plan took 0.8-1.3 s instead of 0.65 s in the two-planner layout), as torch's one thread
@@ -75,16 +84,18 @@ class SearchResult:
 
 def rollout_search(policy: GaussianPolicy, table, layout, tasks: list[RoutingTask], rollouts: int, config,
                    scales: StateScales, rng: np.random.Generator,
-                   min_std: float = 0.0, max_std: float | None = None) -> SearchResult:
+                   min_std: float = 0.0, max_std: float | None = None, keep: int | None = None) -> SearchResult:
     """Run `rollouts` stochastic episodes of each task (policy: the PPO actor's; config: the
     AgentConfig it was trained with) for exactly one episode per slot; the std floor is min_std,
-    or runs from min_std to max_std over each task's rollouts; see the module docs."""
+    or runs from min_std to max_std over each task's rollouts; keep: only each task's keep best
+    arrivals are wanted (the others may be missing); see the module docs."""
     with threadpool_limits(limits=1, user_api="blas"):
-        return _search(policy, table, layout, tasks, rollouts, config, scales, rng, min_std, max_std)
+        return _search(policy, table, layout, tasks, rollouts, config, scales, rng, min_std, max_std, keep)
 
 
 def _search(policy: GaussianPolicy, table, layout, tasks: list[RoutingTask], rollouts: int, config,
-            scales: StateScales, rng: np.random.Generator, min_std: float, max_std: float | None) -> SearchResult:
+            scales: StateScales, rng: np.random.Generator, min_std: float, max_std: float | None,
+            keep: int | None) -> SearchResult:
     slots = len(tasks) * rollouts
     env = BatchedRoutingEnv(table, layout, tasks[:1], slots, config.env, config.reward, scales, record_misses=True)
     env.assign(np.arange(slots), [task for task in tasks for _ in range(rollouts)])
@@ -113,6 +124,10 @@ def _search(policy: GaussianPolicy, table, layout, tasks: list[RoutingTask], rol
         left = config.env.max_steps - env.steps
         hopeless = np.linalg.norm(env.goal - env.current_point(), axis=1) - left * reach > config.env.arrival_mm
         going = ~(result.terminated | result.truncated | hopeless)
+        if keep is not None:  # the best rank each episode could still arrive with, against the keep-th
+            violations = env.violations
+            going &= ~_ranks_after((violations, (violations > 0) | env.bent_too_sharply(),
+                                    env.shortest_arrival_mm()), _kept_rank(arrivals, keep, task_of))
         if not going.any():
             break
         obs = result.obs
@@ -123,6 +138,22 @@ def _search(policy: GaussianPolicy, table, layout, tasks: list[RoutingTask], rol
     for task_arrivals in arrivals:
         task_arrivals.sort(key=arrival_rank)
     return SearchResult(arrivals, clean / rollouts, steps)
+
+
+def _kept_rank(arrivals: list[list[Arrival]], keep: int, task_of: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The rank (`arrival_rank`, as arrays) of each row's task's keep-th best arrival so far;
+    (inf, True, inf) while the task has fewer than keep arrivals."""
+    kth = [sorted(task, key=arrival_rank)[keep - 1] if len(task) >= keep else None for task in arrivals]
+    ranks = np.array([(np.inf, 1.0, np.inf) if a is None else (a.violations, float(not a.bendable), a.length_mm)
+                      for a in kth])[task_of]
+    return ranks[:, 0], ranks[:, 1] > 0.5, ranks[:, 2]
+
+
+def _ranks_after(rank: tuple[np.ndarray, ...], other: tuple[np.ndarray, ...]) -> np.ndarray:
+    """(N,) bool: rank (violations, unbendable, length) comes strictly after other, row by row."""
+    (v, u, length), (v_other, u_other, length_other) = rank, other
+    return (v > v_other) | ((v == v_other) & ((u & ~u_other) | ((u == u_other) & (length > length_other))))
 
 
 def arrival_rank(arrival: Arrival) -> tuple[int, bool, float]:
