@@ -139,3 +139,39 @@ def test_routed_pipes_are_ecs_and_removing_them_restores_the_table(small):
     small.remove_pipe("pipe-a")
     assert np.array_equal(table.data, before)
     assert small.version == 2
+
+
+def test_deferred_table_updates_wait_for_the_next_use_and_equal_a_full_rebuild(small):
+    """`defer_table_updates`: the changes are made (ids, versions) but the tables stay as they
+    were until one is used; then they are the tables of the final state, like eager updates."""
+    table = small.table(19.0)
+    before = table.data.copy()
+    arc = np.array([[375.0 * np.cos(t), 375.0 * np.sin(t), 200.0] for t in np.linspace(-0.5, 0.5, 20)])
+    small.add_pipe("pipe:a", arc, 19.0)
+    small.defer_table_updates()
+    small.add_pipe("pipe:b", arc + [0.0, 0.0, 150.0], 19.0)
+    small.modify_pipe("pipe:a", arc + [0.0, 0.0, -120.0], 19.0)
+    small.remove_pipe("pipe:b")
+    small.add_obstacle(ObstacleSpec(id="late", sphere={"center": [360, 0, 330], "radius": 15}))
+    assert small.pipe_ids() == ["pipe:a"] and "late" in small.obstacle_ids()
+    assert table.version < small.version and not np.array_equal(table.data, before)  # only pipe:a's add
+    with_a_only = table.data.copy()
+    small.remove_obstacle("late")
+    assert np.array_equal(table.data, with_a_only)
+    assert small.table(19.0) is table and table.version == small.version
+    _assert_same(table, _rebuilt(small, 19.0))
+    small.add_pipe("pipe:c", arc + [0.0, 0.0, 150.0], 19.0)  # no longer deferred
+    assert table.version == small.version
+    _assert_same(table, _rebuilt(small, 19.0))
+
+
+def test_a_lift_while_updates_are_deferred_puts_the_same_back(small):
+    table = small.table(19.0)
+    arc = np.array([[375.0 * np.cos(t), 375.0 * np.sin(t), 200.0] for t in np.linspace(-0.5, 0.5, 20)])
+    small.defer_table_updates()
+    small.add_pipe("pipe:a", arc, 19.0)
+    with small.lifted(["pipe:a"]):
+        assert small.pipe_ids() == []
+        _assert_same(small.table(19.0), _rebuilt(small, 19.0))
+    _assert_same(table, _rebuilt(small, 19.0))
+    assert small.pipe_ids() == ["pipe:a"]

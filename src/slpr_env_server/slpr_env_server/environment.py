@@ -27,8 +27,9 @@ class EngineEnvironment:
     """Everything a planner knows about the engine; one potential table per pipe diameter.
 
     Every accepted change (obstacle added, modified, removed, pipe added or removed) bumps
-    ``version`` and updates every cached table incrementally; a rejected change raises
-    SceneError and leaves everything as it was.
+    ``version`` and updates every cached table incrementally (at once, or when a table is next
+    used after `defer_table_updates`); a rejected change raises SceneError and leaves everything
+    as it was.
     """
 
     def __init__(
@@ -51,6 +52,8 @@ class EngineEnvironment:
         self.version = 0
         self._components: dict[str, ExternalComponent] = {}  # insertion order = summation order
         self._tables: dict[float, PotentialTable] = {}
+        # the table work of the changes since `defer_table_updates`: (EC set, its kept fields) or (id removed, None)
+        self._deferred: list[tuple[ExternalComponent | str, dict | None]] | None = None
         for spec in scene.obstacles:
             self._components[spec.id] = self._obstacle(spec, scene.obstacle_mesh(spec.id))
         for task in scene.tasks if reserve_port_straights else []:
@@ -101,6 +104,7 @@ class EngineEnvironment:
     def table(self, diameter: float) -> PotentialTable:
         """The potential table for pipes of ``diameter`` mm (built on first use, then kept up to date)."""
         key = float(diameter)
+        self.update_tables()
         if key not in self._tables:
             if not key > 0.0:
                 raise SceneError("table request", "diameter", f"must be positive, got {diameter}")
@@ -123,6 +127,7 @@ class EngineEnvironment:
     def save_tables(self, directory: str | Path) -> list[Path]:
         """Write every table built (or loaded) so far into ``directory``, each under the key of the
         current state; returns the files."""
+        self.update_tables()
         ids = [c.id for c in table_cache.cached_components(self)]
         return [table_cache.write_table(directory, table_cache.table_key(self, diameter), table, ids)
                 for diameter, table in self._tables.items()]
@@ -134,6 +139,7 @@ class EngineEnvironment:
         without building it, and later changes update it like a built one."""
         if not Path(directory).is_dir():
             return 0
+        self.update_tables()
         wanted = table_cache.cached_diameters(directory) if diameters is None else diameters
         missing = sorted({float(d) for d in wanted} - set(self._tables))
         if not missing:  # nothing to read: keying a table hashes every component
@@ -155,6 +161,24 @@ class EngineEnvironment:
         for diameter in wanted:
             self.table(diameter)
         self.save_tables(directory)
+
+    def defer_table_updates(self) -> None:
+        """Leave the tables as they are on the next changes, until a table is next used (`table`)
+        or `update_tables` runs: whoever must answer a change before its tables are needed does
+        the table work after the answer. Measured on the service benchmark: a registered pipe's
+        table work took 30-130 ms for the default engine's two tables, in the env_server before
+        it answered and in the planner before it sent the pipe, one after the other."""
+        if self._deferred is None:
+            self._deferred = []
+
+    def update_tables(self) -> None:
+        """Do the deferred table work (`defer_table_updates`) in the order of the changes."""
+        work, self._deferred = self._deferred, None
+        for change, fields in work or []:
+            if isinstance(change, str):
+                self._remove_from_tables(change)
+            else:
+                self._set_in_tables(change, fields)
 
     # ----- changes ----------------------------------------------------------------------------
     def add_obstacle(self, spec: ObstacleSpec) -> None:
@@ -256,6 +280,7 @@ class EngineEnvironment:
         with its own pipe lifted."""
         pipes = [self._components[key] for key in dict.fromkeys(pipe_ids)
                  if key in self._components and self._components[key].kind in PIPE_KINDS]
+        self.update_tables()  # the fields to put back are those of the tables as they stand
         fields = [self._remove(pipe.id) for pipe in pipes]
         try:
             yield
@@ -290,15 +315,29 @@ class EngineEnvironment:
         """fields: what `_remove` returned for this very component (reused for the tables it covers)."""
         self._components[component.id] = component
         self.version += 1
+        if self._deferred is not None:
+            self._deferred.append((component, fields))
+        else:
+            self._set_in_tables(component, fields)
+
+    def _remove(self, component_id: str) -> dict[int, tuple[PotentialTable, ComponentField]]:
+        """Remove an EC; its field per table (by the table's id) for `_set` to put the same EC back
+        (none while table updates are deferred)."""
+        del self._components[component_id]
+        self.version += 1
+        if self._deferred is not None:
+            self._deferred.append((component_id, None))
+            return {}
+        return self._remove_from_tables(component_id)
+
+    def _set_in_tables(self, component: ExternalComponent,
+                       fields: dict[int, tuple[PotentialTable, ComponentField]] | None) -> None:
         for table in self._tables.values():
             kept = (fields or {}).get(id(table))
             table.set_component(component, kept[1] if kept is not None and kept[0] is table else None)
             table.version = self.version
 
-    def _remove(self, component_id: str) -> dict[int, tuple[PotentialTable, ComponentField]]:
-        """Remove an EC; its field per table (by the table's id) for `_set` to put the same EC back."""
-        del self._components[component_id]
-        self.version += 1
+    def _remove_from_tables(self, component_id: str) -> dict[int, tuple[PotentialTable, ComponentField]]:
         fields = {}
         for table in self._tables.values():
             fields[id(table)] = (table, table.remove_component(component_id))

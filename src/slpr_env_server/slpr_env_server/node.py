@@ -184,7 +184,9 @@ class EnvServer(Node):
     def apply_pending(self, closed: bool = False) -> None:
         """Apply every queued update in arrival order, a pipe that clashes after the rest of the
         batch (`_apply_batch`), journal the accepted ones durably, then answer each with an event
-        and publish the final state once. closed: the last update closed the batch; else it waits
+        and publish the final state once. The tables are updated after the answers, for the state
+        (`EngineEnvironment.defer_table_updates`): a pipe's clash check is on its geometry, and a
+        planner waits for the answer. closed: the last update closed the batch; else it waits
         until none has arrived for coalesce_s."""
         if not self.pending:
             return
@@ -192,6 +194,7 @@ class EnvServer(Node):
         if not closed and now - self.last_arrival < self.coalesce_s \
                 and now - self.pending_since < COALESCE_MAX * self.coalesce_s:
             return  # a burst still arriving: a planner's moved pipes must land in one batch (`_apply_batch`)
+        self.environment.defer_table_updates()
         answers = self._apply_batch([self.pending.popleft() for _ in range(len(self.pending))])
         changed = [answer.obstacle_id for answer in answers if answer.accepted]
         if changed and self.journal is not None:
@@ -205,6 +208,7 @@ class EnvServer(Node):
             self.event_pub.publish(event)
         if changed:
             self.publish_state(changed)
+        self.environment.update_tables()  # none changed: nothing to do
 
     def _apply_batch(self, batch: list[ObstacleUpdate]) -> list[Answer]:
         """The answers to a batch's updates, in the order they were applied. A pipe refused for a

@@ -421,6 +421,7 @@ class PlannerNode(Node):
             self.get_logger().warning(f"goal for {goal.task.id} ({goal.method}) failed ({job.result.code.name}): "
                                       f"{job.result.message}")
             return
+        self.service.environment.defer_table_updates()  # done once the pipe is sent (`_push_pipes`)
         self.service.hold_pipe(goal.task.id)
         self._push_pipes()
         job.version = self.service.version
@@ -537,6 +538,7 @@ class PlannerNode(Node):
         them on."""
         updates = self.service.pipe_updates()
         if not updates:
+            self.service.environment.update_tables()
             return []
         updates.sort(key=lambda update: update.operation != "REMOVE")  # room is made before it is taken
         with self.state_lock:
@@ -553,6 +555,8 @@ class PlannerNode(Node):
             with self.state_lock:
                 self.answers.heard(msg)
             self.updates_pub.publish(msg)
+        # the mirror's table work of these pipes (`_route` defers it) runs while the env_server checks them
+        self.service.environment.update_tables()
         if not self.synced_once:
             return []  # no env_server (yet): the mirror alone holds them
         deadline, seen = time.monotonic() + CONFIRM_WAIT_S, None
