@@ -76,6 +76,7 @@ class RoutedPipe(ExternalComponent):
         """Index the samples of the pipe's runs (polylines sampled CENTERLINE_SPACING apart)."""
         self.samples = np.vstack(runs)
         self._tree = cKDTree(self.samples)
+        self._box = (self.samples.min(axis=0), self.samples.max(axis=0))
         self.margin = 0.5 * self.diameter
         self.distance_error = 0.5 * CENTERLINE_SPACING
         self.bounds = _bounds(to_cylindrical(self.samples))
@@ -92,9 +93,18 @@ class RoutedPipe(ExternalComponent):
 
     def distance(self, points: np.ndarray, cutoff: float = np.inf) -> np.ndarray:
         """Exact below cutoff, inf where the wall is farther: the tree then stops searching early
-        (a table update of a 1.7 m pipe queries 10^5 cell centres, most of them far away)."""
-        axis_distance, _ = self._tree.query(np.asarray(points, dtype=float),
-                                            distance_upper_bound=cutoff + 0.5 * self.diameter)
+        (a table update of a 1.7 m pipe queries 10^5 cell centres, most of them far away), and
+        points outside the samples' box grown by the cutoff are not searched at all (most of a
+        new pipe's samples, against most registered pipes, when the env_server checks it)."""
+        points = np.asarray(points, dtype=float)
+        bound = cutoff + 0.5 * self.diameter
+        near = slice(None)
+        if np.isfinite(bound):
+            low, high = self._box
+            near = np.flatnonzero(np.all((points >= low - bound) & (points <= high + bound), axis=1))
+        axis_distance = np.full(len(points), np.inf)
+        if len(axis_distance[near]):
+            axis_distance[near] = self._tree.query(points[near], distance_upper_bound=bound)[0]
         return axis_distance - 0.5 * self.diameter
 
 
@@ -162,9 +172,9 @@ def _bounds(zrt: np.ndarray) -> CylindricalBounds:
 
 def _resample(polyline: np.ndarray, spacing: float) -> np.ndarray:
     """Points along a polyline no more than ``spacing`` mm apart, including every vertex."""
-    pieces = [polyline[:1]]
-    for a, b in zip(polyline[:-1], polyline[1:]):
-        n = max(1, int(np.ceil(np.linalg.norm(b - a) / spacing)))
-        t = np.arange(1, n + 1)[:, None] / n
-        pieces.append(a + t * (b - a))
-    return np.vstack(pieces)
+    a, b = polyline[:-1], polyline[1:]
+    n = np.maximum(1, np.ceil(np.linalg.norm(b - a, axis=1) / spacing).astype(np.int64))
+    segment = np.repeat(np.arange(len(a)), n)
+    step = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n) + 1  # 1..n along each segment
+    t = (step / n[segment])[:, None]
+    return np.vstack([polyline[:1], a[segment] + t * (b - a)[segment]])
