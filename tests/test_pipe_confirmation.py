@@ -189,3 +189,16 @@ def test_answers_pair_updates_with_their_events_and_the_mirror_follows_them():
         assert "does not follow" in str(error)
     else:
         raise AssertionError("a version out of turn was followed")
+
+
+def test_the_mirror_knows_when_it_reserves_port_straights_the_env_server_does_not():
+    """A goal's rip-up reserves its planner's other goals' port straights (`layout.make_room`):
+    the mirror's tables then differ from the env_server's on purpose, and are not compared."""
+    scene = load_scene(SMALL_SCENE)
+    mirror = EnvironmentMirror(EngineEnvironment.from_scene(scene))
+    mirror.sync({}, 1, reserved=[scene.tasks[0].id])
+    assert not mirror.reserves_own_straights()
+    mirror.environment.reserve_port_straights([scene.tasks[1]], lead_ins=False)
+    assert mirror.reserves_own_straights()
+    mirror.environment.release_port_straights([scene.tasks[1].id])
+    assert not mirror.reserves_own_straights()

@@ -103,6 +103,7 @@ class EnvironmentMirror:
         self.server_pipes: dict[str, np.ndarray] = {}  # the centreline the env_server holds (or was sent) per pipe id
         self.confirmed: dict[str, np.ndarray] = {}  # the centreline per pipe id of the last published state
         self.sent: dict[str, np.ndarray] = {}  # the centreline this planner last sent per pipe id
+        self.reserved: set[str] = set()  # the tasks whose port straights the last published state reserves
 
     def adopt_cell_size(self, cell_size: float | None) -> bool:
         """Build tables as the env_server does (mm; None = each table's cell is its diameter).
@@ -154,7 +155,14 @@ class EnvironmentMirror:
         self.server_pipes = {key: centerline for key, (centerline, _) in pipes.items()}
         self.confirmed = dict(self.server_pipes)
         self.version = version
+        self.reserved = set(reserved)
         return change
+
+    def reserves_own_straights(self) -> bool:
+        """Whether the environment reserves port straights that the env_server does not (a goal's
+        rip-up holds those of its planner's other goals, `layout.make_room`): its tables then
+        differ from the env_server's on purpose."""
+        return set(self.environment.reserved_tasks()) != self.reserved
 
     def pipe_updates(self, task_ids) -> list[PipeUpdate]:
         """What the env_server must apply to hold the pipes of `task_ids` as the mirror holds them.

@@ -72,6 +72,7 @@ from slpr_planner.layout import LayoutError, LayoutProgress, routing_order
 from slpr_planner.planners import available_methods, get_planner
 from slpr_planner.route import Route
 from slpr_planner.mirror import EnvironmentChange, holds
+from slpr_planner.published_state import PublishedState
 from slpr_planner.routing_service import KEPT_STAGES, RoutingService
 
 TOPIC_ROUTES = "/slpr/routes"
@@ -172,7 +173,7 @@ class PlannerNode(Node):
         self.updates_pub = self.create_publisher(ObstacleUpdate, TOPIC_UPDATES, 100)
         self.path_pubs: dict[str, object] = {}
         self.jobs: queue.Queue = queue.Queue()
-        self.latest_state: ObstacleSet | None = None
+        self.latest_state: PublishedState | None = None
         self.tables: dict[float, PotentialTable] = {}  # the env_server's latest table per diameter (mm)
         self.state_lock = threading.Lock()
         self.synced_once = False
@@ -188,12 +189,14 @@ class PlannerNode(Node):
         self.refusals: dict[str, EnvironmentEvent] = {}  # pipe id -> the env_server's refusal of its last update
         self.acceptances: dict[str, EnvironmentEvent] = {}  # pipe id -> its acceptance (since it was last sent)
         self.confirmed_stamp = 0  # ns: the env_server's stamp on the last answer the mirror followed (`_catch_up`)
+        self.followed_version = -1  # the version of that answer
         self.answers = UpdateAnswers()  # the pipe updates heard, paired with the env_server's answers
         self.sent_stamp = 0  # ns: the stamp of this planner's last update (each a new one: answers name it)
         self.holders: dict[str, str] = {}  # task id -> the planner the layout queue gives it to
         self.queue_heard = False  # whether the latched layout queue has arrived (it may hold no task)
         group = ReentrantCallbackGroup()
-        self.create_subscription(ObstacleSet, TOPIC_OBSTACLES, self._on_state, latched(1), callback_group=group)
+        self.create_subscription(ObstacleSet, TOPIC_OBSTACLES, self._on_state, latched(1), callback_group=group,
+                                 raw=True)  # built in the worker, when not followed already (`PublishedState`)
         self.create_subscription(PotentialTable, TOPIC_TABLE, self._on_table, latched(10), callback_group=group)
         self.create_subscription(EnvironmentEvent, TOPIC_EVENTS, self._on_event, 1000, callback_group=group)
         self.create_subscription(ObstacleUpdate, TOPIC_UPDATES, self._on_update, 100, callback_group=group)
@@ -244,9 +247,10 @@ class PlannerNode(Node):
         return rec
 
     # ----- executor side: queue work ------------------------------------------------------
-    def _on_state(self, msg: ObstacleSet) -> None:
+    def _on_state(self, raw: bytes) -> None:
+        state = PublishedState(raw)
         with self.state_lock:
-            self.latest_state = msg
+            self.latest_state = state
         self.jobs.put("sync")
 
     def _on_table(self, msg: PotentialTable) -> None:
@@ -439,22 +443,30 @@ class PlannerNode(Node):
 
     def _apply_published_state(self) -> None:
         """Make the mirror the newest published state (with the env_server's table settings), check
-        its tables, and keep what changed for the next re-check."""
+        its tables, and keep what changed for the next re-check. A state the mirror has followed
+        to already through the env_server's answers (`_catch_up`) changes nothing: it is not built
+        (`PublishedState`), and its tables are checked when they are here already, unless a goal's
+        rip-up reserves port straights the env_server does not (they differ on purpose)."""
         with self.state_lock:
             state, self.latest_state = self.latest_state, None
         if state is None:
             return  # an older queued sync already applied the newest state
-        if state.version < self.service.version and messages.stamp_ns(state.header.stamp) < self.confirmed_stamp:
+        if state.version < self.service.version and state.stamp_ns < self.confirmed_stamp:
             return  # published before the answers the mirror followed already (`_catch_up`)
-        if state.scene and state.scene != self.scene.name:
-            self._refuse(f"the env_server publishes scene {state.scene!r}, this planner loaded {self.scene.name!r}")
-            return
-        cell_size = messages.table_cell_size_mm(state)
-        if self.service.adopt_cell_size(cell_size):
-            self.get_logger().info(f"tables built like the env_server's: cell size "
-                                   f"{'the pipe diameter' if cell_size is None else f'{cell_size:g} mm'}")
-        change = self.service.sync(messages.obstacles_from_msg(state), int(state.version),
-                                   messages.pipes_from_msg(state), list(state.reserved_tasks))
+        followed = state.version == self.service.version == self.followed_version
+        if followed:
+            change = EnvironmentChange(version=state.version)
+        else:
+            msg = state.message
+            if msg.scene and msg.scene != self.scene.name:
+                self._refuse(f"the env_server publishes scene {msg.scene!r}, this planner loaded {self.scene.name!r}")
+                return
+            cell_size = messages.table_cell_size_mm(msg)
+            if self.service.adopt_cell_size(cell_size):
+                self.get_logger().info(f"tables built like the env_server's: cell size "
+                                       f"{'the pipe diameter' if cell_size is None else f'{cell_size:g} mm'}")
+            change = self.service.sync(messages.obstacles_from_msg(msg), int(state.version),
+                                       messages.pipes_from_msg(msg), list(msg.reserved_tasks))
         self.synced_once = True
         with self.state_lock:
             self.answers.forget(int(state.version))
@@ -465,7 +477,8 @@ class PlannerNode(Node):
             recording.log_environment_version(self.recording, self.service.environment, change.changed_ids,
                                               version=int(state.version))
             self.recording.flush(timeout_sec=5.0)
-        self._check_tables(int(state.version))
+        if not (followed and self.service.mirror.reserves_own_straights()):
+            self._check_tables(int(state.version), wait=not followed)
         if self.tuner is not None:
             self.tuner.on_change(self.service.environment, self.service.version)  # a fine-tune when stale
         self._note(change)
@@ -495,19 +508,26 @@ class PlannerNode(Node):
                 return  # planners send pipes only
             own = accepted.update.source == self.name
             self._note(self.service.advance(accepted.version, change, own=own))
+            self.followed_version = int(accepted.version)
             self.confirmed_stamp = max(self.confirmed_stamp, accepted.answered_ns)
             if not own:
                 self.get_logger().info(f"environment version {accepted.version}: {change.operation} {change.id} "
                                        f"from {accepted.update.source} (ahead of its state)")
 
-    def _check_tables(self, version: int) -> None:
-        """Compare each table of the mirror with the one the env_server published for this version."""
+    def _check_tables(self, version: int, wait: bool = True) -> None:
+        """Compare each table of the mirror with the one the env_server published for this version.
+        wait False: only when they are here already (a state the mirror followed to through the
+        answers: the env_server publishes the tables after it, and waiting for them held up a
+        planner's next goal by 10-45 ms, measured; the tables guide the search, the exact check
+        judges every route)."""
         deadline = time.monotonic() + TABLE_WAIT_S
         while True:
             with self.state_lock:
                 tables = dict(self.tables)
             if tables and min(t.version for t in tables.values()) >= version:
                 break
+            if not wait:
+                return
             if time.monotonic() > deadline or not rclpy.ok(context=self.context):
                 self.get_logger().warning(f"no potential tables of version {version} from the env_server within "
                                           f"{TABLE_WAIT_S:.0f} s: tables not checked")
@@ -575,7 +595,7 @@ class PlannerNode(Node):
             needed = max((int(event.version) for event in refused.values()), default=0)
             if state is not None and (id(state), len(refused)) != seen and state.version >= needed:
                 seen = (id(state), len(refused))
-                done = holds(messages.pipes_from_msg(state), accepted)
+                done = holds(messages.pipes_from_msg(state.message), accepted)
                 if done:
                     self._apply_state()
             else:  # a batch refused whole publishes no state: the mirror may hold the one it was refused on
