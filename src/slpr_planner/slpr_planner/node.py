@@ -367,6 +367,8 @@ class PlannerNode(Node):
             finally:
                 if isinstance(job, RouteJob):
                     job.done.set()
+                    # the mirror's table work for the goal's pipe, deferred for its answer (`_route`)
+                    self.service.environment.update_tables()
 
     def _adopt_tuned_model(self) -> None:
         """Plan with the engine model the tuner has now (a fine-tune that finished since the last job)."""
@@ -425,7 +427,7 @@ class PlannerNode(Node):
             self.get_logger().warning(f"goal for {goal.task.id} ({goal.method}) failed ({job.result.code.name}): "
                                       f"{job.result.message}")
             return
-        self.service.environment.defer_table_updates()  # done once the pipe is sent (`_push_pipes`)
+        self.service.environment.defer_table_updates()  # done once the goal has its result (`_work`)
         self.service.hold_pipe(goal.task.id)
         self._push_pipes()
         job.version = self.service.version
@@ -558,7 +560,6 @@ class PlannerNode(Node):
         them on."""
         updates = self.service.pipe_updates()
         if not updates:
-            self.service.environment.update_tables()
             return []
         updates.sort(key=lambda update: update.operation != "REMOVE")  # room is made before it is taken
         with self.state_lock:
@@ -575,8 +576,6 @@ class PlannerNode(Node):
             with self.state_lock:
                 self.answers.heard(msg)
             self.updates_pub.publish(msg)
-        # the mirror's table work of these pipes (`_route` defers it) runs while the env_server checks them
-        self.service.environment.update_tables()
         if not self.synced_once:
             return []  # no env_server (yet): the mirror alone holds them
         deadline, seen = time.monotonic() + CONFIRM_WAIT_S, None
