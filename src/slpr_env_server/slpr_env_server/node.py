@@ -208,7 +208,7 @@ class EnvServer(Node):
             self.event_pub.publish(event)
         if changed:
             self.publish_state(changed)
-        self.environment.update_tables()  # none changed: nothing to do
+        self.environment.update_tables()  # publish_state did, unless nothing was accepted
 
     def _apply_batch(self, batch: list[ObstacleUpdate]) -> list[Answer]:
         """The answers to a batch's updates, in the order they were applied. A pipe refused for a
