@@ -98,12 +98,12 @@ class RoutedPipe(ExternalComponent):
         new pipe's samples, against most registered pipes, when the env_server checks it)."""
         points = np.asarray(points, dtype=float)
         bound = cutoff + 0.5 * self.diameter
-        near = slice(None)
-        if np.isfinite(bound):
-            low, high = self._box
-            near = np.flatnonzero(np.all((points >= low - bound) & (points <= high + bound), axis=1))
+        if not np.isfinite(bound):
+            return self._tree.query(points)[0] - 0.5 * self.diameter
+        low, high = self._box
+        near = np.flatnonzero(np.all((points >= low - bound) & (points <= high + bound), axis=1))
         axis_distance = np.full(len(points), np.inf)
-        if len(axis_distance[near]):
+        if near.size:
             axis_distance[near] = self._tree.query(points[near], distance_upper_bound=bound)[0]
         return axis_distance - 0.5 * self.diameter
 
