@@ -47,6 +47,7 @@ class ForkedCall:
             else:
                 ok, value = False, f"no answer within {self.timeout_s:g} s"
         except (EOFError, OSError) as error:
+            self._process.join(timeout=5.0)  # its end can reach the pipe before its exit code is known
             ok, value = False, f"the child ended without a result ({error!r}, exit code {self._process.exitcode})"
         finally:
             self.close()
