@@ -52,7 +52,8 @@ def test_a_call_not_waited_for_is_killed_when_closed():
     assert not process.is_alive() and process.exitcode is not None
 
 
-def test_slpr_polishes_its_geometric_starts_in_a_child_unless_other_planners_share_the_cores(tmp_path, monkeypatch):
+def test_slpr_polishes_its_geometric_starts_in_a_child_unless_other_planners_share_the_cores(tmp_path, monkeypatch,
+                                                                                              caplog):
     small = EngineEnvironment.from_scene(load_scene(SCENES / "test-small.yaml"))
     task = small.scene.task("around-block")
     calls = tmp_path / "polish-calls"
@@ -65,7 +66,9 @@ def test_slpr_polishes_its_geometric_starts_in_a_child_unless_other_planners_sha
 
     monkeypatch.setattr(polish_module, "polish_route", recorded)
     service = RoutingService(small, method="slpr", episodes=64, seed=3)
-    alone = service.route(task)
+    with caplog.at_level(logging.WARNING, logger="slpr_planner.forked"):
+        alone = service.route(task)
+    assert "forked call failed" not in caplog.text  # the child's routes were used, not computed again here
     assert alone.success and check_route(small, task, alone.curve).valid
     pids = calls.read_text().split()
     assert pids.count(str(os.getpid())) >= 1  # the proposal's start, polished here
