@@ -355,6 +355,8 @@ class PlannerNode(Node):
                     self._sync()
                 elif job == "markers":
                     self._publish_markers()
+                elif job == "tables":  # the mirror's table work for a goal's pipe, deferred for its answer
+                    self.service.environment.update_tables()
                 elif job == "shorter":
                     self._shorten_deferred()
                 else:
@@ -367,8 +369,6 @@ class PlannerNode(Node):
             finally:
                 if isinstance(job, RouteJob):
                     job.done.set()
-                    # the mirror's table work for the goal's pipe, deferred for its answer (`_route`)
-                    self.service.environment.update_tables()
 
     def _adopt_tuned_model(self) -> None:
         """Plan with the engine model the tuner has now (a fine-tune that finished since the last job)."""
@@ -427,7 +427,7 @@ class PlannerNode(Node):
             self.get_logger().warning(f"goal for {goal.task.id} ({goal.method}) failed ({job.result.code.name}): "
                                       f"{job.result.message}")
             return
-        self.service.environment.defer_table_updates()  # done once the goal has its result (`_work`)
+        self.service.environment.defer_table_updates()  # done once the goal has its result (job "tables")
         self.service.hold_pipe(goal.task.id)
         self._push_pipes()
         job.version = self.service.version
@@ -436,6 +436,7 @@ class PlannerNode(Node):
                                 for r in moved)
             self.get_logger().info(f"goal for {goal.task.id}: moved {lengths} to make room")
         job.published = self.publish(job.result, *moved)[0]
+        self.jobs.put("tables")
 
     # ----- the environment state ----------------------------------------------------------
     def _apply_state(self) -> None:
