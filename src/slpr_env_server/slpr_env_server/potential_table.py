@@ -430,9 +430,11 @@ class PotentialTable:
             self._ec_potential[region] = 0.0
             self._ec_repulsive[region] = False
             self._ec_slack[region] = np.inf
+            in_region = np.zeros(self._data.size, dtype=bool)  # a gather per EC, not np.isin's sort
+            in_region[region] = True
             for component_id in self._order:
                 f = self._fields[component_id]
-                sel = np.isin(f.cells, region, assume_unique=True)
+                sel = in_region[f.cells]
                 cells = f.cells[sel]
                 self._ec_potential[cells] += f.potential[sel]
                 self._ec_repulsive[cells] |= f.repulsive[sel]
