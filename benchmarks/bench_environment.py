@@ -3,7 +3,9 @@
     PYTHONPATH=src/slpr_env_server .venv/bin/python benchmarks/bench_environment.py [--scene FILE] [--repeat N]
 
 Prints the full table build (obstacle models + table), one-obstacle incremental updates, a batch
-query of 100,000 points and 10 rays for 1,000 points, each with its ratio to the full build.
+query of 100,000 points and 10 rays for 1,000 points, each with its ratio to the full build; then
+the lift and restore of every task's pipe (each a straight line between its ports here), which a
+layout's probe and rip-up do round their plans (`EngineEnvironment.lifted`).
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import numpy as np
 
 from slpr_env_server.environment import EngineEnvironment
 from slpr_env_server.layout_space import to_cartesian
+from slpr_env_server.pipes import pipe_id
 from slpr_env_server.scene import load_scene
 
 DEFAULT_SCENE = Path(__file__).resolve().parents[1] / "configs" / "scenes" / "engine-default.yaml"
@@ -42,6 +45,17 @@ def random_points(environment: EngineEnvironment, count: int, seed: int) -> np.n
         ]
     )
     return to_cartesian(zrt)
+
+
+def add_port_lines(environment: EngineEnvironment, step_mm: float = 5.0) -> list[str]:
+    """Register each task's pipe as the straight line between its ports; -> the pipe ids."""
+    ids = []
+    for task in environment.scene.tasks:
+        a, b = np.asarray(task.start.point, float), np.asarray(task.target.point, float)
+        count = max(int(np.ceil(np.linalg.norm(b - a) / step_mm)), 1)
+        environment.add_pipe(pipe_id(task.id), a + np.linspace(0.0, 1.0, count + 1)[:, None] * (b - a), task.diameter)
+        ids.append(pipe_id(task.id))
+    return ids
 
 
 def main() -> None:
@@ -87,6 +101,16 @@ def main() -> None:
     for name, seconds in figures.items():
         print(f"{name:22s} {seconds:10.4f} {TARGETS[name]:8.3f} {seconds / figures['full build']:20.4f}")
     print(f"incremental updates measured: {', '.join(f'{u:.3f}' for u in updates)} s (2 scenarios, remove, add)")
+
+    pipes = add_port_lines(environment)
+    table = environment.table(args.diameter)
+
+    def lift_and_restore() -> None:
+        with environment.lifted(pipes):
+            environment.table(args.diameter)
+        environment.table(args.diameter)
+
+    print(f"lift and restore of {len(pipes)} pipes: {best_of(args.repeat, lift_and_restore):.4f} s")
 
 
 if __name__ == "__main__":
