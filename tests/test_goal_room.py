@@ -170,8 +170,9 @@ def test_a_failed_early_move_is_followed_by_the_full_move_a_grown_one_by_the_slo
     stages = [(s.task, s.stage) for s in steps if s.route is not None]
     rip_up = [("short-stub", "probe"), ("axial", "re-route")]  # the probe's straight line is taken
     if early_move == "fails":
-        # the early move (axial's quick plans, its probe among them, fail), then the full move
-        assert stages[:2] == rip_up and stages.count(("short-stub", "probe")) == 2
+        # the early move (axial's quick plans, its probe among them, fail), then the full move,
+        # which takes the goal's probe from the early one (the same obstacles and straights)
+        assert stages[:2] == rip_up and stages.count(("short-stub", "probe")) == 1
         assert stages[-1] == ("axial", "full")
         assert own_plans == [("short-stub", True, None, False)]  # its quick plan alone: no slow chain
     else:

@@ -349,6 +349,36 @@ def test_making_room_with_quick_plans_only_never_plans_in_full(scene):
     assert outcomes == {True: (True, False), False: (True, True)}
 
 
+def test_a_goals_later_move_takes_its_probe_until_an_obstacle_changes(scene):
+    """The quick-only move fails (axial's quick re-route is blocked); the full move after it, given
+    the goal's probes, plans no probe of short-stub again and routes both. After an obstacle is
+    added, the probe is planned again."""
+    axial, stub = tasks_of(scene, "axial", "short-stub")
+    environment = EngineEnvironment.from_scene(scene)
+    placed = route_layout(environment, PlannerRouter("bent"), tasks=[axial])
+    failed = PlannerRouter("straight")(stub, environment)
+    probes, probed = {}, []
+
+    def move(quick_only: bool):
+        for task_id in ("axial", "short-stub"):  # as before the move (what the routing service puts back)
+            if pipe_id(task_id) in environment.pipe_ids():
+                environment.remove_pipe(pipe_id(task_id))
+        environment.add_pipe(pipe_id("axial"), placed.routes["axial"].curve.sample_by_arc_length(5.0), axial.diameter)
+        steps = []
+        result = make_room(environment, StraightThenBent(), stub, failed, held={"axial": axial},
+                           routes=placed.routes, quick_only=quick_only, progress=steps.append, probes=probes)
+        probed.append(sum((s.task, s.stage) == ("short-stub", "probe") for s in steps if s.route is not None))
+        return result.routes["short-stub"].success, result.routes["axial"].success
+
+    assert move(quick_only=True) == (True, False) and set(probes) == {"short-stub"}
+    early = probes["short-stub"][1]
+    assert move(quick_only=False) == (True, True) and probes["short-stub"][1] is early
+    environment.add_obstacle(ObstacleSpec.model_validate(
+        {"id": "far", "box": {"center": [-390.0, 0.0, 200.0], "size": [10.0, 10.0, 10.0]}}))
+    move(quick_only=False)
+    assert probed == [1, 0, 1] and probes["short-stub"][1] is not early
+
+
 def test_making_room_never_rips_up_the_goal_for_a_pipe_it_moved(scene):
     """crossing's straight line cuts axial's: axial is ripped up for it and its quick re-route (its
     straight line, with every pipe lifted a valid probe) is blocked by crossing alone. The quick-only

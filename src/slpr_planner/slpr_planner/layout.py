@@ -338,12 +338,18 @@ def route_claimed(environment: EngineEnvironment, router: Router, task: TaskSpec
 def make_room(environment: EngineEnvironment, router: Router, task: TaskSpec, failed: Route, *,
               held: Mapping[str, TaskSpec], routes: Mapping[str, Route], order: Sequence[str] | None = None,
               max_rounds: int = DEFAULT_MAX_ROUNDS, progress: ProgressCallback | None = None,
-              quick_only: bool = False) -> LayoutResult | None:
+              quick_only: bool = False, probes: dict[str, tuple[tuple, Route]] | None = None
+              ) -> LayoutResult | None:
     """A task planned on its own (a goal) found no valid route (`failed`): when pipes of the `held`
     tasks (their `routes` registered) block it, rip them up and re-route them around it, as a
     layout does for its tasks. None when none of them blocks it (no valid probe, or the probe
     clashes with no held pipe): moving them cannot help. The result covers the tasks planned.
-    quick_only: every plan a quick try (a router's), none in full (a first, cheap attempt)."""
+    quick_only: every plan a quick try (a router's), none in full (a first, cheap attempt).
+    probes: the goal's valid probes of earlier moves for it, each with what it was planned on
+    (`_probe_ground`); one planned on the same obstacles and port straights is taken, not planned
+    again (with every pipe lifted, the pipes moved since do not matter: a goal's early move, then
+    its full move, planned new-8's probe twice in 6 s on the service benchmark), and a valid probe
+    planned here is added."""
     started = time.perf_counter()
     mine = [*held.values(), task]
     layout = _Layout(environment, router, mine, routing_order(mine, order), progress)
@@ -365,6 +371,11 @@ def make_room(environment: EngineEnvironment, router: Router, task: TaskSpec, fa
     reserved = set(environment.reserved_tasks())
     unreserved = [t.id for t in mine if t.id not in reserved]
     environment.reserve_port_straights(mine, lead_ins=False)
+    ground = _probe_ground(environment)
+    earlier = (probes or {}).get(task.id)
+    if earlier is not None and _same_ground(earlier[0], ground):
+        layout.probes[task.id] = earlier[1]
+        layout.attempts[task.id] += 1  # planned, if not in this call
     try:
         if not layout._blockers(task.id):
             return None
@@ -372,6 +383,18 @@ def make_room(environment: EngineEnvironment, router: Router, task: TaskSpec, fa
         return layout.result(rounds, time.perf_counter() - started, planned_only=True)
     finally:
         environment.release_port_straights(unreserved)
+        if probes is not None and task.id in layout.probes and layout.probes[task.id].success:
+            probes[task.id] = (ground, layout.probes[task.id])
+
+
+def _probe_ground(environment: EngineEnvironment) -> tuple:
+    """What a probe is planned on besides the pipes it lifts: the obstacles (each one's object: a
+    changed obstacle is a new one) and the tasks whose port straights are reserved."""
+    return tuple(environment.obstacle(o) for o in environment.obstacle_ids()), tuple(environment.reserved_tasks())
+
+
+def _same_ground(a: tuple, b: tuple) -> bool:
+    return len(a[0]) == len(b[0]) and all(x is y for x, y in zip(a[0], b[0])) and sorted(a[1]) == sorted(b[1])
 
 
 def recheck_layout(environment: EngineEnvironment, router: Router, routes: dict[str, Route], *,

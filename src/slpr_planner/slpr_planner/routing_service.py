@@ -248,14 +248,16 @@ class RoutingService:
         goal_started = time.perf_counter()
         early, grown = "not tried", None  # the early move's outcome and its refused move (`_make_room`)
         searched_at = None  # the mirror version on which the quick plan found nothing valid
+        probes: dict = {}  # the goal's valid probes, for a later move of the goal (layout.make_room)
         if self._moves_early(task, method):
             route = self._plan(task, method, quick=True, progress=progress, cancel_checker=cancel_checker,
                                budget_s=budget_s)
             if not route.success and not cancel_checker():
                 searched_at = self.mirror.version if route.code != ErrorCode.TIMED_OUT else None
-                route, early, grown = self._make_room(task, route, layout_progress, max_added=EARLY_ROOM_MAX_ADDED)
+                route, early, grown = self._make_room(task, route, layout_progress, probes,
+                                                      max_added=EARLY_ROOM_MAX_ADDED)
             if early == "unroutable" and not cancel_checker():
-                route, _, _ = self._make_room(task, route, layout_progress, blocked=True)
+                route, _, _ = self._make_room(task, route, layout_progress, probes, blocked=True)
             if route.success:
                 route = _goal_timed(route, goal_started)
                 self.methods[task.id] = method
@@ -286,7 +288,7 @@ class RoutingService:
             if early == "grown" and self.mirror.version == version:
                 route = self._adopt_move(task, grown)
             else:
-                route, _, _ = self._make_room(task, route, layout_progress, blocked=early == "grown")
+                route, _, _ = self._make_room(task, route, layout_progress, probes, blocked=early == "grown")
         route = _goal_timed(route, goal_started)
         if route.success:
             self.methods[task.id] = method
@@ -301,8 +303,9 @@ class RoutingService:
                 and task.id not in self.routes and bool(self.method_options.get(method, {}).get("engine_model")))
 
     def _make_room(self, task: TaskSpec, failed: Route,
-                   progress: Callable[[LayoutProgress], None] | None, max_added: float | None = None,
-                   blocked: bool = False) -> tuple[Route, str, LayoutResult | None]:
+                   progress: Callable[[LayoutProgress], None] | None, probes: dict,
+                   max_added: float | None = None, blocked: bool = False
+                   ) -> tuple[Route, str, LayoutResult | None]:
         """A goal's task (holding no valid route) whose failure names a rule broken against a pipe
         of this planner's other tasks (a second search is spent only where pipes are in the way;
         blocked: an earlier probe found them in the way): when they block it, rip them up and
@@ -313,7 +316,8 @@ class RoutingService:
         most this share longer than they were. -> (the route, what came of it: "not tried" (nothing
         blocks, or moves are off), "moved", "unroutable" (a plan of the move failed) or "grown"
         (every plan valid, the move refused for the moved pipes' growth), and the refused move
-        when grown (`_adopt_move` makes it later))."""
+        when grown (`_adopt_move` makes it later)). probes: the goal's valid probes so far
+        (layout.make_room's)."""
         held = {task_id: self.tasks[task_id] for task_id in self.routes if task_id != task.id}
         # The early move's probe is one quick plan, so it asks the probe itself whether pipes block
         # (a failure may name only the rule its best attempt broke: pipe-11's a bend radius); the
@@ -325,7 +329,7 @@ class RoutingService:
         self.room_for.add(task.id)  # its pipe goes to the env_server with the moved ones (pipe_updates)
         result = make_room(self.environment, self._router(), task, failed, held=held, routes=self.routes,
                            order=self._first({*held, task.id}),
-                           progress=self._tracked(progress), quick_only=max_added is not None)
+                           progress=self._tracked(progress), quick_only=max_added is not None, probes=probes)
         if result is None:
             return failed, "not tried", None
         moved = [task_id for task_id in result.order if task_id != task.id]
