@@ -10,7 +10,7 @@ from slpr_env_server.scene import load_scene
 from slpr_planner import polish
 from slpr_planner.evaluation import judged_route
 from slpr_planner.exact_check import axis_clearance
-from slpr_planner.polish import _Polisher, polish_route, tighten_route
+from slpr_planner.polish import RESCUE_SHORTFALL_MM, PolishResult, _Polisher, polish_route, rescue_route, shortfall, tighten_route
 from slpr_planner.ports import route_curve
 from slpr_planner.rl.config import EnvConfig, PolishConfig
 
@@ -166,6 +166,28 @@ def test_a_tightened_route_that_breaks_a_rule_is_not_taken(environment, task, mo
     monkeypatch.setattr(polish, "_descend", through_the_block)
     assert tighten_route(environment, task, polished, config) is polished
     assert tighten_route(environment, task, polished, replace(config, tighten_ms=0.0)) is polished
+
+
+def test_a_failed_polish_a_few_mm_short_of_the_gap_is_rescued_past_the_tables_bounds(environment, task):
+    """A route pushed towards the block until it breaks the 5 mm gap by a few mm (as a polish
+    stopped by the table's bounds beside a neighbour leaves it) descends valid against the
+    estimated zones; one pushed in deeper than RESCUE_SHORTFALL_MM is not tried."""
+    config = PolishConfig(budget_ms=1e5, tighten_ms=1e5)
+    tightened = tighten_route(environment, task, polish_route(
+        environment, task, detour(6, 100.0, np.random.default_rng(0)), config=config).route, config)
+    points, weights = _free(tightened)
+
+    def pushed(mm: float) -> PolishResult:
+        closer = points - np.array([mm, 0.0, 0.0])  # the block is at x = 0, the detour at x = 100
+        route = judge(environment, task, closer, weights)
+        return PolishResult(route, closer, weights, route.metrics.length, False, 0)
+
+    near, deep = pushed(8.0), pushed(30.0)
+    assert not near.route.success and 0.0 < shortfall(near.route) <= RESCUE_SHORTFALL_MM, near.route.message
+    rescued = rescue_route(environment, task, near, config)
+    assert rescued is not None and rescued.success, near.route.message
+    assert judge(environment, task, *_free(rescued)).success
+    assert shortfall(deep.route) > RESCUE_SHORTFALL_MM and rescue_route(environment, task, deep, config) is None
 
 
 def _free(route):

@@ -41,6 +41,8 @@ length (1232 mm).
 diagonal inside the true ones, so a polished route keeps 19-31 mm of wall clearance where the
 gap is 5 mm; against the table's estimated zones (its slack interpolated between cell centres)
 the descent comes within a few mm of the gap, and the gate judges the result again.
+`rescue_route` does the same for a polish that failed by a few mm (beside a neighbour the bounds
+left no room to bend open), before a plan gives up.
 
 `validity.check_route` (through ``evaluation.judged_route``) is the gate, and at tens of ms per
 route the dearest part, so only the end result is judged; when it fails, the route before the
@@ -58,6 +60,7 @@ bend rule alone (new-1 of the service benchmark, alternated: 1.79-1.98 -> 1.35-1
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -84,6 +87,7 @@ _COMPASS_STEPS = (0.08, 0.02, 0.005)  # compass search mesh sizes (8 mm, 2 mm, 0
 # quarter of the cuts found on the default engine's tasks were within 1%: the start's own shape)
 _SHORTCUT_GAIN = 0.05
 _LATE_CHECKS = 3  # exact checks the gate may make after the budget (the first is one of them)
+RESCUE_SHORTFALL_MM = 7.0  # a failed polish short of its rules by more is not rescued (`rescue_route`)
 # shares of budget_ms by when the shortening and the point dropping end (the final polish after
 # the last removal has the rest): a shorter route is cheaper to polish, so drops come early
 _SHORTEN_SHARE, _DROP_SHARE = 0.25, 0.85
@@ -652,8 +656,49 @@ def tighten_route(environment, task, route: Route, config: PolishConfig = Polish
         return route
     free_points = route.curve.control_points[STUB_POINTS:-STUB_POINTS]
     free_weights = route.curve.weights[STUB_POINTS:-STUB_POINTS]
+    for tightened in _past_the_bounds(environment, task, free_points, free_weights, route.metrics.raw_length,
+                                      config, env_config, method):
+        if tightened.success and tightened.metrics.length < route.metrics.length:
+            return tightened
+    return route
+
+
+def rescue_route(environment, task, failed: PolishResult, config: PolishConfig = PolishConfig(),
+                 env_config: EnvConfig = EnvConfig(), method: str = "slpr") -> Route | None:
+    """A failed polish's shape descended once more against the table's estimated zones, as
+    `tighten_route` does, then judged: the first valid of that shape and the one halfway to it,
+    else None. Where a route must pass close to a pipe or an obstacle, the bounds' extra clearance
+    (19-31 mm where the gap is 5) can leave no room to bend open: on the service benchmark new-8's
+    every polish broke the bend radius (26-36 mm, 38 required) beside new-7's port, and new-9's
+    broke it or the gap to new-7 by a few mm; both then moved pipes (3-21 s a goal). Descended this
+    way (0.1-0.17 s each), one of new-8's four failed polishes came out valid in each of three
+    plans, and one of new-9's in two of three: those that fell short by 2.1-6.8 mm, none of those
+    short by 8 mm or more (pipe-11's, 10-36 mm, which needs its neighbour moved). So a failure
+    short by more than RESCUE_SHORTFALL_MM (`shortfall`) is not tried. None without a curve, or
+    with tighten_ms 0."""
+    if not (config.enabled and config.tighten_ms > 0 and failed.route.curve is not None
+            and shortfall(failed.route) <= RESCUE_SHORTFALL_MM):
+        return None
+    for rescued in _past_the_bounds(environment, task, failed.free_points, failed.free_weights,
+                                    failed.raw_length_mm, config, env_config, method):
+        if rescued.success:
+            return rescued
+    return None
+
+
+def shortfall(route: Route) -> float:
+    """How far (mm) a failed route misses its rules at worst: the largest shortfall of its
+    violations (gap, bend radius or straight missing); inf when it names none."""
+    return max((v.amount for v in route.violations), default=math.inf)
+
+
+def _past_the_bounds(environment, task, free_points: np.ndarray, free_weights: np.ndarray,
+                     raw_length: float | None, config: PolishConfig, env_config: EnvConfig, method: str):
+    """The shape (free points, weights) descended for ``config.tighten_ms`` against the table's
+    estimated zones, then the one halfway to it, each judged (lazily, in that order); nothing when
+    the descent did not move it."""
     if not len(free_points):
-        return route
+        return
     polisher = _Polisher(environment, task, config, env_config, method)
     clock = _Clock(config.tighten_ms)
     batch = polisher.batch(len(free_points), estimate=True)
@@ -661,10 +706,7 @@ def tighten_route(environment, task, route: Route, config: PolishConfig = Polish
     x, _ = _descend(batch, clock, x0, clock.at(1.0), config.max_evaluations)
     for shape in (x, 0.5 * (x0 + x)) if np.any(x != x0) else ():
         points, weights = batch.unpack(shape)
-        tightened = polisher.judge(points, weights, route.metrics.raw_length, screen=True)
-        if tightened.success and tightened.metrics.length < route.metrics.length:
-            return tightened
-    return route
+        yield polisher.judge(points, weights, raw_length, screen=True)
 
 
 def _drop_points(polisher: _Polisher, clock: _Clock, x: np.ndarray) -> list[tuple[int, np.ndarray]]:

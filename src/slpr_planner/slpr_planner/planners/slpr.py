@@ -17,8 +17,11 @@ the second core while the search runs, ``GeometricStarts``): the shortest way ro
 on a grid (``grid_path``) and the straight line between the port stubs, which the polish pushes
 out of the obstacles it crosses (``nurbs_fit.line_start``; pipe-13 1159-1165 -> 1130-1134 mm,
 BIT* 1142-1166 mm), the shortest valid one then tightened (``polish.tighten_route``: past the
-table's bounds, judged again); only when none is valid, a search of WIDER_SEARCH times the
-rollouts on other samples, then a fine-tune of ``finetune_episodes`` from the engine policy, and
+table's bounds, judged again). When none is valid, the failed polishes a few mm short of their
+rules descend past the table's bounds too (``polish.rescue_route``: a route squeezed beside a
+neighbour, whose bounds left it no room to bend open); only when none of them is valid, a
+search of WIDER_SEARCH times the rollouts on other samples, then a fine-tune of
+``finetune_episodes`` from the engine policy, and
 when that finds nothing valid either, the pipe trained alone as without an engine model. With
 ``fallbacks=False`` the search and its polish are all (a layout's quick try: a task that other
 pipes block is found by its probe and ripped up in about a second, not after the slow fallbacks).
@@ -207,10 +210,12 @@ class SlprPlanner:
                 required: bool = True) -> Route | None:
         """The route of a training (or search) result: its starts ranked (``polish.rank_starts``),
         the first that polishes valid (with polish_routes N: the shortest valid of the first N),
-        else the first start polished as given (not screened), else its chosen route. Raises NoValidRouteFound when there is nothing to polish (None
-        instead when not required: the engine search falls back to a fine-tune, the fine-tune to
-        training the pipe alone)."""
-        from slpr_planner.polish import polish_route, rank_starts, tighten_route
+        else the first start polished as given (not screened), else the shortest valid geometric
+        start, else the first failed polish that descends valid past the table's bounds
+        (``polish.rescue_route``), else its chosen route. Raises NoValidRouteFound when there is
+        nothing to polish (None instead when not required: the engine search falls back to a
+        fine-tune, the fine-tune to training the pipe alone)."""
+        from slpr_planner.polish import polish_route, rank_starts, rescue_route, shortfall, tighten_route
 
         if self.training_csv is not None:
             result.curve.to_csv(self.training_csv)
@@ -227,13 +232,15 @@ class SlprPlanner:
                 f"{self.config.env.max_steps} steps ({result.episodes} episodes)")
         route = result.chosen
         if self.config.polish.enabled:
-            best, first = None, None
+            best, first, failures = None, None, []
             ranked = rank_starts(environment, task, starts, self.config.polish, self.config.env)
             for tried, start in enumerate(ranked[:max(SHAPE_TRIES, self.polish_routes)], 1):
-                polished = polish_route(environment, task, start.free_points, start.free_weights,
-                                        self.config.polish, self.config.env,
-                                        raw_length_mm=start.raw_length_mm).route
+                outcome = polish_route(environment, task, start.free_points, start.free_weights,
+                                       self.config.polish, self.config.env, raw_length_mm=start.raw_length_mm)
+                polished = outcome.route
                 first = first or polished
+                if not polished.success:
+                    failures.append(outcome)
                 if polished.success and (best is None or polished.metrics.length < best.metrics.length):
                     best = polished
                 if best is not None and tried >= self.polish_routes:
@@ -244,11 +251,17 @@ class SlprPlanner:
                 # into a bend 0.1-3.8 mm under the radius just past its start straight. The first
                 # start as given, polished alone, falls back to itself.
                 points, weights = starts[0]
-                polished = polish_route(environment, task, points, weights, self.config.polish,
-                                        self.config.env).route
-                best = polished if polished.success else None
+                as_given = polish_route(environment, task, points, weights, self.config.polish, self.config.env)
+                if as_given.route.success:
+                    best = as_given.route
+                else:
+                    failures.append(as_given)
             if best is None or best.metrics.length > _port_distance(task) + ON_LINE_MM:
                 best = geometric.best(best)
+            for failed in sorted(failures, key=lambda f: shortfall(f.route)) if best is None else ():  # nearest first
+                best = rescue_route(environment, task, failed, self.config.polish, self.config.env)
+                if best is not None:
+                    break
             if best is not None:
                 best = tighten_route(environment, task, best, self.config.polish, self.config.env)
             route = best or route or first
