@@ -43,6 +43,10 @@ from slpr_planner.route import Route
 SHAPE_TRIES = 3  # ranked starts polished at most while none comes out valid (the first valid one is taken)
 ON_LINE_MM = 0.01  # a valid straight tube this close to the port distance is the shortest route there is
 WIDER_SEARCH = 4  # the first fallback of an engine search that found nothing valid: this many times the rollouts
+# a failed polish rescued past the table's bounds (`polish.rescue_route`) is taken when at most this many
+# times the shortest failed polish: pipe-11 of the service benchmark, blocked by pipe-3, came out 3498 mm
+# where moving pipe-3 gave 1238 mm
+RESCUE_LONGER = 1.1
 
 
 def _port_distance(task) -> float:
@@ -258,10 +262,13 @@ class SlprPlanner:
                     failures.append(as_given)
             if best is None or best.metrics.length > _port_distance(task) + ON_LINE_MM:
                 best = geometric.best(best)
-            for failed in sorted(failures, key=lambda f: shortfall(f.route)) if best is None else ():  # nearest first
-                best = rescue_route(environment, task, failed, self.config.polish, self.config.env)
-                if best is not None:
-                    break
+            if best is None and failures:  # nearest its rules first; no detour much longer than the failures
+                longest = RESCUE_LONGER * min(f.route.metrics.length for f in failures)
+                for failed in sorted(failures, key=lambda f: shortfall(f.route)):
+                    best = rescue_route(environment, task, failed, self.config.polish, self.config.env)
+                    if best is not None and best.metrics.length <= longest:
+                        break
+                    best = None
             if best is not None:
                 best = tighten_route(environment, task, best, self.config.polish, self.config.env)
             route = best or route or first
