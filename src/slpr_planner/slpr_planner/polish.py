@@ -672,10 +672,10 @@ def rescue_route(environment, task, failed: PolishResult, config: PolishConfig =
     every polish broke the bend radius (26-36 mm, 38 required) beside new-7's port, and new-9's
     broke it or the gap to new-7 by a few mm; both then moved pipes (3-21 s a goal). Descended this
     way (0.1-0.17 s each), one of new-8's four failed polishes came out valid in each of three
-    plans, and one of new-9's in two of three: those that fell short by 2.1-6.8 mm, none of those
-    short by 8 mm or more (pipe-11's, 10-36 mm, which needs its neighbour moved). So a failure
-    short by more than RESCUE_SHORTFALL_MM (`shortfall`) is not tried. None without a curve, or
-    with tighten_ms 0."""
+    plans, and one of new-9's in two of three: 12 of the 16 failures (of new-8, new-9 and pipe-11)
+    short by at most 6.8 mm, none of those short by 8 mm or more (most of pipe-11's, 10-36 mm:
+    it needs its neighbour moved). So a failure short by more than RESCUE_SHORTFALL_MM
+    (`shortfall`) is not tried. None without a curve, or with tighten_ms 0."""
     if not (config.enabled and config.tighten_ms > 0 and failed.route.curve is not None
             and shortfall(failed.route) <= RESCUE_SHORTFALL_MM):
         return None
