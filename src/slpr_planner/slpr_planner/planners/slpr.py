@@ -44,8 +44,9 @@ SHAPE_TRIES = 3  # ranked starts polished at most while none comes out valid (th
 ON_LINE_MM = 0.01  # a valid straight tube this close to the port distance is the shortest route there is
 WIDER_SEARCH = 4  # the first fallback of an engine search that found nothing valid: this many times the rollouts
 # a failed polish rescued past the table's bounds (`polish.rescue_route`) is taken when at most this many
-# times the shortest failed polish: pipe-11 of the service benchmark, blocked by pipe-3, came out 3498 mm
-# where moving pipe-3 gave 1238 mm
+# times the shortest failed polish: a guard (not tuned) against taking a long detour where moving a pipe
+# would do (a goal's quick plan that fails moves its blockers: pipe-11 of the service benchmark, whose
+# valid detours came out 1930-3498 mm, got 1238 mm when pipe-3 was moved)
 RESCUE_LONGER = 1.1
 
 
@@ -263,7 +264,8 @@ class SlprPlanner:
             if best is None or best.metrics.length > _port_distance(task) + ON_LINE_MM:
                 best = geometric.best(best)
             if best is None and failures:  # nearest its rules first; no detour much longer than the failures
-                longest = RESCUE_LONGER * min(f.route.metrics.length for f in failures)
+                longest = RESCUE_LONGER * min((f.route.metrics.length for f in failures if f.route.metrics),
+                                              default=math.inf)
                 for failed in sorted(failures, key=lambda f: shortfall(f.route)):
                     best = rescue_route(environment, task, failed, self.config.polish, self.config.env)
                     if best is not None and best.metrics.length <= longest:
