@@ -103,7 +103,7 @@ def main() -> None:
     print(f"incremental updates measured: {', '.join(f'{u:.3f}' for u in updates)} s (2 scenarios, remove, add)")
 
     pipes = add_port_lines(environment)
-    table = environment.table(args.diameter)
+    environment.table(args.diameter)  # the pipes in the table before it is timed
 
     def lift_and_restore() -> None:
         with environment.lifted(pipes):

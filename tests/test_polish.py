@@ -10,7 +10,8 @@ from slpr_env_server.scene import load_scene
 from slpr_planner import polish
 from slpr_planner.evaluation import judged_route
 from slpr_planner.exact_check import axis_clearance
-from slpr_planner.polish import RESCUE_SHORTFALL_MM, PolishResult, _Polisher, polish_route, rescue_route, shortfall, tighten_route
+from slpr_planner.polish import (RESCUE_SHORTFALL_MM, PolishResult, _Polisher, polish_route, rescue_route,
+                                 shortfall, tighten_route)
 from slpr_planner.ports import route_curve
 from slpr_planner.rl.config import EnvConfig, PolishConfig
 
