@@ -55,7 +55,9 @@ ppo:
   torch_threads: 1        # on 2 cores one thread per training run is as fast as two
 polish:                   # beyond the paper: shorten the chosen route, exact check as final gate
   enabled: true
-  budget_ms: 80.0         # wall time of the search (shortening, then dropping points); the exact
+  budget_ms: 80.0         # work of the search (shortening, then dropping points), in ms of the
+                          # reference 2-core machine, counted, not timed: a seed gives the same
+                          # route on every run (polish._Clock); the exact
                           # check of the result comes on top (benchmarks/bench_polish.py); 300 before
                           # the screening below, which gives the start it picks a head start, 250
                           # before the one-lookup table test and slpr's second start, the grid
@@ -72,10 +74,10 @@ polish:                   # beyond the paper: shorten the chosen route, exact ch
   drop_tolerance: 0.02    # relative length increase allowed per dropped point
   drop_tries: 3           # removals tried per round, cheapest first
   drop_evaluations: 1500  # route shapes per tried removal that is not short enough as is
-  screen_ms: 60.0         # several starts (an engine search's arrivals): successive halving on the
+  screen_ms: 60.0         # (counted as budget_ms) several starts (an engine search's arrivals): successive halving on the
                           # polish objective picks the one polished first (polish.rank_starts)
   shortcuts: 8            # runs of control points a start may have cut out first (a route that
                           # overshoots and loops back), the best by the objective if it breaks no more
-  tighten_ms: 60.0        # then slpr's chosen route is shortened against the table's estimated zones,
+  tighten_ms: 60.0        # (counted as budget_ms) then slpr's chosen route is shortened against the table's estimated zones,
                           # not its bounds, and judged again (polish.tighten_route): from 19-31 mm of
                           # wall clearance to 7-12 mm where the obstacles' gap is 5 mm

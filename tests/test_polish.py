@@ -1,4 +1,4 @@
-"""Route polishing: the batched objective and its gradient, the validity gate, the time budget."""
+"""Route polishing: the batched objective and its gradient, the validity gate, the counted budget."""
 import time
 from dataclasses import replace
 
@@ -189,6 +189,29 @@ def test_a_failed_polish_a_few_mm_short_of_the_gap_is_rescued_past_the_tables_bo
     assert rescued is not None and rescued.success, near.route.message
     assert judge(environment, task, *_free(rescued)).success
     assert shortfall(deep.route) > RESCUE_SHORTFALL_MM and rescue_route(environment, task, deep, config) is None
+
+
+def test_the_budget_is_counted_in_work_so_a_slower_machine_gives_the_same_route(environment, task,
+                                                                                monkeypatch):
+    """The same start polished on a machine four times slower (each evaluation delayed) comes
+    out the same route after the same evaluations: a budget in wall time made routes differ run
+    to run with the machine's load."""
+    points = detour(8, -100.0, np.random.default_rng(5))  # far from done in 60 ms
+    config = PolishConfig(budget_ms=60.0, tighten_ms=40.0)
+    fast = polish_route(environment, task, points, config=config)
+    evaluate = polish.RouteBatch.evaluate
+
+    def slow(batch, x, gradient=False):
+        started = time.perf_counter()
+        result = evaluate(batch, x, gradient)
+        time.sleep(3.0 * (time.perf_counter() - started))
+        return result
+
+    monkeypatch.setattr(polish.RouteBatch, "evaluate", slow)
+    slowed = polish_route(environment, task, points, config=config)
+    assert slowed.evaluations == fast.evaluations
+    np.testing.assert_array_equal(slowed.free_points, fast.free_points)
+    assert slowed.route.metrics.length == fast.route.metrics.length
 
 
 def _free(route):

@@ -49,7 +49,8 @@ route the dearest part, so only the end result is judged; when it fails, the rou
 last removal, and so on back to the first polished shape and that shape pulled back halfway and a
 quarter of the way towards the start; then the start itself. A valid route beats an invalid one,
 then the shorter wins, so a route that broke only the bend rule comes out valid when any judged
-shape is. ``budget_ms`` bounds the search (shortening, then dropping); the gate comes on top:
+shape is. ``budget_ms`` bounds the search (shortening, then dropping), in work counted by `_Clock`
+(not wall time: a seed gives the same route on every run, loaded or not); the gate comes on top:
 one exact check when the end result is valid, at most ``_LATE_CHECKS`` plus the start's after
 the budget when it is not. Each shape's own rules (ports, bend radius, port straights:
 `validity.check_shape`, a few ms, which the judgement then reuses) are checked before its
@@ -61,7 +62,6 @@ bend rule alone (new-1 of the service benchmark, alternated: 1.79-1.98 -> 1.35-1
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -91,6 +91,10 @@ RESCUE_SHORTFALL_MM = 7.0  # a failed polish short of its rules by more is not r
 # shares of budget_ms by when the shortening and the point dropping end (the final polish after
 # the last removal has the rest): a shorter route is cheaper to polish, so drops come early
 _SHORTEN_SHARE, _DROP_SHARE = 0.25, 0.85
+# `_Clock`'s costs (ms on the reference machine): a batch evaluation's call, and per shape in it,
+# per free point of the shape and per gradient; a judgement (exact check) and a shape check alone
+_CALL_MS, _SHAPE_MS, _SHAPE_POINT_MS, _GRADIENT_MS = 0.85, 0.04, 0.017, 1.0
+_JUDGE_MS, _SHAPE_CHECK_MS = 25.0, 4.0
 _TINY = 1e-9
 _ROUNDING = 0.02  # of kappa R - 1: where the bend penalty turns from quadratic to linear
 # `_outward`: the 26 grid directions, probed at growing radii
@@ -346,25 +350,34 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 class _Clock:
-    """The polish's deadline and its count of evaluated shapes."""
+    """The polish's budget, counted in work instead of wall time: each evaluation and judgement
+    costs what it takes on the reference machine (2 cores; ``_CALL_MS`` and the rest, fitted to
+    the default engine's polishes), so a seed gives the same route on every run, loaded or not
+    (wall-clock budgets made a goal's route differ run to run: new-7 of the service benchmark
+    540-975 mm, and later goals' moves with it). A slower machine takes longer to the same route."""
 
     def __init__(self, budget_ms: float) -> None:
-        self.started = time.perf_counter()
-        self.budget_s = budget_ms / 1000.0
+        self.budget_ms = budget_ms
+        self.spent_ms = 0.0
         self.evaluations = 0
 
     def at(self, share: float) -> float:
-        """The time (perf_counter s) when this share of the budget is spent."""
-        return self.started + share * self.budget_s
+        """The work (reference ms) by which this share of the budget is spent."""
+        return share * self.budget_ms
 
     def evaluate(self, batch: RouteBatch, x: np.ndarray, gradient: bool = False) -> Evaluation:
         self.evaluations += len(x)
+        self.spent_ms += _CALL_MS + len(x) * (_SHAPE_MS + _SHAPE_POINT_MS * batch.k + gradient * _GRADIENT_MS)
         return batch.evaluate(x, gradient)
+
+    def judged(self, route: Route) -> None:
+        """A judgement made: an exact check, or only the shape's (`_Polisher.judge`)."""
+        self.spent_ms += _SHAPE_CHECK_MS if route.metrics is None else _JUDGE_MS
 
 
 def _descend(batch: RouteBatch, clock: _Clock, x0: np.ndarray, deadline: float,
              max_evaluations: int) -> tuple[np.ndarray, float]:
-    """Minimize the objective from x0 until it stops improving, deadline (perf_counter s) or
+    """Minimize the objective from x0 until it stops improving, deadline (the clock's work) or
     max_evaluations shapes. -> (x, value).
 
     L-BFGS on the smooth part, each direction tried at a dozen step lengths in one batch and
@@ -382,7 +395,7 @@ def _descend(batch: RouteBatch, clock: _Clock, x0: np.ndarray, deadline: float,
     history = [value]  # after each move
 
     def spent() -> bool:
-        return time.perf_counter() > deadline or clock.evaluations - start >= max_evaluations
+        return clock.spent_ms > deadline or clock.evaluations - start >= max_evaluations
 
     while not spent():
         direction = _along(-_two_loop(grad, pairs), walls)
@@ -551,7 +564,7 @@ def rank_starts(environment, task, starts: list[tuple[np.ndarray, np.ndarray]],
     for index in range(rounds if len(shapes) > 1 and alive and config.screen_ms > 0 else 0):
         round_end = clock.at((index + 1) / rounds)
         for position, i in enumerate(alive):
-            now = time.perf_counter()
+            now = clock.spent_ms
             batch, x, raw = shapes[i]
             x, values[i] = _descend(batch, clock, x, now + (round_end - now) / (len(alive) - position),
                                     config.max_evaluations)
@@ -718,7 +731,7 @@ def _drop_points(polisher: _Polisher, clock: _Clock, x: np.ndarray) -> list[tupl
     deadline = clock.at(_DROP_SHARE)
     shapes: list[tuple[int, np.ndarray]] = []
     current = clock.evaluate(polisher.batch(k), x[None])
-    while k > 1 and time.perf_counter() < deadline:
+    while k > 1 and clock.spent_ms < deadline:
         keep = ~np.eye(k, dtype=bool)  # row i: every point but the i-th
         points = np.broadcast_to(x[:3 * k].reshape(k, 3), (k, k, 3))[keep].reshape(k, -1)
         log_w = np.broadcast_to(x[3 * k:], (k, k))[keep].reshape(k, -1)
@@ -730,10 +743,10 @@ def _drop_points(polisher: _Polisher, clock: _Clock, x: np.ndarray) -> list[tupl
             if _short_enough(costs, int(i), current, config.drop_tolerance):
                 found = fewer[i]  # good as it is: the polish after the last removal shapes it
                 break
-            if time.perf_counter() >= deadline:
+            if clock.spent_ms >= deadline:
                 break
-            # at most half the time left: a try that cannot make it leaves room for the next
-            now = time.perf_counter()
+            # at most half the budget left: a try that cannot make it leaves room for the next
+            now = clock.spent_ms
             y, _ = _descend(batch, clock, fewer[i], now + 0.5 * (deadline - now), config.drop_evaluations)
             if _short_enough(clock.evaluate(batch, y[None]), 0, current, config.drop_tolerance):
                 found = y
@@ -769,12 +782,13 @@ def _gate(polisher: _Polisher, clock: _Clock, shapes: list[tuple[int, np.ndarray
     best: PolishResult | None = None  # nothing to judge: the start stands
     late = 0
     for k, x in shapes:
-        if time.perf_counter() > clock.at(1.0):
+        if clock.spent_ms > clock.at(1.0):
             if late == _LATE_CHECKS:
                 break
             late += 1
         points, weights = polisher.batch(k).unpack(x)
         route = polisher.judge(points, weights, raw_length, screen=True)
+        clock.judged(route)
         if best is None or _better(route, best.route):
             best = PolishResult(route, points, weights, raw_length, True, 0)
         if route.success and route.metrics.length < raw_length:

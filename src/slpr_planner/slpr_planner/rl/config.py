@@ -119,8 +119,10 @@ class PPOConfig:
 class PolishConfig:
     """Route polishing after training (beyond the paper): shorten the chosen route under the rules.
 
-    enabled: polish at all. budget_ms: wall time (ms) the shortening and the point dropping may
-      take; the exact check of the result comes on top (one check, 20-80 ms on 2 cores; a few
+    enabled: polish at all. budget_ms: work (ms on the reference machine, 2 cores: counted by
+      ``polish._Clock`` from the evaluations and judgements made, not timed, so that a seed gives
+      the same route on every run and machine; a slower one takes longer) the shortening and the
+      point dropping may take; the exact check of the result comes on top (one check, 20-80 ms on 2 cores; a few
       more only when it fails). 300 ms gave lengths on par with the former Powell polish (1-5 s)
       on the default scene (benchmarks/bench_polish.py); 250 ms since screen_ms picks the start
       (it has a head start then), so that an engine policy's answer stays within about a second;
@@ -139,7 +141,7 @@ class PolishConfig:
       violations or bend excess past the rule: fewer control points is fewer bends to make
       (manufacturability); the exact check judges the end result. drop_tries:
       removals tried per round (cheapest first); drop_evaluations: shapes per tried removal.
-    screen_ms: wall time (ms) to choose among several starts before polishing them
+    screen_ms: work (reference ms, as budget_ms) to choose among several starts before polishing them
       (``polish.rank_starts``: successive halving on the polish objective); 0 keeps their order.
       Measured on the default engine (22 new tasks, engine model, seeds 0-2, with budget_ms 250;
       off: 300): 21, 19, 20 routes within 3% of the last version's per-pipe training where
@@ -160,7 +162,7 @@ class PolishConfig:
       objective is screened beside the start when it lowers the objective by 5% and breaks the
       table no more); 0: none. Measured on the default engine (22 new tasks, engine model):
       17-18 within 3% of per-pipe training where none made 16, median planning time +17 ms.
-    tighten_ms: wall time (ms) slpr's chosen route is shortened further against the table's
+    tighten_ms: work (reference ms, as budget_ms) for which slpr's chosen route is shortened further against the table's
       estimated zones, not its bounds (``polish.tighten_route``; the exact check judges the
       result, and the route stays as it was if that fails); 0: not at all. Measured on the
       default engine (22 new tasks, engine model, seeds 0 and 1, the same hour): 18,981 and 19,447
