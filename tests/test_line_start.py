@@ -8,7 +8,8 @@ from slpr_env_server.environment import EngineEnvironment
 from slpr_env_server.scene import load_scene
 from slpr_planner.grid_path import grid_start
 from slpr_planner.nurbs_fit import LINE_POINTS, lead_points, line_start
-from slpr_planner.polish import polish_route
+from slpr_planner.planners.slpr import SlprPlanner
+from slpr_planner.polish import polish_route, shortfall, tighten_route
 from slpr_planner.ports import stub_entry
 from slpr_planner.rl.config import PolishConfig
 from slpr_planner.validity import check_route
@@ -44,3 +45,19 @@ def test_the_line_start_finds_the_way_round_the_grid_path_misses(engine):
     assert line.metrics.length < grid.metrics.length - 20.0
     a, b = stub_entry(task, engine.manufacturing(task).port_straight_mm)
     assert line.metrics.length < 1.2 * (np.linalg.norm(b - a) + 2 * engine.manufacturing(task).port_straight_mm)
+
+
+def test_the_line_starts_polish_a_fraction_of_a_mm_short_is_rescued_beside_the_valid_grid_route(engine):
+    """With the default budgets (counted: the same on every machine) pipe-13's line start polishes
+    to a shorter route than the grid start's that misses the bend radius by a fraction of a mm;
+    the plan rescues it past the table's bounds instead of keeping the longer valid route."""
+    task = engine.scene.task("pipe-13")
+    planner = SlprPlanner()
+    config, env_config = planner.config.polish, planner.config.env
+    line = polish_route(engine, task, line_start(engine, task), None, config, env_config)
+    grid = polish_route(engine, task, grid_start(engine, task), None, config, env_config).route
+    assert grid.success and not line.route.success, line.route.message
+    assert line.route.metrics.length < grid.metrics.length and shortfall(line.route) < 1.0
+    chosen = planner._rescued(engine, task, grid, [line])
+    assert chosen.success and check_route(engine, task, chosen.curve).valid
+    assert chosen.metrics.length < tighten_route(engine, task, grid, config, env_config).metrics.length - 20.0

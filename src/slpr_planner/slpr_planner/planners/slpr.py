@@ -17,9 +17,10 @@ the second core while the search runs, ``GeometricStarts``): the shortest way ro
 on a grid (``grid_path``) and the straight line between the port stubs, which the polish pushes
 out of the obstacles it crosses (``nurbs_fit.line_start``; pipe-13 1159-1165 -> 1130-1134 mm,
 BIT* 1142-1166 mm), the shortest valid one then tightened (``polish.tighten_route``: past the
-table's bounds, judged again). When none is valid, the failed polishes a few mm short of their
-rules descend past the table's bounds too (``polish.rescue_route``: a route squeezed beside a
-neighbour, whose bounds left it no room to bend open); only when none of them is valid, a
+table's bounds, judged again). The failed polishes a few mm short of their rules descend past the
+table's bounds too (``polish.rescue_route``: a route squeezed beside a neighbour, whose bounds
+left it no room to bend open), those shorter than the valid route beside it and all of them when
+none is valid (`SlprPlanner._rescued`); only when none of them is valid, a
 search of WIDER_SEARCH times the rollouts on other samples, then a fine-tune of
 ``finetune_episodes`` from the engine policy, and
 when that finds nothing valid either, the pipe trained alone as without an engine model. With
@@ -216,11 +217,11 @@ class SlprPlanner:
         """The route of a training (or search) result: its starts ranked (``polish.rank_starts``),
         the first that polishes valid (with polish_routes N: the shortest valid of the first N),
         else the first start polished as given (not screened), else the shortest valid geometric
-        start, else the first failed polish that descends valid past the table's bounds
-        (``polish.rescue_route``), else its chosen route. Raises NoValidRouteFound when there is
+        start, tightened (``polish.tighten_route``), or a failed polish rescued past the table's
+        bounds (`_rescued`), else its chosen route. Raises NoValidRouteFound when there is
         nothing to polish (None instead when not required: the engine search falls back to a
         fine-tune, the fine-tune to training the pipe alone)."""
-        from slpr_planner.polish import polish_route, rank_starts, rescue_route, shortfall, tighten_route
+        from slpr_planner.polish import polish_route, rank_starts
 
         if self.training_csv is not None:
             result.curve.to_csv(self.training_csv)
@@ -262,22 +263,46 @@ class SlprPlanner:
                 else:
                     failures.append(as_given)
             if best is None or best.metrics.length > _port_distance(task) + ON_LINE_MM:
-                best = geometric.best(best)
-            if best is None and failures:  # nearest its rules first; no detour much longer than the failures
-                longest = RESCUE_LONGER * min((f.route.metrics.length for f in failures if f.route.metrics),
-                                              default=math.inf)
-                for failed in sorted(failures, key=lambda f: shortfall(f.route)):
-                    best = rescue_route(environment, task, failed, self.config.polish, self.config.env)
-                    if best is not None and best.metrics.length <= longest:
-                        break
-                    best = None
-            if best is not None:
-                best = tighten_route(environment, task, best, self.config.polish, self.config.env)
+                for outcome in geometric.outcomes(best):
+                    if not outcome.route.success:
+                        failures.append(outcome)
+                    elif best is None or outcome.route.metrics.length < best.metrics.length:
+                        best = outcome.route
+            best = self._rescued(environment, task, best, failures)
             route = best or route or first
         elif route is None and required:
             raise NoValidRouteFound(f"no clean training route of {task.id} passed the rules "
                                     f"(polishing is off)")
         return route
+
+    def _rescued(self, environment, task, best: Route | None, failures: list) -> Route | None:
+        """best tightened (``polish.tighten_route``), or a failed polish (``polish.PolishResult``) a
+        few mm short of its rules that descends valid past the table's bounds
+        (``polish.rescue_route``), tried nearest its rules first: with no valid route the first
+        within RESCUE_LONGER of the shortest failure (then tightened), beside a valid one the
+        first of those shorter than it that comes out shorter than it tightened. The table's bounds
+        can leave a route beside a neighbour no room to bend open, and the shorter way a start
+        took no room for its last fraction of a mm (pipe-13's line start polished to 1165.8 mm,
+        0.38 mm under the bend radius, rescued to 1130.3 mm, where the valid grid start's came out
+        1198.3 mm, 1169.4 mm tightened)."""
+        from slpr_planner.polish import rescue_route, shortfall, tighten_route
+
+        polish, env = self.config.polish, self.config.env
+        if best is not None:
+            shorter = [f for f in failures if f.route.metrics and f.route.metrics.length < best.metrics.length]
+            best = tighten_route(environment, task, best, polish, env)
+            for failed in sorted(shorter, key=lambda f: shortfall(f.route)):
+                rescued = rescue_route(environment, task, failed, polish, env)
+                if rescued is not None and rescued.metrics.length < best.metrics.length:
+                    return rescued
+            return best
+        longest = RESCUE_LONGER * min((f.route.metrics.length for f in failures if f.route.metrics),
+                                      default=math.inf)
+        for failed in sorted(failures, key=lambda f: shortfall(f.route)):
+            rescued = rescue_route(environment, task, failed, polish, env)
+            if rescued is not None and rescued.metrics.length <= longest:
+                return tighten_route(environment, task, rescued, polish, env)
+        return None
 
     def _geometric_starts(self, task, environment) -> GeometricStarts:
         """This plan's geometric starts (``GeometricStarts``): forked now with parallel_starts,
@@ -327,22 +352,20 @@ class GeometricStarts:
         self.starts = [{"grid": grid_start, "line": line_start}[kind] for kind in kinds]
         self.polish = polish_route  # imported here: a forked child imports nothing
         self._forked = ForkedCall(self.polished, None) if fork else None
-        self._routes: list[Route] | None = None  # the forked child's, once received
+        self._outcomes: list | None = None  # the forked child's, once received
 
-    def best(self, best: Route | None) -> Route | None:
-        """best, or the shortest valid of the polished geometric starts."""
+    def outcomes(self, best: Route | None) -> list:
+        """Each start's polish (``polish.PolishResult``; with best, only shapes shorter than it
+        judged: with a forked child, none is left out)."""
         if self._forked is not None:
-            self._routes, self._forked = self._forked.result(), None
-        for polished in self._routes if self._routes is not None else self.polished(best):
-            if polished.success and (best is None or polished.metrics.length < best.metrics.length):
-                best = polished
-        return best
+            self._outcomes, self._forked = self._forked.result(), None
+        return self._outcomes if self._outcomes is not None else self.polished(best)
 
-    def polished(self, best: Route | None) -> list[Route]:
+    def polished(self, best: Route | None) -> list:
         """Each start polished (those shorter than best judged; best None: all)."""
         frees = [start(self.environment, self.task) for start in self.starts]
         return [self.polish(self.environment, self.task, free, None, self.config.polish, self.config.env,
-                            shorter_than=None if best is None else best.metrics.length).route
+                            shorter_than=None if best is None else best.metrics.length)
                 for free in frees if free is not None]  # None: the grid has no path
 
     def __enter__(self) -> GeometricStarts:
