@@ -58,8 +58,9 @@ def test_a_route_that_grazes_an_obstacle_between_cells_fails_on_table_and_geomet
     curve = route_curve(task)
     metrics = evaluate_route(environment, task, curve)
     # every cell centre is > 30 mm from the pebble, yet the conservative table flags the samples
-    # near it (a centre's slack covers less than their offset from it)
-    assert 0 < metrics.violation_points <= 2 * CELL / 5 and not metrics.table_verdict
+    # near it (a centre's slack covers less than their offset from it): two cells' samples at
+    # most, 5 mm apart, one more where a sample lies on a cell face (it falls in either cell)
+    assert 0 < metrics.violation_points <= 2 * CELL / 5 + 1 and not metrics.table_verdict
     assert metrics.min_clearance == pytest.approx(-3.0 - 9.5, abs=0.05)
     assert not metrics.exact_verdict
     route = judged_route(environment, task, curve, "straight")

@@ -18,11 +18,15 @@ from scipy.interpolate import BSpline
 
 # Gauss-Legendre nodes per knot-span piece and pieces per span: exact to ~1e-10 relative for
 # the smooth cubic spans of a route (checked against a dense polyline in tests).
-_GAUSS_NODES, _GAUSS_WEIGHTS = np.polynomial.legendre.leggauss(16)
+_GAUSS = np.polynomial.legendre.leggauss(16)
 _PIECES_PER_SPAN = 4
-# Within one interval of the dense arc-length grid (1/64 of a span) the speed is nearly constant:
-# 5 nodes are as exact there as 16 (below 1e-12 mm), at a third of the curve evaluations.
-_FINE_NODES, _FINE_WEIGHTS = np.polynomial.legendre.leggauss(5)
+# The arc-length grid (`arc_length_parameters`): intervals per span, and its quadrature: within
+# 1/128 of a span the speed is nearly constant, and 5 nodes are as exact there as 16 (below 1e-12 mm)
+_ARC_SAMPLES_PER_SPAN = 128
+_FINE_GAUSS = np.polynomial.legendre.leggauss(5)
+# `arc_length_parameters`: a node speed below this share of its interval's mean speed counts as
+# vanishing (a cusp), and the interpolation takes the chord's slope there
+_TINY_SPEED = 1e-9
 # Parameter samples per knot span used to tabulate arc length and curvature.
 _SAMPLES_PER_SPAN = 64
 
@@ -132,13 +136,14 @@ class NurbsCurve:
         u = (breaks[:-1, None] + np.diff(breaks)[:, None] * steps[None, :]).ravel()
         return np.append(u, breaks[-1])
 
-    def _piece_lengths(self, u: np.ndarray) -> np.ndarray:
-        """Arc length of each interval [u_i, u_{i+1}] by Gauss-Legendre quadrature, (len(u)-1,)."""
+    def _piece_lengths(self, u: np.ndarray, rule: tuple[np.ndarray, np.ndarray] = _GAUSS) -> np.ndarray:
+        """Arc length of each interval [u_i, u_{i+1}] by Gauss-Legendre quadrature (rule: its
+        nodes and weights), (len(u)-1,)."""
         half = np.diff(u)[:, None] / 2
         mid = (u[:-1] + u[1:])[:, None] / 2
-        nodes = (mid + half * _GAUSS_NODES[None, :]).ravel()
+        nodes = (mid + half * rule[0][None, :]).ravel()
         speed = np.linalg.norm(self.derivative(nodes), axis=1).reshape(len(half), -1)
-        return (speed * _GAUSS_WEIGHTS[None, :] * half).sum(axis=1)
+        return (speed * rule[1][None, :] * half).sum(axis=1)
 
     def length(self, u_start: float | None = None, u_end: float | None = None) -> float:
         """Arc length in mm between two parameters (default: the whole curve)."""
@@ -166,32 +171,32 @@ class NurbsCurve:
     def arc_length_parameters(self, s: np.ndarray) -> np.ndarray:
         """Parameters u at arc lengths s (mm from the start), shape (K,).
 
-        Tabulates s(u) by quadrature on a dense grid, interpolates, then polishes with two
-        Newton steps (ds/du = |C'(u)|), so equal-s samples are equal to ~1e-9 mm.
+        Tabulates s(u) by quadrature on a dense grid (128 intervals a span) with the speed
+        ds/du = |C'(u)| at its nodes, and interpolates u(s) between them by cubic Hermite, whose
+        slopes are du/ds = 1 / |C'|: equal-s samples are equal to ~1e-8 mm, with no curve
+        evaluation per sample (two Newton steps per sample took 5 of the 14 ms of a 1.2 m
+        route's shape check, `validity.check_shape`).
         """
-        u_grid, s_grid = self._arc_table
+        u_grid, s_grid, speed = self._arc_table
         s = np.clip(np.atleast_1d(np.asarray(s, dtype=float)), 0.0, s_grid[-1])
-        u = np.interp(s, s_grid, u_grid)
-        for _ in range(2):
-            idx = np.clip(np.searchsorted(u_grid, u, side="right") - 1, 0, len(u_grid) - 2)
-            arc = s_grid[idx] + self._segment_lengths(u_grid[idx], u)
-            speed = np.linalg.norm(self.derivative(u), axis=1)
-            u = self._clip(u - (arc - s) / np.maximum(speed, 1e-12))
-        return u
+        i = np.clip(np.searchsorted(s_grid, s, side="right") - 1, 0, len(s_grid) - 2)
+        h = s_grid[i + 1] - s_grid[i]
+        t = np.divide(s - s_grid[i], h, out=np.zeros_like(s), where=h > 0.0)
+        du = u_grid[i + 1] - u_grid[i]
+        # slopes in units of the interval (du/ds h), the chord's where the speed vanishes
+        m0 = np.where(speed[i] * du > _TINY_SPEED * h, h / np.maximum(speed[i], 1e-300), du)
+        m1 = np.where(speed[i + 1] * du > _TINY_SPEED * h, h / np.maximum(speed[i + 1], 1e-300), du)
+        t2, t3 = t * t, t * t * t
+        u = ((2 * t3 - 3 * t2 + 1) * u_grid[i] + (t3 - 2 * t2 + t) * m0
+             + (3 * t2 - 2 * t3) * u_grid[i + 1] + (t3 - t2) * m1)
+        return self._clip(u)
 
     @cached_property
-    def _arc_table(self) -> tuple[np.ndarray, np.ndarray]:
-        """(u, s(u)) on the dense grid that `arc_length_parameters` interpolates."""
-        u_grid = self._dense_parameters()
-        return u_grid, np.concatenate([[0.0], np.cumsum(self._piece_lengths(u_grid))])
-
-    def _segment_lengths(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """Arc length from a_k to b_k for each k (both within one dense-grid interval)."""
-        half = (b - a)[:, None] / 2
-        mid = (a + b)[:, None] / 2
-        nodes = (mid + half * _FINE_NODES[None, :]).ravel()
-        speed = np.linalg.norm(self.derivative(nodes), axis=1).reshape(len(half), -1)
-        return (speed * _FINE_WEIGHTS[None, :] * half).sum(axis=1)
+    def _arc_table(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(u, s(u), |C'(u)|) on the dense grid that `arc_length_parameters` interpolates."""
+        u_grid = self._dense_parameters(_ARC_SAMPLES_PER_SPAN)
+        s_grid = np.concatenate([[0.0], np.cumsum(self._piece_lengths(u_grid, _FINE_GAUSS))])
+        return u_grid, s_grid, np.linalg.norm(self.derivative(u_grid), axis=1)
 
     def sample_by_arc_length(self, step_mm: float = 5.0) -> np.ndarray:
         """Points at equal arc-length spacing <= step_mm, both ends included, shape (K, 3).
