@@ -14,7 +14,7 @@ from slpr_planner.ports import stub_entry
 from slpr_planner.rl.config import PolishConfig
 from slpr_planner.validity import check_route
 
-COUNTED = PolishConfig(budget_ms=60_000.0, max_evaluations=400)  # the same work on any machine
+COUNTED = PolishConfig(budget_ms=60_000.0, max_evaluations=400)  # bounded by its evaluations, not the budget
 
 
 @pytest.fixture(scope="module")

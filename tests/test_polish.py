@@ -141,7 +141,8 @@ def test_shapes_that_break_the_bend_rule_are_screened_and_only_the_result_is_jud
 def test_tightening_takes_a_polished_route_from_the_tables_bound_to_the_true_gap(environment, task, seed):
     """The polish stops where the table's conservative zone round the block begins (20-30 mm of
     wall clearance); against the table's estimated zones the route comes within a few mm of the
-    5 mm gap, and the exact check passes it. Counted budgets: no machine reaches the wall-clock ones."""
+    5 mm gap, and the exact check passes it. Budgets long enough that the evaluations bound the
+    search."""
     config = PolishConfig(budget_ms=1e5, tighten_ms=1e5)
     polished = polish_route(environment, task, detour(6, 100.0 if seed else -100.0, np.random.default_rng(seed)),
                             config=config).route

@@ -44,7 +44,7 @@ the descent comes within a few mm of the gap, and the gate judges the result aga
 `rescue_route` does the same for a polish that failed by a few mm (beside a neighbour the bounds
 left no room to bend open), before a plan gives up.
 
-`validity.check_route` (through ``evaluation.judged_route``) is the gate, and at tens of ms per
+`validity.check_route` (through ``evaluation.judged_route``) is the gate, and at 5-20 ms per
 route the dearest part, so only the end result is judged; when it fails, the route before the
 last removal, and so on back to the first polished shape and that shape pulled back halfway and a
 quarter of the way towards the start; then the start itself. A valid route beats an invalid one,
@@ -94,7 +94,7 @@ _SHORTEN_SHARE, _DROP_SHARE = 0.25, 0.85
 # `_Clock`'s costs (ms on the reference machine): a batch evaluation's call, and per shape in it,
 # per free point of the shape and per gradient; a judgement (exact check) and a shape check alone
 _CALL_MS, _SHAPE_MS, _SHAPE_POINT_MS, _GRADIENT_MS = 0.85, 0.04, 0.017, 1.0
-_JUDGE_MS, _SHAPE_CHECK_MS = 25.0, 4.0
+_JUDGE_MS, _SHAPE_CHECK_MS = 8.0, 2.0
 _TINY = 1e-9
 _ROUNDING = 0.02  # of kappa R - 1: where the bend penalty turns from quadratic to linear
 # `_outward`: the 26 grid directions, probed at growing radii
@@ -513,7 +513,7 @@ class _Polisher:
         (`validity.check_shape`, a few ms, which the judgement then reuses), and a shape that
         breaks a rule comes back as an unjudged failure (metrics None) that `_gate` judges in full
         only if it returns it: most shapes a failing gate rejects break the bend rule alone (70 of
-        96 judgements of a failed plan on the default engine), and a judgement costs 20-40 ms."""
+        96 judgements of a failed plan on the default engine), and a judgement costs twice as much."""
         curve = self.curve(points, weights)
         shape = check_shape(self.environment, self.task, curve) if screen else None
         if shape is not None and shape.violations:
@@ -630,7 +630,7 @@ def polish_route(environment, task, free_points: np.ndarray, free_weights: np.nd
     than the route given: valid first, then shorter. raw_length_mm: the length of the route a
     screened start (`rank_starts`) came from, reported as the raw length (default: this one's).
     shorter_than (mm): a route to beat; shapes (the start too) that are not shorter are not
-    judged, as they could not replace it (a judgement is 20-40 ms; slpr's geometric starts
+    judged, as they could not replace it (a judgement is 5-20 ms; slpr's geometric starts
     polished beside a valid route), and with none left the result is an unjudged failure; a failure
     there is not judged in full either (only compared, it can only lose)."""
     clock = _Clock(config.budget_ms)

@@ -122,7 +122,7 @@ class PolishConfig:
     enabled: polish at all. budget_ms: work (ms on the reference machine, 2 cores: counted by
       ``polish._Clock`` from the evaluations and judgements made, not timed, so that a seed gives
       the same route on every run and machine; a slower one takes longer) the shortening and the
-      point dropping may take; the exact check of the result comes on top (one check, 20-80 ms on 2 cores; a few
+      point dropping may take; the exact check of the result comes on top (one check, 5-20 ms on 2 cores; a few
       more only when it fails). 300 ms gave lengths on par with the former Powell polish (1-5 s)
       on the default scene (benchmarks/bench_polish.py); 250 ms since screen_ms picks the start
       (it has a head start then), so that an engine policy's answer stays within about a second;
