@@ -362,7 +362,8 @@ class PlannerNode(Node):
                 else:
                     self._route(job)
             except Exception as error:  # the node must stay up whatever a plan does
-                self.get_logger().error(f"{type(error).__name__}: {error}")
+                if rclpy.ok(context=self.context):  # after Ctrl-C mid-job a publish fails, as it must: no error
+                    self.get_logger().error(f"{type(error).__name__}: {error}")
                 if isinstance(job, RouteJob):
                     job.result = self._failed(job.goal, f"internal error: {type(error).__name__}: {error}",
                                               ErrorCode.INTERNAL)
