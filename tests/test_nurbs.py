@@ -163,3 +163,20 @@ def test_clamped_knots_and_input_validation():
         NurbsCurve(3, [0, 0, 0, 0, 1, 1, 1, 1], np.eye(4, 3), [1, 0, 1, 1])
     with pytest.raises(ValueError, match="missing"):
         NurbsCurve.from_dict({"degree": 3})
+
+
+def test_arc_length_sampling_stays_monotone_where_the_curve_nearly_stops():
+    """A clamped cubic that runs along a line and turns back on it has a speed near zero at the
+    turn; the inverse of s(u) must still move forward with s and land each sample at its arc
+    length (an unlimited Hermite slope there overshot its interval and clipped a sample at
+    138.8 mm to the curve's start)."""
+    x = [0.0, 100.0, 148.78, 41.0, 300.0, 400.0]
+    points = np.column_stack([x, np.zeros(len(x)), np.zeros(len(x))])
+    knots = np.array([0.0] * 4 + [1 / 3, 2 / 3] + [1.0] * 4)
+    curve = NurbsCurve(3, knots, points, np.ones(len(x)))
+    s = np.linspace(0.0, curve.length(), 200_001)  # 2 um apart: the turn's grid intervals are tiny
+    u = curve.arc_length_parameters(s)
+    assert np.all(np.diff(u) >= 0.0)
+    checked = np.unique(np.concatenate([np.arange(0, len(s), 500), np.argsort(np.diff(u))[-50:]]))
+    reached = np.array([curve.length(None, value) for value in u[checked]])
+    np.testing.assert_allclose(reached, s[checked], atol=0.1)

@@ -24,9 +24,8 @@ _PIECES_PER_SPAN = 4
 # 1/128 of a span the speed is nearly constant, and 5 nodes are as exact there as 16 (below 1e-12 mm)
 _ARC_SAMPLES_PER_SPAN = 128
 _FINE_GAUSS = np.polynomial.legendre.leggauss(5)
-# `arc_length_parameters`: a node speed below this share of its interval's mean speed counts as
-# vanishing (a cusp), and the interpolation takes the chord's slope there
-_TINY_SPEED = 1e-9
+# `arc_length_parameters`: its Hermite slopes' bound, in chord slopes (monotone at 3 or less)
+_MAX_SLOPE = 3.0
 # Parameter samples per knot span used to tabulate arc length and curvature.
 _SAMPLES_PER_SPAN = 64
 
@@ -173,7 +172,9 @@ class NurbsCurve:
 
         Tabulates s(u) by quadrature on a dense grid (128 intervals a span) with the speed
         ds/du = |C'(u)| at its nodes, and interpolates u(s) between them by cubic Hermite, whose
-        slopes are du/ds = 1 / |C'|: equal-s samples are equal to ~1e-8 mm, with no curve
+        slopes are du/ds = 1 / |C'| (bounded where the curve nearly stops, so u still grows with
+        s): equal-s samples are equal to ~1e-8 mm on a route's smooth spans (a few hundredths
+        of a mm next to a point where the curve turns back on itself), with no curve
         evaluation per sample (two Newton steps per sample took 5 of the 14 ms of a 1.2 m
         route's shape check, `validity.check_shape`).
         """
@@ -183,9 +184,10 @@ class NurbsCurve:
         h = s_grid[i + 1] - s_grid[i]
         t = np.divide(s - s_grid[i], h, out=np.zeros_like(s), where=h > 0.0)
         du = u_grid[i + 1] - u_grid[i]
-        # slopes in units of the interval (du/ds h), the chord's where the speed vanishes
-        m0 = np.where(speed[i] * du > _TINY_SPEED * h, h / np.maximum(speed[i], 1e-300), du)
-        m1 = np.where(speed[i + 1] * du > _TINY_SPEED * h, h / np.maximum(speed[i + 1], 1e-300), du)
+        # slopes in units of the interval (du/ds h), at most 3 du: then the cubic cannot leave
+        # its interval or turn back (Fritsch-Carlson), where the speed at a node nearly vanishes
+        m0 = np.minimum(h / np.maximum(speed[i], 1e-300), _MAX_SLOPE * du)
+        m1 = np.minimum(h / np.maximum(speed[i + 1], 1e-300), _MAX_SLOPE * du)
         t2, t3 = t * t, t * t * t
         u = ((2 * t3 - 3 * t2 + 1) * u_grid[i] + (t3 - 2 * t2 + t) * m0
              + (3 * t2 - 2 * t3) * u_grid[i + 1] + (t3 - t2) * m1)
