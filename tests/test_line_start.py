@@ -61,3 +61,9 @@ def test_the_line_starts_polish_a_fraction_of_a_mm_short_is_rescued_beside_the_v
     chosen = planner._rescued(engine, task, grid, [line])
     assert chosen.success and check_route(engine, task, chosen.curve).valid
     assert chosen.metrics.length < tighten_route(engine, task, grid, config, env_config).metrics.length - 20.0
+    # polished in this process after the grid start (no forked child), the line start must beat
+    # it, and its failure comes back decided by the shape check alone, unjudged: rescued the same
+    beside = polish_route(engine, task, line_start(engine, task), None, config, env_config,
+                          shorter_than=grid.metrics.length)
+    assert beside.route.metrics is None and not beside.route.success
+    assert planner._rescued(engine, task, grid, [beside]).metrics.length == chosen.metrics.length

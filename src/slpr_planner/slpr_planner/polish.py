@@ -513,7 +513,8 @@ class _Polisher:
         (`validity.check_shape`, a few ms, which the judgement then reuses), and a shape that
         breaks a rule comes back as an unjudged failure (metrics None) that `_gate` judges in full
         only if it returns it: most shapes a failing gate rejects break the bend rule alone (70 of
-        96 judgements of a failed plan on the default engine), and a judgement costs twice as much."""
+        96 judgements of a failed plan on the default engine), and a judgement costs two to four
+        times as much."""
         curve = self.curve(points, weights)
         shape = check_shape(self.environment, self.task, curve) if screen else None
         if shape is not None and shape.violations:
@@ -829,8 +830,9 @@ def _better(a: Route, b: Route) -> bool:
     """a is better than b: valid first, then shorter (a screened failure has no metrics yet)."""
     if a.success != b.success:
         return a.success
-    return _length(a) < _length(b)
+    return route_length(a) < route_length(b)
 
 
-def _length(route: Route) -> float:
+def route_length(route: Route) -> float:
+    """A judged route's length, or its curve's for a failure only its shape decided (no metrics)."""
     return route.metrics.length if route.metrics is not None else route.curve.length()

@@ -285,19 +285,19 @@ class SlprPlanner:
         took no room for its last fraction of a mm (pipe-13's line start polished to 1165.8 mm,
         0.38 mm under the bend radius, rescued to 1130.3 mm, where the valid grid start's came out
         1198.3 mm, 1169.4 mm tightened)."""
-        from slpr_planner.polish import rescue_route, shortfall, tighten_route
+        from slpr_planner.polish import rescue_route, route_length, shortfall, tighten_route
 
         polish, env = self.config.polish, self.config.env
+        failures = [f for f in failures if f.route.curve is not None]  # a shape check's failure counts too
         if best is not None:
-            shorter = [f for f in failures if f.route.metrics and f.route.metrics.length < best.metrics.length]
+            shorter = [f for f in failures if route_length(f.route) < best.metrics.length]
             best = tighten_route(environment, task, best, polish, env)
             for failed in sorted(shorter, key=lambda f: shortfall(f.route)):
                 rescued = rescue_route(environment, task, failed, polish, env)
                 if rescued is not None and rescued.metrics.length < best.metrics.length:
                     return rescued
             return best
-        longest = RESCUE_LONGER * min((f.route.metrics.length for f in failures if f.route.metrics),
-                                      default=math.inf)
+        longest = RESCUE_LONGER * min((route_length(f.route) for f in failures), default=math.inf)
         for failed in sorted(failures, key=lambda f: shortfall(f.route)):
             rescued = rescue_route(environment, task, failed, polish, env)
             if rescued is not None and rescued.metrics.length <= longest:
