@@ -220,11 +220,13 @@ def _free(route):
 
 
 def test_the_budget_bounds_the_polish(environment, task):
+    """A start far from done in 200 ms (of counted work) is still polished valid, and the budget,
+    not the evaluation cap or convergence, ends it: ten times the budget evaluates more."""
     points = detour(12, -100.0, np.random.default_rng(4))  # many points: far from done in 200 ms
-    started = time.perf_counter()
     result = polish_route(environment, task, points, config=PolishConfig(budget_ms=200.0))
-    assert time.perf_counter() - started < 2.0  # the budget, the gate's check, a loaded machine
+    longer = polish_route(environment, task, points, config=PolishConfig(budget_ms=2000.0))
     assert result.route.success, result.route.message
+    assert result.evaluations < longer.evaluations
 
 
 def test_polishing_off_judges_the_start_as_it_is(environment, task):
