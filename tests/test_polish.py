@@ -198,7 +198,7 @@ def test_the_budget_is_counted_in_work_so_a_slower_machine_gives_the_same_route(
     out the same route after the same evaluations: a budget in wall time made routes differ run
     to run with the machine's load."""
     points = detour(8, -100.0, np.random.default_rng(5))  # far from done in 60 ms
-    config = PolishConfig(budget_ms=60.0, tighten_ms=40.0)
+    config = PolishConfig(budget_ms=60.0)
     fast = polish_route(environment, task, points, config=config)
     evaluate = polish.RouteBatch.evaluate
 
