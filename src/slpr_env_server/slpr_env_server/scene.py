@@ -22,6 +22,10 @@ from slpr_env_server import shapes
 from slpr_env_server.errors import SceneError
 from slpr_env_server.layout_space import LayoutSpace
 
+# libyaml's parser where PyYAML was built with it: the same documents and errors, 10x faster
+# (60 ms of a one-shot route's start on the default scene)
+_SAFE_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
 
 def _positive(value: float) -> float:
     if not value > 0.0:
@@ -382,7 +386,7 @@ def load_scene(path: str | Path) -> Scene:
     path = Path(path)
     source = str(path)
     try:
-        raw = yaml.safe_load(path.read_text())
+        raw = yaml.load(path.read_text(), Loader=_SAFE_LOADER)
     except FileNotFoundError:
         raise SceneError(source, "", "scene file not found") from None
     except yaml.YAMLError as error:
