@@ -48,6 +48,7 @@ from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.executors import MultiThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.time import Time
@@ -362,7 +363,8 @@ class PlannerNode(Node):
                 else:
                     self._route(job)
             except Exception as error:  # the node must stay up whatever a plan does
-                if rclpy.ok(context=self.context):  # after Ctrl-C mid-job a publish fails, as it must: no error
+                # after Ctrl-C mid-job a publish fails on the shut context, as it must: no error
+                if not (isinstance(error, rclpy_implementation.RCLError) and not rclpy.ok(context=self.context)):
                     self.get_logger().error(f"{type(error).__name__}: {error}")
                 if isinstance(job, RouteJob):
                     job.result = self._failed(job.goal, f"internal error: {type(error).__name__}: {error}",
