@@ -157,6 +157,32 @@ def test_the_cell_graph_is_the_pair_by_pair_graph_bit_for_bit(scene, diameter):
         np.testing.assert_array_equal(getattr(graph.graph, name), getattr(expected, name))
 
 
+def test_the_bounded_shortest_path_is_the_shortest_path(default_environment):
+    # shortest_path searches within 1.5x, then 3x the straight distance, then unbounded: from a
+    # cell to the one opposite it across the casing (about pi/2 the straight distance, so past the
+    # first bound) and to nearby cells, its path costs what Dijkstra over the whole grid finds
+    from scipy.sparse.csgraph import dijkstra
+
+    table = default_environment.table(19.0)
+    graph = CellGraph(table, [])
+    centers, free = graph.centers, np.flatnonzero(~graph.blocked.ravel())
+    index = {tuple(c): i for i, c in enumerate(centers)}
+    rho = np.hypot(centers[free, 0], centers[free, 1])
+    source = free[np.argmin(rho + np.abs(centers[free, 2] - np.median(centers[free, 2])))]  # by the casing
+    x, y, z = centers[source]
+    opposite = graph.nearest_free(np.array([-x, -y, z]))
+    rng = np.random.default_rng(0)
+    near = free[np.argsort(np.linalg.norm(centers[free] - centers[source], axis=1))[1:400]]
+    goals = [opposite, *rng.choice(near, 3, replace=False)]
+    distances = dijkstra(graph.graph, directed=False, indices=source)
+    assert distances[opposite] > 1.5 * np.linalg.norm(centers[opposite] - centers[source])
+    for goal in goals:
+        cells = [index[tuple(c)] for c in graph.shortest_path(centers[source], centers[goal])]
+        assert cells[0] == source and cells[-1] == goal
+        cost = sum(max(graph.graph[a, b], graph.graph[b, a]) for a, b in zip(cells, cells[1:]))
+        assert cost == pytest.approx(distances[goal], rel=1e-12)
+
+
 def _assert_bent_and_port_tangent(route, task, radius: float) -> None:
     assert route.success, route.message
     assert route.metrics.violation_points == 0 and route.metrics.exact_verdict
