@@ -66,3 +66,23 @@ def test_sector_distance_matches_brute_force():
     got = sector_distance(queries, np.broadcast_to(sector, (300, 6)))
     assert np.all(got <= brute + 1e-9)
     assert np.all(got >= brute - 0.6)  # brute force grid spacing is about 1 mm
+
+
+def test_octree_leaves_are_the_unique_occupied_cells_at_every_depth():
+    # the leaves come from one int64 key per (z, r, theta) cell: the cells np.unique finds row by
+    # row, in its order, up to the deepest tree whose keys fit (21); deeper is refused
+    rng = np.random.default_rng(5)
+    zrt = np.column_stack([rng.uniform(0, 500, 3000), rng.uniform(400, 700, 3000), rng.uniform(0.2, 1.4, 3000)])
+    points = to_cartesian(zrt)
+    for depth in (0, 3, 6, 21):
+        octree = CylindricalOctree(points, depth)
+        n = 2 ** depth
+        local = np.column_stack([zrt[:, :2], zrt[:, 2] - octree.theta_start])
+        occupied = np.clip(np.floor((local - octree.root_lo) / octree.root_extent * n), 0, n - 1)
+        expected = np.unique(occupied.astype(np.int64), axis=0)
+        np.testing.assert_allclose(octree.leaves[:, 0], octree.root_lo[0] + expected[:, 0] * octree.leaf_size[0])
+        np.testing.assert_allclose(octree.leaves[:, 2], octree.root_lo[1] + expected[:, 1] * octree.leaf_size[1])
+        np.testing.assert_allclose(octree.leaves[:, 4] - octree.leaves[:, 5] - octree.theta_start,
+                                   expected[:, 2] * octree.leaf_size[2], atol=1e-12)
+    with pytest.raises(ValueError, match="depth"):
+        CylindricalOctree(points, 22)

@@ -52,8 +52,8 @@ class CylindricalOctree:
     """Occupied leaves of a cylindrical octree over a point cloud (N,3) xyz mm."""
 
     def __init__(self, points: np.ndarray, max_depth: int):
-        if not 0 <= max_depth <= 20:  # a leaf's (z, r, theta) index must fit one int64 key
-            raise ValueError(f"octree depth must be 0..20, got {max_depth}")
+        if not 0 <= max_depth <= 21:  # a leaf's (z, r, theta) index must fit one int64 key
+            raise ValueError(f"octree depth must be 0..21, got {max_depth}")
         zrt = to_cylindrical(points)
         start, width = theta_span(zrt[:, 2])
         local = np.column_stack([zrt[:, 0], zrt[:, 1], np.mod(zrt[:, 2] - start, TWO_PI)])

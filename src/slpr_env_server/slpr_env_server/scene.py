@@ -22,8 +22,9 @@ from slpr_env_server import shapes
 from slpr_env_server.errors import SceneError
 from slpr_env_server.layout_space import LayoutSpace
 
-# libyaml's parser where PyYAML was built with it: the same documents and errors, 10x faster
-# (60 ms of a one-shot route's start on the default scene)
+# libyaml's parser where PyYAML was built with it, 10x faster (40 -> 3 ms for the default scene, at
+# every start): the same documents bar edge cases, the same error classes with line and column,
+# though its messages leave out the source line
 _SAFE_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 
 

@@ -363,8 +363,10 @@ class PlannerNode(Node):
                 else:
                     self._route(job)
             except Exception as error:  # the node must stay up whatever a plan does
-                # after Ctrl-C mid-job a publish fails on the shut context, as it must: no error
-                if not (isinstance(error, rclpy_implementation.RCLError) and not rclpy.ok(context=self.context)):
+                # after Ctrl-C mid-job a publish fails on the shut context (RCLError) or the destroyed
+                # node (InvalidHandle), as it must: no error
+                shut_down = (rclpy_implementation.RCLError, rclpy_implementation.InvalidHandle)
+                if not (isinstance(error, shut_down) and not rclpy.ok(context=self.context)):
                     self.get_logger().error(f"{type(error).__name__}: {error}")
                 if isinstance(job, RouteJob):
                     job.result = self._failed(job.goal, f"internal error: {type(error).__name__}: {error}",

@@ -48,7 +48,8 @@ class CellGraph:
         for point in free_near:
             near.ravel()[self._within(point, PORT_FREEDOM_CELLS * table.cell_size)] = False
         # built once for the many nearest-cell queries of `visible`; a sliding-midpoint tree
-        # builds in half the time of a balanced one and answers the same (exact) queries
+        # builds in half the time of a balanced one, with the same nearest distances (a sample
+        # halfway between two centres may get the other one: either is nearest)
         self.tree = cKDTree(self.centers, balanced_tree=False, compact_nodes=False)
         self.blocked, self.near, self.table = blocked, near, table
         self.free_index = np.flatnonzero(~blocked.ravel())
@@ -96,7 +97,7 @@ class CellGraph:
                           shape=(n, n)).tocsr()
 
     def nearest_free(self, point: np.ndarray) -> int:
-        """Index of the free cell whose centre is nearest point."""
+        """Index of the free cell whose centre is nearest point (on a tie, the lowest index)."""
         squares = np.sum((self.centers[self.free_index] - point) ** 2, axis=1)
         return int(self.free_index[np.argmin(squares)])
 
@@ -104,9 +105,10 @@ class CellGraph:
         """Cell centres (K, 3) from the free cell nearest a to the one nearest b.
 
         Dijkstra stops at `limit` path lengths, growing from `SEARCH_LIMITS` times the straight
-        distance to no limit: a path shorter than the limit is the shortest path, and most are
-        found after exploring a small part of the grid (10x faster than the whole grid on the
-        default scene)."""
+        distance (a lower bound: every edge costs at least its chord) to no limit: a path no
+        longer than the limit is the shortest path. On the default scene's 13 tasks 12 were found
+        within the first bound, pipe-6 within the second; the short pipes' searches took 4x less
+        time than one over the whole grid, the longest ones about the same."""
         source, goal = self.nearest_free(a), self.nearest_free(b)
         straight = float(np.linalg.norm(self.centers[goal] - self.centers[source]))
         for limit in (*(straight * factor for factor in SEARCH_LIMITS), np.inf):
