@@ -16,6 +16,8 @@
 """
 from __future__ import annotations
 
+from functools import cached_property
+
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
@@ -35,6 +37,7 @@ LEG_STRETCH = (1.0, 1.25, 1.5, 2.0, 2.5, 3.0, 4.0, 6.0)  # stub lengths tried, x
 PREFERRED_RADIUS_D = 2.0  # default die radius, x pipe diameter
 RADIUS_RATIO = 0.875  # each smaller die tried is at least this fraction of the previous one
 SEARCH_LIMITS = (1.5, 3.0)  # shortest-path search bounds, x straight distance (then none)
+WHOLE_GRAPH_SHARE = 0.25  # a bound's cells above this share of the grid: the whole graph is built
 
 
 class CellGraph:
@@ -53,16 +56,21 @@ class CellGraph:
         self.tree = cKDTree(self.centers, balanced_tree=False, compact_nodes=False)
         self.blocked, self.near, self.table = blocked, near, table
         self.free_index = np.flatnonzero(~blocked.ravel())
-        self.graph = self._edges(shape, ~blocked.ravel(), near.ravel())
+
+    @cached_property
+    def graph(self):
+        """The graph of every free cell (`_edges`)."""
+        return self._edges(~self.blocked)
 
     def _within(self, point: np.ndarray, radius: float) -> np.ndarray:
         """Indices of the cells whose centre is within radius (mm) of point (brute force: a
         few such queries cost less than building a tree)."""
         return np.flatnonzero(np.sum((self.centers - point) ** 2, axis=1) <= radius ** 2)
 
-    def _edges(self, shape: tuple[int, int, int], free: np.ndarray, near: np.ndarray):
+    def _edges(self, free: np.ndarray):
         """CSR matrix of edge lengths (mm; x `NEAR_PENALTY` next to obstacles), one entry per
-        pair of neighbouring free cells (Dijkstra reads it as undirected).
+        pair of neighbouring cells that are both `free` (the grid's shape, bool; Dijkstra reads
+        the matrix as undirected). Only the z and r layers that hold free cells are visited.
 
         Each of the 13 offsets (one of each +/- pair: the graph is undirected) pairs a block of
         the grid with the block shifted by it (theta rolled), so the free-free test, the centre
@@ -73,8 +81,13 @@ class CellGraph:
         length-3 axis, so the matrix, and every shortest path on it, is bit for bit that of a
         cell-pair-by-pair build (tests/test_bent_pipe.py checks it against one).
         """
-        grids = [np.arange(np.prod(shape)).reshape(shape), free.reshape(shape), near.reshape(shape),
-                 *(np.ascontiguousarray(self.centers[:, i]).reshape(shape) for i in range(3))]
+        layers = [np.flatnonzero(free.any(axis=other)) for other in ((1, 2), (0, 2))]
+        box = tuple(slice(int(kept[0]), int(kept[-1]) + 1) if kept.size else slice(0, 0) for kept in layers)
+        whole = self.blocked.shape
+        grids = [grid.reshape(whole)[box] for grid in
+                 (np.arange(self.blocked.size), free, self.near,
+                  *(np.ascontiguousarray(self.centers[:, i]) for i in range(3)))]
+        shape = grids[0].shape
         rolled = {dt: [np.roll(grid, -dt, axis=2) for grid in grids] if dt else grids
                   for dt in (-1, 0, 1)}  # each theta shift once, not once per offset
         offsets = [(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)]
@@ -92,7 +105,7 @@ class CellGraph:
             squares = [(a[keep] - b[keep]) ** 2 for a, b in zip(axes_a, axes_b)]
             cost = np.sqrt(squares[0] + squares[1] + squares[2])
             costs.append(cost * np.where(near_a[keep] | near_b[keep], NEAR_PENALTY, 1.0))
-        n = grids[0].size
+        n = self.blocked.size
         return coo_matrix((np.concatenate(costs), (np.concatenate(rows), np.concatenate(cols))),
                           shape=(n, n)).tocsr()
 
@@ -112,8 +125,8 @@ class CellGraph:
         source, goal = self.nearest_free(a), self.nearest_free(b)
         straight = float(np.linalg.norm(self.centers[goal] - self.centers[source]))
         for limit in (*(straight * factor for factor in SEARCH_LIMITS), np.inf):
-            distances, predecessors = dijkstra(self.graph, directed=False, indices=source,
-                                               return_predecessors=True, limit=limit)
+            distances, predecessors = dijkstra(self._graph_within(source, goal, limit), directed=False,
+                                               indices=source, return_predecessors=True, limit=limit)
             if np.isfinite(distances[goal]):
                 break
         else:
@@ -122,6 +135,22 @@ class CellGraph:
         while path[-1] != source:
             path.append(predecessors[path[-1]])
         return self.centers[path[::-1]]
+
+    def _graph_within(self, source: int, goal: int, limit: float):
+        """The graph of the free cells a path from source to goal no longer than limit (mm) can
+        visit: those whose distances to both sum to at most it (an ellipsoid: every edge costs
+        at least its chord), or of every free cell where they are over WHOLE_GRAPH_SHARE of the
+        grid. The shortest path within the limit is the same on either. A short pipe's graph is
+        a few layers of the grid: pipe-2 of the default scene found its path in 0.045 s, where
+        building the whole graph takes 0.145 s."""
+        if np.isinf(limit) or "graph" in self.__dict__:  # built already: it serves every bound
+            return self.graph
+        reach = (np.linalg.norm(self.centers - self.centers[source], axis=1)
+                 + np.linalg.norm(self.centers - self.centers[goal], axis=1))
+        within = (reach <= limit * (1.0 + 1e-9)).reshape(self.blocked.shape) & ~self.blocked
+        if within.sum() > WHOLE_GRAPH_SHARE * within.size:
+            return self.graph
+        return self._edges(within)
 
     def visible(self, a: np.ndarray, ends: np.ndarray, keep_off_near: bool = True) -> np.ndarray:
         """For each end (K, 3): is the segment a -> end clear? (K,) bool.
