@@ -1,9 +1,10 @@
 """`bent`: a constant-curvature pipe (Table 2 of the paper) from a shortest path on free cells.
 
 1. Shortest path from P_1 to P_{t-2} over the potential table's cells (26-neighbour graph,
-   theta periodic, Dijkstra by scipy.sparse.csgraph): cells in a repulsive zone are excluded,
-   cells next to one cost `NEAR_PENALTY` times their length, which keeps the path a cell away
-   from obstacles so the bends (which cut corners) keep clear.
+   theta periodic, Dijkstra by scipy.sparse.csgraph, within growing bounds: `SEARCH_LIMITS`):
+   cells in a repulsive zone are excluded, cells next to one cost `NEAR_PENALTY` times their
+   length, which keeps the path a cell away from obstacles so the bends (which cut corners)
+   keep clear.
 2. String pulling: from each kept vertex jump to the furthest path vertex in line of sight
    (segment samples free of violations and of near-obstacle cells).
 3. Bend points [P_s, P_1, kept..., P_{t-2}, P_t], made bendable (`make_bendable`): a port
