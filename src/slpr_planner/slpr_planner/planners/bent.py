@@ -120,9 +120,9 @@ class CellGraph:
 
         Dijkstra stops at `limit` path lengths, growing from `SEARCH_LIMITS` times the straight
         distance (a lower bound: every edge costs at least its chord) to no limit: a path no
-        longer than the limit is the shortest path. On the default scene's 13 tasks 12 were found
-        within the first bound, pipe-6 within the second; the short pipes' searches took 4x less
-        time than one over the whole grid, the longest ones about the same."""
+        longer than the limit is the shortest path, searched on the cells it can reach
+        (`_graph_within`). On the default scene's 13 tasks 12 were found within the first bound,
+        pipe-6 within the second."""
         source, goal = self.nearest_free(a), self.nearest_free(b)
         straight = float(np.linalg.norm(self.centers[goal] - self.centers[source]))
         for limit in (*(straight * factor for factor in SEARCH_LIMITS), np.inf):
