@@ -7,8 +7,9 @@ the layout has settled again on the new environment, and writes a results table 
 environment version: length, samples in the table's conservative zones (no verdict: a route
 tightened towards the true gap has some), control points, bend radius, closest other pipe, the
 rules a route breaks, time, success as judged by the planner's one validity check), with one line
-per version: how many routes are valid and the closest pair of pipes, measured here from the
-published centrelines against the scene's pipes gap.
+per version: how many routes are valid and the closest pair of pipes against the scene's pipes
+gap. The closest other pipe of each route and the closest pair are measured here from the
+published centrelines of that version's layout.
 """
 
 from __future__ import annotations
@@ -30,13 +31,12 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from slpr_msgs.msg import EnvironmentEvent, Obstacle, ObstacleSet, ObstacleUpdate, PipeRoute
 
-from scipy.spatial import cKDTree
-
 from slpr_env_server.discovery import use_discovery_profile
 from slpr_env_server.messages import scenario_updates
 from slpr_env_server.pipes import PIPE_PREFIX
 from slpr_env_server.scene import load_scene
 from slpr_planner.error_codes import ErrorCode
+from slpr_planner.layout import axis_clearances
 from slpr_planner.messages import route_recency
 from slpr_planner.nurbs import NurbsCurve
 
@@ -220,14 +220,20 @@ def run_layout(scene_path: Path, out_dir: Path, *, planners: int = 1, planner_pa
         _stop(children)
 
 
-def _rows(client: DemoClient, stage: str, version: int, tasks: list[str], since: float) -> list[RouteRow]:
+def _rows(client: DemoClient, stage: str, version: int, tasks: list[str], since: float,
+          clearances: dict[tuple[str, str], float]) -> list[RouteRow]:
+    """The stage's row of each task; its closest other pipe from `clearances` (`pipe_clearances`
+    of the stage's routes), not the route message's, which was measured when the route was judged
+    and misses a neighbour routed after it (pipe-9 of the default scene, after new-obstacle: 394 mm
+    from pipe-1 as judged, 39 mm from pipe-13 re-routed next)."""
     rows = []
     for task in tasks:
         msg = client.routes[task]
         wall = client.arrival.get((task, version), since) - since
+        closest, clearance = closest_other(task, clearances)
         rows.append(RouteRow(stage, version, task, msg.success, msg.length * MM_PER_M, msg.violation_points,
                              max(len(msg.control_points) - 6, 0), msg.min_clearance * MM_PER_M,
-                             msg.min_bend_radius_d, msg.closest_pipe, msg.closest_pipe_clearance * MM_PER_M,
+                             msg.min_bend_radius_d, closest, clearance,
                              ", ".join(msg.failed_rules), msg.planning_time, wall, msg.message,
                              ErrorCode(msg.error_code).name))
     return rows
@@ -257,21 +263,33 @@ def _axis_mm(route: PipeRoute, step_mm: float = 1.0) -> np.ndarray:
     return curve.sample_by_arc_length(step_mm)
 
 
-def layout_summary(stage: str, version: int, routes: list[PipeRoute], gap_mm: float) -> str:
-    """One line per environment version: valid routes, and the closest pair of valid pipes measured
-    here from the published centrelines (1 mm samples, wall to wall), against the pipes gap."""
+def pipe_clearances(routes: list[PipeRoute]) -> dict[tuple[str, str], float]:
+    """Wall-to-wall clearance (mm) of every pair of valid routes (task ids in the order given),
+    measured here from the published centrelines (1 mm samples; `layout.axis_clearances`)."""
+    return axis_clearances({r.task_id: (_axis_mm(r), r.diameter * MM_PER_M) for r in routes if r.success})
+
+
+def closest_other(task: str, clearances: dict[tuple[str, str], float]) -> tuple[str, float]:
+    """(task id, mm) of the pipe nearest task's among the pairs of `pipe_clearances`; ("", NaN)
+    when task has no valid route or no other pipe has one."""
+    mine = {(b if a == task else a): gap for (a, b), gap in clearances.items() if task in (a, b)}
+    if not mine:
+        return "", float("nan")
+    closest = min(mine, key=mine.get)
+    return closest, mine[closest]
+
+
+def layout_summary(stage: str, version: int, routes: list[PipeRoute], gap_mm: float,
+                   clearances: dict[tuple[str, str], float] | None = None) -> str:
+    """One line per environment version: valid routes, and the closest pair of valid pipes
+    (clearances: `pipe_clearances` of routes, when already measured), against the pipes gap."""
     valid = [r for r in routes if r.success]
-    axes = {r.task_id: (_axis_mm(r), r.diameter * MM_PER_M) for r in valid}
-    closest = None
-    for i, a in enumerate(valid):
-        for b in valid[i + 1:]:
-            (pa, da), (pb, db) = axes[a.task_id], axes[b.task_id]
-            clearance = float(cKDTree(pb).query(pa)[0].min() - 0.5 * (da + db))
-            if closest is None or clearance < closest[2]:
-                closest = (a.task_id, b.task_id, clearance)
-    pair = "no two valid pipes" if closest is None else (
-        f"closest pipes {closest[0]} x {closest[1]} {closest[2]:.1f} mm apart "
-        f"({'holds' if closest[2] >= gap_mm - 0.1 else 'BREAKS'} the {gap_mm:g} mm pipes gap)")
+    clearances = pipe_clearances(routes) if clearances is None else clearances
+    pair = "no two valid pipes"
+    if clearances:
+        (first, second), clearance = min(clearances.items(), key=lambda item: item[1])
+        pair = (f"closest pipes {first} x {second} {clearance:.1f} mm apart "
+                f"({'holds' if clearance >= gap_mm - 0.1 else 'BREAKS'} the {gap_mm:g} mm pipes gap)")
     return f"- {stage} (v{version}): {len(valid)}/{len(routes)} routes valid; {pair}"
 
 
@@ -316,9 +334,11 @@ def run_demo(scene_path: Path, out_dir: Path, tasks: list[str] | None = None, ep
     gap_mm = max((r.gap for r in scene.rules if r.target == "pipes" and r.kind == "repulsive"), default=0.0)
 
     def record(stage: str, version: int, since: float) -> None:
-        stage_rows = _rows(client, stage, version, task_ids, since)
+        routes = [client.routes[t] for t in task_ids]
+        clearances = pipe_clearances(routes)
+        stage_rows = _rows(client, stage, version, task_ids, since, clearances)
         rows.extend(stage_rows)
-        summaries.append(layout_summary(stage, version, [client.routes[t] for t in task_ids], gap_mm))
+        summaries.append(layout_summary(stage, version, routes, gap_mm, clearances))
         log(format_table(stage_rows) + "\n" + summaries[-1] + "\n")
     try:
         started = time.monotonic()

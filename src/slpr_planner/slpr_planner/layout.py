@@ -277,18 +277,24 @@ def blocker_reach(environment: EngineEnvironment, diameter: float) -> float:
 
 
 def closest_pairs(routes: dict[str, Route]) -> dict[tuple[str, str], float]:
-    """Wall-to-wall clearance (mm) of every pair of routed pipes, from 1 mm centreline samples.
-    Every COARSE_EVERY-th sample first bounds a pair's least distance from above, and the search
-    for the others stops beyond it (the same minimum; 113 -> 77 ms for the default layout)."""
-    samples = {task: route.curve.sample_by_arc_length(CLEARANCE_STEP_MM)
-               for task, route in routes.items() if route.success and route.curve is not None}
-    trees = {task: cKDTree(points) for task, points in samples.items()}
+    """Wall-to-wall clearance (mm) of every pair of routed pipes, from 1 mm centreline samples
+    (`axis_clearances`)."""
+    return axis_clearances({task: (route.curve.sample_by_arc_length(CLEARANCE_STEP_MM), route.diameter)
+                            for task, route in routes.items() if route.success and route.curve is not None})
+
+
+def axis_clearances(axes: dict[str, tuple[np.ndarray, float]]) -> dict[tuple[str, str], float]:
+    """Wall-to-wall clearance (mm) of every pair of pipes, each given as centreline samples (N, 3)
+    and diameter, mm; pairs in the order given. Every COARSE_EVERY-th sample first bounds a pair's
+    least distance from above, and the search for the others stops beyond it (the same minimum;
+    113 -> 77 ms for the default layout)."""
+    trees = {task: cKDTree(points) for task, (points, _) in axes.items()}
     clearances = {}
-    for a, b in combinations(samples, 2):
-        bound = float(trees[b].query(samples[a][::COARSE_EVERY])[0].min())
-        axis_distance, _ = trees[b].query(samples[a], distance_upper_bound=bound * (1.0 + 1e-9) + 1e-9)
-        clearances[(a, b)] = float(axis_distance.min()
-                                   - 0.5 * (routes[a].diameter + routes[b].diameter))
+    for a, b in combinations(axes, 2):
+        (points, diameter_a), (_, diameter_b) = axes[a], axes[b]
+        bound = float(trees[b].query(points[::COARSE_EVERY])[0].min())
+        axis_distance, _ = trees[b].query(points, distance_upper_bound=bound * (1.0 + 1e-9) + 1e-9)
+        clearances[(a, b)] = float(axis_distance.min() - 0.5 * (diameter_a + diameter_b))
     return clearances
 
 
