@@ -10,8 +10,8 @@ slpr tightened towards the true gap, `polish.tighten_route`; it guides, never ju
 `exact_verdict` (every rule holds on the real geometry: `slpr_planner.validity`),
 `min_bend_radius_d` (the tightest bend in pipe diameters), `start_straight` / `target_straight`
 (mm of centreline on each port's axis), `closest_pipe` and `closest_pipe_clearance` (the nearest
-other routed pipe and the wall-to-wall gap, mm) and `failed_rules` (names of the rules the route
-breaks). `violations` lists each broken rule once: its name, where (arc length from the start
+other routed pipe and the wall-to-wall gap, mm, when the route was judged: a pipe registered later
+is not counted) and `failed_rules` (names of the rules the route breaks). `violations` lists each broken rule once: its name, where (arc length from the start
 port and the point, mm) and by how much (mm).
 `error_code` is the name of the failure's code (`slpr_planner.error_codes.ErrorCode`: NONE for a
 valid route, RULE_VIOLATED when `failed_rules` names what broke, ...); files written before it
